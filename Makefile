@@ -1,0 +1,24 @@
+# Set-up is part of every target: scripts/bootstrap.sh builds .venv once (idempotent, seconds when done).
+PY := .venv/bin/python
+PYTEST_ARGS ?=
+
+.PHONY: setup demo test test-slow bench clean
+
+setup:
+	@bash scripts/bootstrap.sh
+
+demo: setup
+	$(PY) -m lfo.demo
+
+test: setup
+	$(PY) -m pytest -m "not slow" -q $(PYTEST_ARGS)
+
+test-slow: setup
+	$(PY) -m pytest -m slow -q $(PYTEST_ARGS)
+
+bench: setup
+	$(PY) bench/bench_generation.py
+	$(PY) bench/bench_meta.py
+
+clean:
+	rm -rf logs outputs .pytest_cache

@@ -1,0 +1,4 @@
+defaults:
+  - model_checkpoint
+  - progress_bar
+  - _self_

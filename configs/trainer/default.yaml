@@ -1,0 +1,13 @@
+_target_: lightning.Trainer
+default_root_dir: ${paths.output_dir}
+accelerator: auto
+devices: 1
+max_epochs: -1
+max_steps: 1000
+# validation/test adapt weights (MAML/Reptile): autograd must stay on
+inference_mode: false
+val_check_interval: null
+check_val_every_n_epoch: 1
+log_every_n_steps: 10
+deterministic: false
+enable_model_summary: false

@@ -1,0 +1,99 @@
+"""What every run does around training: build config lists, save the resolved config, write
+``metrics.json`` atomically, and load a trained module back from its checkpoint."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import hydra
+import lightning as L
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+MODULE_CLASS_KEY = "lfo_module_class"
+
+
+def instantiate_group(cfg: DictConfig | None) -> list[Any]:
+    """Instantiate every entry with a ``_target_`` of a config group such as ``callbacks`` or ``logger``."""
+    if not cfg:
+        return []
+    if not isinstance(cfg, DictConfig):
+        raise TypeError(f"expected a mapping of configs, got {type(cfg).__name__}")
+    return [hydra.utils.instantiate(c) for c in cfg.values() if isinstance(c, DictConfig) and "_target_" in c]
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write to a temporary name in the same folder, then rename: readers never see half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_resolved_config(cfg: DictConfig, output_dir: str | Path) -> Path:
+    path = Path(output_dir) / "config.yaml"
+    atomic_write_text(path, OmegaConf.to_yaml(cfg, resolve=True))
+    return path
+
+
+def scalar_metrics(metrics: dict[str, Any]) -> dict[str, float]:
+    """Flat ``{name: float}`` of the scalar entries (tensors included), non-finite kept as null-able floats."""
+    flat = {}
+    for key, value in metrics.items():
+        if isinstance(value, torch.Tensor):
+            if value.numel() != 1:
+                continue
+            value = value.item()
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            flat[key] = float(value)
+    return flat
+
+
+def write_metrics(metrics: dict[str, Any], output_dir: str | Path) -> Path:
+    flat = {k: (v if math.isfinite(v) else None) for k, v in sorted(scalar_metrics(metrics).items())}
+    path = Path(output_dir) / "metrics.json"
+    atomic_write_text(path, json.dumps(flat, indent=2) + "\n")
+    return path
+
+
+class RecordModuleClass(L.Callback):
+    """Stores the LightningModule's import path in each checkpoint, so ``eval.py`` and the reward
+    pipeline can rebuild the right module (and refuse a checkpoint of the wrong kind)."""
+
+    def on_save_checkpoint(self, trainer, pl_module, checkpoint):
+        cls = type(pl_module)
+        checkpoint[MODULE_CLASS_KEY] = f"{cls.__module__}.{cls.__qualname__}"
+
+
+def checkpoint_module_class(ckpt_path: str | Path) -> type[L.LightningModule]:
+    path = Path(ckpt_path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    if MODULE_CLASS_KEY not in checkpoint:
+        raise ValueError(
+            f"{path}: no '{MODULE_CLASS_KEY}' entry; expected a checkpoint written by lfo's train.py"
+        )
+    module_path, _, name = checkpoint[MODULE_CLASS_KEY].rpartition(".")
+    return getattr(importlib.import_module(module_path), name)
+
+
+def load_module(ckpt_path: str | Path, expected: type | tuple[type, ...] | None = None, **overrides):
+    """Rebuild the module a checkpoint was trained as (weights_only loading)."""
+    cls = checkpoint_module_class(ckpt_path)
+    if expected is not None and not issubclass(cls, expected):
+        names = expected.__name__ if isinstance(expected, type) else " or ".join(e.__name__ for e in expected)
+        raise TypeError(f"{ckpt_path}: a {cls.__name__} checkpoint, expected {names}")
+    return cls.load_from_checkpoint(ckpt_path, map_location="cpu", weights_only=True, **overrides)
