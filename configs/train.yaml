@@ -21,3 +21,6 @@ ckpt_path: null
 train: true
 # evaluate after training; "best" when a checkpoint callback tracked a best model, else the last weights
 test: true
+optimized_metric: null
+# an experiment made of several runs (see lfo/suites.py); set by configs/experiment/table*.yaml
+suite: null

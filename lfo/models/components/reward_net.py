@@ -1,0 +1,136 @@
+"""The time-ordering network g of REFERENCE §4 and the reward built from it.
+
+g(o, o') is a logit for "o comes before o' in the same activity". Trained on frame pairs of one
+subtask's clips, g(o_0, o_t) grows with the progress of that subtask, so the paper's reward is
+
+    R_t = g(o_0, o_{t+1}) - g(o_0, o_t),      o_0 = the episode's first frame.
+
+Frames enter as ``(..., H, W, 3)`` uint8 (what ``env.render()`` and the video store give) or as
+``(..., 3, H, W)`` floats in [0, 1]; :func:`frames_to_input` converts on the network's device.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+EMBED_DIM = 32
+
+
+def frames_to_input(frames: np.ndarray | torch.Tensor, device: torch.device | str) -> torch.Tensor:
+    """``(..., H, W, 3)`` uint8 frames -> ``(..., 3, H, W)`` float32 in [0, 1] on ``device``.
+
+    Float tensors are taken to be channel-first in [0, 1] already and only moved."""
+    frames = torch.as_tensor(frames)
+    if frames.dtype == torch.uint8:
+        if frames.shape[-1] != 3:
+            raise ValueError(f"uint8 frames must be (..., H, W, 3), got shape {tuple(frames.shape)}")
+        # move the small uint8 array first, convert on the device
+        return frames.to(device, non_blocking=True).movedim(-1, -3).float().div_(255.0)
+    if frames.shape[-3] != 3:
+        raise ValueError(f"float frames must be (..., 3, H, W), got shape {tuple(frames.shape)}")
+    return frames.to(device, dtype=torch.float32)
+
+
+def _conv_bn_relu(c_in: int, c_out: int, kernel: int, stride: int) -> nn.Sequential:
+    # "same" padding as in the original (TensorFlow) network: 64 -> 16 -> 4 -> 2
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, kernel, stride=stride, padding=kernel // 2),
+        nn.BatchNorm2d(c_out),
+        nn.ReLU(inplace=True),
+    )
+
+
+class FrameEmbedder(nn.Module):
+    """One frame -> a 32-d embedding: conv 3->8 k7 s4, 8->16 k7 s4, 16->16 k3 s2, FC 64->32, FC 32->32."""
+
+    def __init__(self, image_size: int = 64, embed_dim: int = EMBED_DIM):
+        super().__init__()
+        self.convs = nn.Sequential(
+            _conv_bn_relu(3, 8, 7, 4),
+            _conv_bn_relu(8, 16, 7, 4),
+            _conv_bn_relu(16, 16, 3, 2),
+        )
+        with torch.no_grad():
+            flat = self.convs(torch.zeros(2, 3, image_size, image_size)).flatten(1).shape[1]
+        self.fc = nn.Sequential(nn.Linear(flat, 32), nn.ReLU(inplace=True), nn.Linear(32, embed_dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc(self.convs(x).flatten(1))
+
+
+class TimeOrderNet(nn.Module):
+    """g: two frame embeddings, concatenated (64) -> FC 64->32 ReLU -> FC 32->1 logit."""
+
+    def __init__(self, image_size: int = 64, embed_dim: int = EMBED_DIM, hidden_dim: int = 32):
+        super().__init__()
+        self.embedder = FrameEmbedder(image_size, embed_dim)
+        self.order_head = nn.Sequential(
+            nn.Linear(2 * embed_dim, hidden_dim), nn.ReLU(inplace=True), nn.Linear(hidden_dim, 1)
+        )
+
+    def embed(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., 3, H, W)`` float frames -> ``(..., D)`` embeddings."""
+        lead = x.shape[:-3]
+        return self.embedder(x.reshape(-1, *x.shape[-3:])).reshape(*lead, -1)
+
+    def order_logit(self, first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
+        """Embeddings ``(..., D)`` of two frames -> ``(...)`` logit of "first comes before second"."""
+        return self.order_head(torch.cat([first, second], dim=-1)).squeeze(-1)
+
+    def forward(self, frames_a: torch.Tensor, frames_b: torch.Tensor) -> torch.Tensor:
+        """Float frames ``(N, 3, H, W)`` each -> ``(N,)`` logits. Both go through the embedder in one
+        batch so BatchNorm sees the statistics of all frames of the step."""
+        embeddings = self.embed(torch.cat([frames_a, frames_b], dim=0))
+        first, second = embeddings.chunk(2, dim=0)
+        return self.order_logit(first, second)
+
+
+class LearnedReward(nn.Module):
+    """R_t = g(o_0, o_{t+1}) - g(o_0, o_t), batched, in inference mode.
+
+    Two ways to use it:
+    - whole sequences: ``reward(frames)`` with ``frames (B, T, H, W, 3)`` -> ``(B, T-1)`` rewards,
+      ``cumulative_reward(frames)`` -> ``(B, T)`` = g(o_0, o_t) - g(o_0, o_0);
+    - step by step for vector envs (what the RL wrapper does): ``embed_frames`` the first frames
+      once, then ``progress(anchor_embeddings, frames)`` each step and difference it.
+
+    ``scale`` multiplies every reward (a tunable the paper left at 1).
+    """
+
+    def __init__(self, net: TimeOrderNet, scale: float = 1.0):
+        super().__init__()
+        self.net = net.eval()
+        self.scale = float(scale)
+        self.requires_grad_(False)
+
+    def train(self, mode: bool = True) -> "LearnedReward":
+        # always inference: BatchNorm must use its running statistics, whatever the batch size
+        return super().train(False)
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.net.parameters()).device
+
+    @torch.no_grad()
+    def embed_frames(self, frames: np.ndarray | torch.Tensor) -> torch.Tensor:
+        return self.net.embed(frames_to_input(frames, self.device))
+
+    @torch.no_grad()
+    def progress(self, anchor_embeddings: torch.Tensor, frames: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """g(o_0, o) for anchors ``(B, D)`` and frames ``(B, ...)`` -> ``(B,)``, already scaled."""
+        return self.scale * self.net.order_logit(anchor_embeddings, self.embed_frames(frames))
+
+    @torch.no_grad()
+    def cumulative_reward(self, frames: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """``(B, T, ...)`` frames -> ``(B, T)``: the sum of R_0..R_{t-1}, i.e. g(o_0, o_t) - g(o_0, o_0)."""
+        embeddings = self.embed_frames(frames)
+        anchors = embeddings[:, :1].expand_as(embeddings)
+        g = self.scale * self.net.order_logit(anchors, embeddings)
+        return g - g[:, :1]
+
+    @torch.no_grad()
+    def forward(self, frames: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """``(B, T, ...)`` frames -> ``(B, T-1)`` rewards R_0..R_{T-2}."""
+        return self.cumulative_reward(frames).diff(dim=1)

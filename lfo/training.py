@@ -1,0 +1,71 @@
+"""The training and evaluation runs behind ``train.py`` and ``eval.py``.
+
+Data flow: a composed config -> data (LightningDataModule) + model (LightningModule)
+-> lightning.Trainer.fit -> Trainer.test -> ``${paths.output_dir}/metrics.json``.
+Kept as functions so the demo and the paper's table experiments run the very same path.
+"""
+
+from __future__ import annotations
+
+import hydra
+import lightning as L
+from omegaconf import DictConfig, OmegaConf
+
+from lfo import runs
+
+
+def _finish_wandb(loggers) -> None:
+    # every job of a Hydra multirun must close its own wandb run
+    for logger in loggers:
+        if type(logger).__name__ == "WandbLogger":
+            logger.experiment.finish()
+
+
+def train(cfg: DictConfig) -> dict[str, float]:
+    if cfg.get("print_config", True):
+        print(OmegaConf.to_yaml(cfg, resolve=True))
+    runs.save_resolved_config(cfg, cfg.paths.output_dir)
+    L.seed_everything(cfg.seed, workers=True)
+
+    datamodule: L.LightningDataModule = hydra.utils.instantiate(cfg.data)
+    model: L.LightningModule = hydra.utils.instantiate(cfg.model)
+    callbacks = runs.instantiate_group(cfg.get("callbacks")) + [runs.RecordModuleClass()]
+    loggers = runs.instantiate_group(cfg.get("logger"))
+    trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+    for logger in loggers:
+        logger.log_hyperparams(OmegaConf.to_container(cfg, resolve=True))
+
+    metrics: dict = {}
+    try:
+        if cfg.get("train"):
+            trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
+            metrics.update(trainer.callback_metrics)
+        if cfg.get("test"):
+            checkpoint = trainer.checkpoint_callback
+            best = checkpoint.best_model_path if checkpoint is not None else ""
+            trainer.test(model, datamodule=datamodule, ckpt_path=best or None, weights_only=True)
+            metrics.update(trainer.callback_metrics)
+    finally:
+        _finish_wandb(loggers)
+    path = runs.write_metrics(metrics, cfg.paths.output_dir)
+    print(f"metrics written to {path}")
+    return runs.scalar_metrics(metrics)
+
+
+def evaluate(cfg: DictConfig) -> dict[str, float]:
+    if cfg.get("print_config", True):
+        print(OmegaConf.to_yaml(cfg, resolve=True))
+    runs.save_resolved_config(cfg, cfg.paths.output_dir)
+    L.seed_everything(cfg.seed, workers=True)
+
+    datamodule: L.LightningDataModule = hydra.utils.instantiate(cfg.data)
+    model = runs.load_module(cfg.ckpt_path)
+    loggers = runs.instantiate_group(cfg.get("logger"))
+    trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, logger=loggers or False)
+    try:
+        trainer.test(model, datamodule=datamodule)
+    finally:
+        _finish_wandb(loggers)
+    path = runs.write_metrics(dict(trainer.callback_metrics), cfg.paths.output_dir)
+    print(f"metrics written to {path}")
+    return runs.scalar_metrics(trainer.callback_metrics)

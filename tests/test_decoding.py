@@ -1,0 +1,86 @@
+"""Temporal decoding: Viterbi with a switch penalty, median filter, "none of the above"."""
+
+import numpy as np
+import pytest
+import torch
+
+from lfo.decoding import decode, median_filter_probs, viterbi_decode
+
+
+def _probs_from_labels(labels, n_classes=2, confidence=0.8):
+    """Soft probabilities whose argmax is `labels`."""
+    labels = np.asarray(labels)
+    probs = np.full((len(labels), n_classes), (1 - confidence) / (n_classes - 1))
+    probs[np.arange(len(labels)), labels] = confidence
+    return probs
+
+
+# a long segment of 0, one flipped snippet, then a long true segment of 1
+NOISY = [0] * 10 + [1] + [0] * 5 + [1] * 12
+CLEAN = [0] * 16 + [1] * 12
+
+
+def test_viterbi_removes_an_isolated_flip_and_keeps_a_long_segment():
+    labels = viterbi_decode(_probs_from_labels(NOISY), switch_penalty=3.0)
+    np.testing.assert_array_equal(labels, CLEAN)
+
+
+def test_viterbi_without_penalty_is_argmax():
+    probs = np.random.default_rng(0).dirichlet(np.ones(3), size=40)
+    np.testing.assert_array_equal(viterbi_decode(probs, switch_penalty=0.0), probs.argmax(1))
+
+
+def test_viterbi_huge_penalty_gives_one_label_the_best_overall():
+    probs = _probs_from_labels([0] * 5 + [1] * 20)
+    np.testing.assert_array_equal(viterbi_decode(probs, switch_penalty=1e6), np.ones(25))
+
+
+def test_viterbi_finds_the_optimum_of_its_objective_by_brute_force():
+    rng = np.random.default_rng(1)
+    probs = rng.dirichlet(np.ones(3), size=7)
+    penalty = 0.7
+
+    def score(seq):
+        return np.log(probs[np.arange(7), seq]).sum() - penalty * np.count_nonzero(np.diff(seq))
+
+    grid = np.stack(np.meshgrid(*[np.arange(3)] * 7, indexing="ij"), -1).reshape(-1, 7)
+    best = max(grid, key=score)
+    assert score(viterbi_decode(probs, penalty)) == pytest.approx(score(best))
+
+
+def test_median_filter_removes_an_isolated_flip_and_keeps_a_long_segment():
+    np.testing.assert_array_equal(median_filter_probs(_probs_from_labels(NOISY), window=5), CLEAN)
+
+
+def test_median_filter_rejects_even_windows():
+    with pytest.raises(ValueError, match="odd"):
+        median_filter_probs(_probs_from_labels(CLEAN), window=4)
+
+
+def test_none_threshold_with_argmax_is_the_papers_rule():
+    probs = np.array([[0.9, 0.1], [0.55, 0.45], [0.2, 0.8]])
+    np.testing.assert_array_equal(decode(probs, "argmax", none_threshold=0.6), [0, -1, 1])
+
+
+def test_viterbi_smooths_none_like_any_other_label():
+    labels = [0] * 8 + [1] * 8
+    probs = _probs_from_labels(labels, confidence=0.9)
+    probs[12] = [0.5, 0.5]  # one uncertain snippet inside a confident segment
+    assert decode(probs, "argmax", none_threshold=0.6)[12] == -1
+    np.testing.assert_array_equal(decode(probs, "viterbi", switch_penalty=2.0, none_threshold=0.6), labels)
+
+
+def test_tensors_in_tensors_out():
+    probs = torch.tensor(_probs_from_labels(NOISY), dtype=torch.float32)
+    for method in ("argmax", "viterbi", "median"):
+        labels = decode(probs, method)
+        assert isinstance(labels, torch.Tensor) and labels.dtype == torch.long and labels.shape == (len(NOISY),)
+
+
+def test_bad_inputs_name_what_was_expected():
+    with pytest.raises(ValueError, match=r"\(N, K\)"):
+        decode(np.zeros(5))
+    with pytest.raises(ValueError, match="method"):
+        decode(np.zeros((3, 2)), "crf")
+    with pytest.raises(ValueError, match="none_threshold"):
+        decode(np.zeros((3, 2)), none_threshold=1.5)

@@ -1,0 +1,81 @@
+"""The run plumbing: atomic files, metrics.json, and the module class recorded in checkpoints."""
+
+import json
+
+import lightning as L
+import pytest
+import torch
+
+from lfo import runs
+
+
+class _TinyModule(L.LightningModule):
+    def __init__(self, width: int = 3):
+        super().__init__()
+        self.save_hyperparameters()
+        self.layer = torch.nn.Linear(width, 1)
+
+    def training_step(self, batch, batch_idx):
+        return self.layer(batch[0]).pow(2).mean()
+
+    def configure_optimizers(self):
+        return torch.optim.SGD(self.parameters(), lr=0.1)
+
+
+class _OtherModule(_TinyModule):
+    pass
+
+
+def _fit(tmp_path, module):
+    data = torch.utils.data.DataLoader(torch.utils.data.TensorDataset(torch.randn(8, 3)), batch_size=4)
+    trainer = L.Trainer(
+        max_steps=2, logger=False, enable_progress_bar=False, default_root_dir=tmp_path,
+        callbacks=[runs.RecordModuleClass()], enable_model_summary=False,
+    )
+    trainer.fit(module, data)
+    path = tmp_path / "tiny.ckpt"
+    trainer.save_checkpoint(path)
+    return path
+
+
+def test_atomic_write_leaves_no_partial_file(tmp_path, monkeypatch):
+    target = tmp_path / "out.json"
+    runs.atomic_write_text(target, "old")
+
+    def broken_replace(src, dst):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(runs.os, "replace", broken_replace)
+    with pytest.raises(OSError):
+        runs.atomic_write_text(target, "new")
+    assert target.read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["out.json"]
+
+
+def test_metrics_json_is_flat_floats(tmp_path):
+    path = runs.write_metrics(
+        {"test/miou": torch.tensor(0.5), "val/acc": 1, "curve": torch.zeros(3), "name": "x", "bad": float("nan")},
+        tmp_path,
+    )
+    assert json.loads(path.read_text()) == {"bad": None, "test/miou": 0.5, "val/acc": 1.0}
+
+
+def test_checkpoint_records_module_class_and_loads_weights_only(tmp_path):
+    module = _TinyModule(width=3)
+    path = _fit(tmp_path, module)
+    loaded = runs.load_module(path)
+    assert type(loaded) is _TinyModule
+    assert torch.equal(loaded.layer.weight, module.layer.weight)
+
+
+def test_wrong_kind_of_checkpoint_is_refused(tmp_path):
+    path = _fit(tmp_path, _TinyModule())
+    with pytest.raises(TypeError, match="expected _OtherModule"):
+        runs.load_module(path, expected=_OtherModule)
+
+
+def test_foreign_checkpoint_names_the_missing_key(tmp_path):
+    path = tmp_path / "foreign.ckpt"
+    torch.save({"state_dict": {}}, path)
+    with pytest.raises(ValueError, match="lfo_module_class"):
+        runs.load_module(path)
