@@ -18,8 +18,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from lfo.metrics import NONE_LABEL, snippet_accuracy, snippet_miou
+
 DECODING_METHODS = ("argmax", "viterbi", "median")
-NONE_LABEL = -1
 # log(0) would make a class unreachable for Viterbi; clip probabilities to this floor first
 _PROB_FLOOR = 1e-12
 
@@ -117,3 +118,93 @@ def decode(
         n_classes = values.shape[1] - 1
         labels = np.where(labels == n_classes, NONE_LABEL, labels)
     return _like_input(labels, probs)
+
+
+# ----------------------------------------------------------------------------------------------
+# "None of the above": how well label -1 finds the target snippets of goals the demo never shows
+
+
+def none_counts(pred, target) -> np.ndarray:
+    """[true positives, false positives, false negatives] of the label -1 over one pair's snippets."""
+    pred = np.asarray(pred.cpu() if isinstance(pred, torch.Tensor) else pred)
+    target = np.asarray(target.cpu() if isinstance(target, torch.Tensor) else target)
+    if pred.shape != target.shape:
+        raise ValueError(f"pred and target differ in shape: {pred.shape} != {target.shape}")
+    is_pred, is_true = pred == NONE_LABEL, target == NONE_LABEL
+    return np.array([(is_pred & is_true).sum(), (is_pred & ~is_true).sum(), (~is_pred & is_true).sum()], dtype=np.int64)
+
+
+def precision_recall(tp: int, fp: int, fn: int) -> tuple[float, float]:
+    """Precision and recall; nan where undefined (nothing predicted / nothing to find)."""
+    precision = tp / (tp + fp) if tp + fp else float("nan")
+    recall = tp / (tp + fn) if tp + fn else float("nan")
+    return float(precision), float(recall)
+
+
+def none_threshold_sweep(pairs, thresholds, method: str = "argmax", **decode_options) -> list[dict]:
+    """One row per threshold: "none" precision/recall pooled over the snippets of all `pairs`,
+    and the mean snippet mIoU and accuracy over the pairs.
+
+    `pairs`: iterable of `(probs (N, K), target labels (N,))`, target -1 where the snippet shows a
+    goal the demo does not. Choose the threshold on validation pairs, never on a test set.
+    """
+    pairs = list(pairs)
+    if not pairs:
+        raise ValueError("none_threshold_sweep needs at least one (probs, target) pair")
+    rows = []
+    for threshold in thresholds:
+        counts = np.zeros(3, dtype=np.int64)
+        mious, accs = [], []
+        for probs, target in pairs:
+            pred = np.asarray(decode(_as_numpy(probs), method, none_threshold=threshold, **decode_options))
+            target = np.asarray(target)
+            counts += none_counts(pred, target)
+            mious.append(snippet_miou(pred, target))
+            accs.append(snippet_accuracy(pred, target))
+        precision, recall = precision_recall(*counts)
+        rows.append(
+            {
+                "threshold": float(threshold),
+                "none_precision": precision,
+                "none_recall": recall,
+                "miou": float(np.mean(mious)),
+                "acc": float(np.mean(accs)),
+            }
+        )
+    return rows
+
+
+def hold_out_class(episode: dict, held_out: int) -> dict:
+    """An episode whose demo never shows local class `held_out`: its demo snippets are removed and
+    its target snippets labelled -1, so "none of the above" has something to find.
+
+    Works on the unbatched episode dicts of `lfo.data.episodes.make_episode` (any preset); the
+    network keeps `n_way` outputs and `MetaLocalizer` never predicts a class the demo lacks.
+    """
+    if not 0 <= held_out < int(episode["n_way"]):
+        raise ValueError(f"held_out must be a local label in [0, {episode['n_way']}), got {held_out}")
+    keep = episode["support_y"] != held_out
+    if not bool(keep.any()):
+        raise ValueError("holding this class out leaves the demo empty")
+    out = dict(episode)
+    out["support_x"], out["support_y"] = episode["support_x"][keep], episode["support_y"][keep]
+    query_y = episode["query_y"].clone()
+    query_y[query_y == held_out] = NONE_LABEL
+    out["query_y"] = query_y
+    return out
+
+
+class HoldOutClassDataset(torch.utils.data.Dataset):
+    """Episodes of `episodes` (e.g. an `EvaluationDataset`) with one class held out of each demo
+    (`hold_out_class`): local label `index % n_way`, so every class is held out equally often and
+    the result does not depend on any random state. Collate with `collate_episodes` as usual."""
+
+    def __init__(self, episodes: torch.utils.data.Dataset):
+        self.episodes = episodes
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    def __getitem__(self, index: int) -> dict:
+        episode = self.episodes[index]
+        return hold_out_class(episode, held_out=index % int(episode["n_way"]))

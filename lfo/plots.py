@@ -29,6 +29,8 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
+from lfo.metrics import segments_from_labels  # noqa: E402
+
 NONE_LABEL = -1
 NONE_COLOR = (0.6, 0.6, 0.6)
 
@@ -96,7 +98,8 @@ def barcode_figure(
         accuracy = float(np.mean(gt == pred))
         rows[-1] = (f"target: prediction (acc {accuracy:.2f})", pred)
 
-    fig, axes = plt.subplots(len(rows), 1, figsize=(8, 0.6 + 0.7 * len(rows)), squeeze=False)
+    height = 0.6 + 0.6 * len(rows)
+    fig, axes = plt.subplots(len(rows), 1, figsize=(8, height), squeeze=False, layout="constrained")
     target_length = max(len(pred), 1)
     for ax, (row_name, labels) in zip(axes[:, 0], rows):
         strip = (labels + 1)[None, :] if labels.size else np.zeros((1, 1), dtype=np.int64)
@@ -113,10 +116,9 @@ def barcode_figure(
     handles = [Patch(color=NONE_COLOR, label="none") if v == NONE_LABEL else Patch(color=to_rgb(colors[v]), label=names[v])
                for v in present]
     if handles:
-        fig.legend(handles=handles, loc="upper right", ncol=min(len(handles), 6), fontsize=8, frameon=False)
+        fig.legend(handles=handles, loc="outside upper right", ncol=min(len(handles), 6), fontsize=8, frameon=False)
     if title:
-        fig.suptitle(title, x=0.02, ha="left", fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 0.9 if (title or handles) else 1))
+        fig.suptitle(title, x=0.01, ha="left", fontsize=10)
     return fig
 
 
@@ -153,7 +155,7 @@ def cumulative_reward_figure(
         colors = list(subtask_colors) if subtask_colors is not None else default_label_colors(max(n_subtasks, 1))
         names = list(subtask_names) if subtask_names is not None else [f"subtask {i}" for i in range(n_subtasks)]
         shaded = set()
-        for label, start, end in label_runs(labels):
+        for label, start, end in segments_from_labels(labels):
             if label == NONE_LABEL:
                 continue
             ax.axvspan(start, end, color=to_rgb(colors[label]), alpha=0.15, lw=0,
@@ -168,17 +170,6 @@ def cumulative_reward_figure(
         ax.set_title(title, fontsize=10)
     fig.tight_layout()
     return fig
-
-
-def label_runs(labels) -> list[tuple[int, int, int]]:
-    """`(label, start, end)` of each maximal run of one label, end exclusive, in time order."""
-    values = _as_labels(labels, "labels")
-    if values.size == 0:
-        return []
-    change = np.flatnonzero(np.diff(values)) + 1
-    starts = np.concatenate([[0], change])
-    ends = np.concatenate([change, [len(values)]])
-    return [(int(values[s]), int(s), int(e)) for s, e in zip(starts, ends)]
 
 
 def save_figure(fig: Figure, path: str | Path, dpi: int = 100) -> Path:

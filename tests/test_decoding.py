@@ -4,7 +4,15 @@ import numpy as np
 import pytest
 import torch
 
-from lfo.decoding import decode, median_filter_probs, viterbi_decode
+from lfo.decoding import (
+    decode,
+    hold_out_class,
+    median_filter_probs,
+    none_counts,
+    none_threshold_sweep,
+    precision_recall,
+    viterbi_decode,
+)
 
 
 def _probs_from_labels(labels, n_classes=2, confidence=0.8):
@@ -84,3 +92,46 @@ def test_bad_inputs_name_what_was_expected():
         decode(np.zeros((3, 2)), "crf")
     with pytest.raises(ValueError, match="none_threshold"):
         decode(np.zeros((3, 2)), none_threshold=1.5)
+
+
+# ----------------------------------------------------------------------------------------------
+# "None of the above"
+
+
+def test_none_counts_and_precision_recall():
+    pred = np.array([-1, -1, 0, 1, -1, 0])
+    target = np.array([-1, 0, -1, 1, -1, 0])
+    tp, fp, fn = none_counts(pred, target)
+    assert (tp, fp, fn) == (2, 1, 1)
+    assert precision_recall(tp, fp, fn) == pytest.approx((2 / 3, 2 / 3))
+    precision, recall = precision_recall(0, 0, 0)
+    assert np.isnan(precision) and np.isnan(recall)
+
+
+def test_threshold_sweep_finds_more_none_as_the_threshold_rises():
+    # confident on the demo's goals, unsure on the snippets of the goal it never showed
+    target = np.array([0] * 6 + [-1] * 4 + [1] * 6)
+    probs = _probs_from_labels(np.where(target < 0, 0, target), confidence=0.9)
+    probs[target < 0] = [0.55, 0.45]
+    rows = none_threshold_sweep([(probs, target)], thresholds=[0.3, 0.6, 0.95])
+    assert [r["threshold"] for r in rows] == [0.3, 0.6, 0.95]
+    assert np.isnan(rows[0]["none_precision"]) and rows[0]["none_recall"] == 0.0
+    assert rows[1]["none_precision"] == 1.0 and rows[1]["none_recall"] == 1.0 and rows[1]["miou"] == 1.0
+    assert rows[2]["none_recall"] == 1.0 and rows[2]["none_precision"] == pytest.approx(4 / 16)
+
+
+def test_hold_out_class_removes_it_from_the_demo_and_marks_it_none_in_the_target():
+    episode = {
+        "support_x": torch.arange(6.0)[:, None],
+        "support_y": torch.tensor([0, 0, 1, 1, 2, 2]),
+        "query_x": torch.arange(5.0)[:, None],
+        "query_y": torch.tensor([2, 2, 0, 1, 1]),
+        "n_way": 3,
+    }
+    held = hold_out_class(episode, held_out=2)
+    assert held["support_y"].tolist() == [0, 0, 1, 1]
+    assert held["support_x"][:, 0].tolist() == [0, 1, 2, 3]
+    assert held["query_y"].tolist() == [-1, -1, 0, 1, 1]
+    assert episode["query_y"].tolist() == [2, 2, 0, 1, 1]  # the input is left as it was
+    with pytest.raises(ValueError, match="held_out"):
+        hold_out_class(episode, held_out=3)

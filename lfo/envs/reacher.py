@@ -80,11 +80,22 @@ def fingertip_position(joint_angles: np.ndarray, n_joints: int) -> np.ndarray:
     return np.array([np.sum(lengths * np.cos(absolute)), np.sum(lengths * np.sin(absolute))])
 
 
-def _capsule_inertia(mass: float, length: float, radius: float) -> tuple[float, float, float]:
-    """Principal inertia (along the rod, and the two across) of a rod along x, as a cylinder."""
-    along = 0.5 * mass * radius**2
-    across = mass * (3 * radius**2 + length**2) / 12.0
-    return along, across, across
+def link_mass_properties(n_joints: int) -> tuple[list[tuple[float, float, float]], float]:
+    """Per link (mass, principal inertia along the link, across it), and the fingertip's mass.
+
+    Capsules of density 1000 with the inertia of a cylinder of the same length (the caps'
+    contribution is negligible); the link's centre of mass is at its middle.
+    """
+    links, _ = arm_geometry(n_joints)
+    properties = []
+    for length in links:
+        volume = math.pi * CAPSULE_RADIUS**2 * length + 4.0 / 3.0 * math.pi * CAPSULE_RADIUS**3
+        mass = DENSITY * volume
+        along = 0.5 * mass * CAPSULE_RADIUS**2
+        across = mass * (3 * CAPSULE_RADIUS**2 + length**2) / 12.0
+        properties.append((mass, along, across))
+    fingertip_mass = DENSITY * 4.0 / 3.0 * math.pi * FINGERTIP_RADIUS**3
+    return properties, fingertip_mass
 
 
 def _arm_urdf(n_joints: int) -> str:
@@ -92,13 +103,12 @@ def _arm_urdf(n_joints: int) -> str:
     links, tip_offset = arm_geometry(n_joints)
     rgba = " ".join(str(c) for c in ARM_RGBA)
     tip_rgba = " ".join(str(c) for c in FINGERTIP_RGBA)
-    parts = ['<?xml version="1.0"?>', '<robot name="reacher">', '<link name="base"/>']
+    parts = ['<?xml version="1.0"?>', '<robot name="reacher">', '<link name="base"><inertial><mass value="0"/><inertia ixx="0" iyy="0" izz="0" ixy="0" ixz="0" iyz="0"/></inertial></link>']
     parent = "base"
     joint_origin = f"0 0 {ARM_HEIGHT}"
-    for i, length in enumerate(links):
-        volume = math.pi * CAPSULE_RADIUS**2 * length + 4.0 / 3.0 * math.pi * CAPSULE_RADIUS**3
-        mass = DENSITY * volume
-        ixx, iyy, izz = _capsule_inertia(mass, length, CAPSULE_RADIUS)
+    mass_properties, tip_mass = link_mass_properties(n_joints)
+    for i, (length, (mass, along, across)) in enumerate(zip(links, mass_properties)):
+        ixx, iyy, izz = along, across, across
         # The capsule's axis is z in URDF; pitch by π/2 to lay it along the link's x axis.
         geometry = f'<origin xyz="{length / 2} 0 0" rpy="0 1.5707963267948966 0"/><geometry><capsule radius="{CAPSULE_RADIUS}" length="{length}"/></geometry>'
         parts.append(
@@ -117,7 +127,6 @@ def _arm_urdf(n_joints: int) -> str:
         )
         parent = f"link{i}"
         joint_origin = f"{length} 0 0"
-    tip_mass = DENSITY * 4.0 / 3.0 * math.pi * FINGERTIP_RADIUS**3
     tip_inertia = 0.4 * tip_mass * FINGERTIP_RADIUS**2
     parts.append(
         '<link name="fingertip">'
@@ -127,7 +136,7 @@ def _arm_urdf(n_joints: int) -> str:
     )
     parts.append(
         f'<joint name="fingertip_joint" type="fixed"><parent link="{parent}"/><child link="fingertip"/>'
-        f'<origin xyz="{tip_offset - links[-1]} 0 0"/></joint>'
+        f'<origin xyz="{tip_offset} 0 0"/></joint>'
     )
     parts.append("</robot>")
     return "\n".join(parts)

@@ -101,9 +101,10 @@ class LearnedReward(nn.Module):
 
     def __init__(self, net: TimeOrderNet, scale: float = 1.0):
         super().__init__()
-        self.net = net.eval()
+        self.net = net
         self.scale = float(scale)
         self.requires_grad_(False)
+        self.train(False)
 
     def train(self, mode: bool = True) -> "LearnedReward":
         # always inference: BatchNorm must use its running statistics, whatever the batch size

@@ -1,0 +1,19 @@
+# @package _global_
+# The classifier baseline of Table I (REFERENCE §3): the paper's 3D CNN trained as a plain
+# classifier over all meta-train colours, then localization by nearest demo snippet (Euclidean,
+# 256-d features). `python train.py model=classifier data=reacher`.
+model:
+  _target_: lfo.models.classifier_module.ClassifierLocalizer
+  net:
+    name: cnn3d
+    # null: the number of meta-train classes, read from the datamodule (n_train_classes)
+    n_way: null
+  lr: 1.0e-4
+  # L2 coefficient (Adam's coupled weight decay = the original's 0.01 * l2_loss)
+  weight_decay: 0.01
+  # fine-tune from a checkpoint (weights only, head excluded); resuming is ckpt_path=
+  init_from: null
+
+# the classifier trains on batches of single snippets with global colour labels
+data:
+  train_sampling: snippets

@@ -1,0 +1,26 @@
+# The paper's reacher meta-learner (Table I, "meta-learning"): the 3D CNN of REFERENCE §3 wrapped
+# in learn2learn's MAML. Inner loop: 3 full-batch SGD steps (alpha 0.005) on the demo snippets,
+# second order; outer Adam 1e-4 on the target snippets' loss; the meta-batch is data.batch_size
+# episodes (4 in the original). BatchNorm normalises each video by its own snippets, always.
+# The original started from the classifier checkpoint at step 2 000: model.init_from=<ckpt>
+# (weights only, head excluded).
+_target_: lfo.models.meta_localizer_module.MetaLocalizer
+net:
+  name: cnn3d
+  n_way: ${data.n_way}
+algorithm: maml
+inner_lr: 0.005
+inner_steps: 3
+first_order: false
+# evaluation adapts on the demo with this many steps (null: inner_steps)
+eval_inner_steps: null
+reptile_inner_optimizer: sgd  # unused by MAML
+lr: 1.0e-4
+weight_decay: 0.0
+# null: off; else a target snippet whose max class probability is below it is labelled -1
+none_threshold: null
+init_from: null
+# temporal decoding behind the *_smoothed metrics: viterbi | median | argmax
+decoding: viterbi
+switch_penalty: 2.0
+median_window: 5

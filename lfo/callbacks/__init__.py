@@ -1,0 +1,1 @@
+"""Lightning callbacks: segmentation plots, PPO evaluation, rollout videos."""

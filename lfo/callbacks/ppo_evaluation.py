@@ -1,0 +1,143 @@
+"""``PPOEvaluation``: train PPO on the reward model's current rewards and measure the policies.
+
+Runs at the end of reward-model training (``at_train_end``) and/or every ``every_n_epochs``
+epochs. For each subtask it trains one PPO policy (:func:`lfo.rl.ppo.train_ppo`) on a frozen copy
+of that subtask's learned reward and evaluates ``ppo.eval_episodes`` episodes with the env's
+completion rule. Optionally also the ground-truth-reward condition (``gt_reward``) and the
+whole task by chaining the subtask policies (``chain_trials``).
+
+Metrics (into the loggers and ``trainer.callback_metrics``, hence ``metrics.json``):
+``ppo/success_rate`` and ``ppo/true_return`` (means over subtasks), per subtask
+``ppo/success_rate_subtask_<k>``, ``ppo/true_return_subtask_<k>``, ``ppo/steps_per_s``; with
+``gt_reward`` the same under ``ppo_gt/``; with ``chain_trials`` ``ppo/whole_task_success``.
+Files: ``<output_dir>/ppo/<tag>/subtask_<k>/{progress.csv,curve.csv}`` and
+``<output_dir>/ppo/<tag>/results.json`` (tag = ``epoch_<e>`` or ``final``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import lightning as L
+import torch
+
+from lfo.rl.chain import SubtaskPolicy, run_chained
+from lfo.rl.ppo import PPOSettings, demo_subtask_pairs, settings_dict, subtask_env_factory, subtask_target, train_ppo
+
+
+class PPOEvaluation(L.Callback):
+    def __init__(
+        self,
+        ppo: dict | None = None,
+        every_n_epochs: int = 0,
+        at_train_end: bool = True,
+        subtasks: list[int] | None = None,
+        gt_reward: bool = False,
+        behavior_cloning: bool = False,
+        chain_trials: int = 0,
+        output_dir: str | None = None,
+    ):
+        super().__init__()
+        # bad settings fail here, before any training
+        self.settings = PPOSettings.from_dict(dict(ppo) if ppo is not None else None)
+        _ = self.settings.batch_size
+        if every_n_epochs < 0 or chain_trials < 0:
+            raise ValueError(f"callbacks.ppo_evaluation: every_n_epochs and chain_trials must be >= 0, "
+                             f"got {every_n_epochs}, {chain_trials}")
+        if behavior_cloning and self.settings.bc_epochs < 1:
+            raise ValueError("callbacks.ppo_evaluation.behavior_cloning=true needs ppo.bc_epochs >= 1")
+        self.every_n_epochs = int(every_n_epochs)
+        self.at_train_end = bool(at_train_end)
+        self.subtasks = None if subtasks is None else [int(k) for k in subtasks]
+        self.gt_reward = bool(gt_reward)
+        self.behavior_cloning = bool(behavior_cloning)
+        self.chain_trials = int(chain_trials)
+        self.output_dir = output_dir
+        self.results: dict[str, dict] = {}
+
+    # ---- checks before training ----------------------------------------------------------------
+    def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        task = self._task(pl_module)
+        for k in self._subtasks(task):
+            subtask_target(task, k)  # a subtask id not in the task fails now, not after training
+        if self.chain_trials and self._subtasks(task) != list(range(len(task["subtask_colors"]))):
+            raise ValueError("callbacks.ppo_evaluation.chain_trials needs every subtask (subtasks: null)")
+        if self.behavior_cloning:
+            for k in self._subtasks(task):
+                demo_subtask_pairs(task, k)
+
+    @staticmethod
+    def _task(pl_module) -> dict:
+        task = getattr(pl_module, "task_info", None)
+        if not task:
+            raise ValueError("PPOEvaluation needs a reward model whose task_info was set by the reward DataModule")
+        return task
+
+    def _subtasks(self, task: dict) -> list[int]:
+        return self.subtasks if self.subtasks is not None else list(range(len(task["subtask_colors"])))
+
+    # ---- when to run ---------------------------------------------------------------------------
+    def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if self.every_n_epochs and (trainer.current_epoch + 1) % self.every_n_epochs == 0:
+            metrics = self.run(trainer, pl_module, tag=f"epoch_{trainer.current_epoch}")
+            for name, value in metrics.items():
+                pl_module.log(name, value)
+
+    def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if not self.at_train_end:
+            return
+        metrics = self.run(trainer, pl_module, tag="final")
+        # self.log is closed in on_train_end: write to the loggers and callback_metrics directly
+        for logger in trainer.loggers:
+            logger.log_metrics(metrics, step=trainer.global_step)
+        trainer.callback_metrics.update({k: torch.tensor(v) for k, v in metrics.items()})
+
+    # ---- the work ------------------------------------------------------------------------------
+    def _root(self, trainer: L.Trainer, tag: str) -> Path:
+        return Path(self.output_dir or trainer.default_root_dir) / "ppo" / tag
+
+    def run(self, trainer: L.Trainer, pl_module, tag: str) -> dict[str, float]:
+        task = self._task(pl_module)
+        root = self._root(trainer, tag)
+        was_training = pl_module.training
+        metrics: dict[str, float] = {}
+        results: dict = {"settings": settings_dict(self.settings), "subtasks": {}}
+        policies = []
+        conditions = [("ppo", True)] + ([("ppo_gt", False)] if self.gt_reward else [])
+        try:
+            for prefix, learned in conditions:
+                successes, returns, speeds = [], [], []
+                for k in self._subtasks(task):
+                    make_env = subtask_env_factory(task, k, self.settings.max_episode_steps)
+                    reward = pl_module.reward(k) if learned else None
+                    bc_pairs = demo_subtask_pairs(task, k) if self.behavior_cloning else None
+                    run = train_ppo(self.settings, make_env, reward, root / f"{prefix}_subtask_{k}", bc_pairs)
+                    successes.append(run.evaluation["success_rate"])
+                    returns.append(run.evaluation["true_return"])
+                    speeds.append(run.steps_per_s)
+                    metrics[f"{prefix}/success_rate_subtask_{k}"] = run.evaluation["success_rate"]
+                    metrics[f"{prefix}/true_return_subtask_{k}"] = run.evaluation["true_return"]
+                    results["subtasks"][f"{prefix}_subtask_{k}"] = {
+                        **run.evaluation, "wall_s": run.wall_s, "steps_per_s": run.steps_per_s,
+                        "steps": int(run.model.num_timesteps),
+                    }
+                    if learned:
+                        policies.append(SubtaskPolicy(run.model, run.obs_rms))
+                metrics[f"{prefix}/success_rate"] = sum(successes) / len(successes)
+                metrics[f"{prefix}/true_return"] = sum(returns) / len(returns)
+                metrics[f"{prefix}/steps_per_s"] = sum(speeds) / len(speeds)
+            if self.chain_trials:
+                chained = run_chained(policies, task, self.chain_trials, seed=self.settings.seed + 2_000_000,
+                                      max_steps_per_subtask=self.settings.max_episode_steps)
+                metrics["ppo/whole_task_success"] = chained["success_rate"]
+                results["whole_task"] = chained
+        finally:
+            pl_module.train(was_training)
+        results["metrics"] = metrics
+        root.mkdir(parents=True, exist_ok=True)
+        tmp = root / ".results.json.tmp"
+        tmp.write_text(json.dumps(results, indent=2) + "\n")
+        tmp.replace(root / "results.json")
+        self.results[tag] = results
+        return metrics

@@ -1,0 +1,1 @@
+"""LightningModules (the systems: losses, steps, logging); their networks live in ``components``."""

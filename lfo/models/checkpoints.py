@@ -1,0 +1,57 @@
+"""Fine-tuning from a checkpoint: weights only (no optimizer or loop state), head excluded.
+
+``model.init_from=<checkpoint>`` (fine-tune) is not ``ckpt_path=`` (resume the full training
+state). The checkpoint may be a Lightning checkpoint of any localizer (its net stored under some
+attribute prefix, e.g. ``net.``) or a plain ``state_dict`` of the net itself.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import NamedTuple, Sequence
+
+import torch
+from torch import nn
+
+log = logging.getLogger(__name__)
+
+
+class LoadReport(NamedTuple):
+    loaded: list[str]
+    missing: list[str]  # keys of the net left at their fresh values (the head among them)
+    unexpected: list[str]  # keys of the checkpoint's net that the net does not have
+
+
+def _net_state_dict(checkpoint: dict, path: Path) -> dict[str, torch.Tensor]:
+    """The net's own keys: the Lightning ``state_dict`` with the prefix before ``backbone.`` removed."""
+    state = checkpoint.get("state_dict", checkpoint)
+    if not isinstance(state, dict):
+        raise ValueError(f"{path}: expected a Lightning checkpoint or a state_dict, got {type(state).__name__}")
+    backbone_keys = [k for k in state if k.startswith("backbone.") or ".backbone." in k]
+    if not backbone_keys:
+        raise ValueError(f"{path}: no 'backbone.' weights in the checkpoint (first keys: {list(state)[:5]})")
+    prefix = backbone_keys[0][: backbone_keys[0].index("backbone.")]  # e.g. "net." or ""
+    return {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
+
+
+def init_from_checkpoint(net: nn.Module, path: str | Path, exclude: Sequence[str] = ("head.",)) -> LoadReport:
+    """Copy the weights of ``path`` into ``net``, except keys starting with ``exclude`` (the head,
+    whose size depends on the task). Reports (and logs) the loaded, missing and unexpected keys."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"model.init_from: no checkpoint at {path}")
+    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    source = {k: v for k, v in _net_state_dict(checkpoint, path).items() if not k.startswith(tuple(exclude))}
+    target = net.state_dict()
+    mismatched = [k for k, v in source.items() if k in target and target[k].shape != v.shape]
+    if mismatched:
+        shapes = {k: (tuple(source[k].shape), tuple(target[k].shape)) for k in mismatched}
+        raise ValueError(f"{path}: weights of another shape than the net's (checkpoint, net): {shapes}")
+    result = net.load_state_dict(source, strict=False)
+    report = LoadReport(sorted(set(source) & set(target)), sorted(result.missing_keys), sorted(result.unexpected_keys))
+    log.info(
+        "init_from %s: loaded %d tensors; missing (left fresh): %s; unexpected (ignored): %s",
+        path, len(report.loaded), report.missing or "none", report.unexpected or "none",
+    )
+    return report

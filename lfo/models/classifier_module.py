@@ -1,0 +1,200 @@
+"""The classifier baseline of Table I (REFERENCE §3, paper §V).
+
+Training: a plain classifier over all meta-train classes (global ids re-indexed 0..C-1), on
+``{"x", "y"}`` batches (``data.train_sampling: snippets``). Localization (validation/test): the
+head is ignored; each target snippet takes the label of the nearest demo snippet in the feature
+space (Euclidean), per episode of the batch contract in docs/architecture.md.
+
+Generic over the net (``build_net`` spec): the 3D CNN on reacher snippets, or the GRU on
+ActivityNet feature sequences (the "RNN classifier"), which reads one batch as one sequence.
+
+Localizer interface (docs/architecture.md): ``localize`` gives class probabilities
+``softmax(-distance to the nearest demo snippet of each class)``, whose argmax is the nearest
+snippet's label; ``label(probs, smoothed=True)`` decodes them over time (``lfo.decoding``), the
+"smoothed" metrics. The switch penalty is then in units of feature distance.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import lightning as L
+import numpy as np
+import torch
+import torch.nn.functional as F
+from omegaconf import DictConfig, OmegaConf
+
+from lfo import decoding as temporal
+from lfo.metrics import ProtocolAggregator, pair_metrics
+from lfo.models.checkpoints import init_from_checkpoint
+from lfo.models.components.registry import build_net
+
+
+def nearest_snippet_labels(
+    support_features: torch.Tensor, support_labels: torch.Tensor, query_features: torch.Tensor, n_way: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Label each query item by its nearest support item (Euclidean).
+
+    Returns ``labels (Nq,)`` and ``scores (Nq, n_way)``: minus the distance to the nearest support
+    item of each class (``-inf`` for a class the demo lacks), so ``labels == scores.argmax(1)``
+    and ``scores.softmax(1)`` serves as a class probability. Support labels < 0 are ignored.
+    """
+    valid = support_labels >= 0
+    if not bool(valid.any()):
+        raise ValueError("nearest-snippet labelling needs at least one labelled demo snippet")
+    distances = torch.cdist(query_features.unsqueeze(0), support_features[valid].unsqueeze(0)).squeeze(0)
+    of_class = support_labels[valid].unsqueeze(0) == torch.arange(n_way, device=support_labels.device).unsqueeze(1)
+    per_class = distances.unsqueeze(1).masked_fill(~of_class.unsqueeze(0), float("inf"))  # (Nq, K, Ns)
+    scores = -per_class.amin(dim=-1)
+    return scores.argmax(dim=1), scores
+
+
+def to_primitive(value: Any) -> Any:
+    """DictConfig (as Hydra passes nested config) -> plain containers, for primitive hparams."""
+    if isinstance(value, DictConfig):
+        return OmegaConf.to_container(value, resolve=True)
+    return value
+
+
+class ClassifierLocalizer(L.LightningModule):
+    """Args:
+        net: ``build_net`` spec; ``n_way: null`` = the datamodule's ``n_train_classes``.
+        lr: Adam learning rate (the original: 1e-4).
+        weight_decay: L2 coefficient; Adam's coupled weight decay adds ``wd * w`` to the gradient,
+            i.e. the loss ``+ wd / 2 * ||w||^2`` (TensorFlow's ``wd * l2_loss``, the original).
+        init_from: a checkpoint to take the weights from (head excluded), not the training state.
+        decoding, switch_penalty, median_window: the temporal decoding of the smoothed metrics.
+    """
+
+    def __init__(
+        self,
+        net: Mapping[str, Any],
+        lr: float = 1e-4,
+        weight_decay: float = 0.01,
+        init_from: str | None = None,
+        decoding: str = "viterbi",
+        switch_penalty: float = 2.0,
+        median_window: int = 5,
+    ):
+        super().__init__()
+        net = dict(to_primitive(net))
+        if lr <= 0 or weight_decay < 0:
+            raise ValueError(f"model.lr must be > 0 and model.weight_decay >= 0, got {lr} and {weight_decay}")
+        if decoding not in temporal.DECODING_METHODS:
+            raise ValueError(f"model.decoding: expected one of {temporal.DECODING_METHODS}, got {decoding!r}")
+        self.save_hyperparameters()
+        self.net: torch.nn.Module | None = None
+        if net.get("n_way") is not None:
+            self._build_net(net)
+        self._aggregators: dict[str, ProtocolAggregator] = {}
+
+    def _build_net(self, spec: dict) -> None:
+        self.net = build_net(spec)
+        if self.hparams.init_from:
+            init_from_checkpoint(self.net, self.hparams.init_from)
+
+    def setup(self, stage: str) -> None:
+        if self.net is not None:
+            return
+        n_classes = getattr(self.trainer.datamodule, "n_train_classes", None) if self.trainer.datamodule else None
+        if n_classes is None:
+            raise ValueError("model.net.n_way is null and the datamodule has no n_train_classes: set model.net.n_way")
+        # stored in hparams so that load_from_checkpoint rebuilds the same head
+        self.hparams.net = {**self.hparams.net, "n_way": int(n_classes)}
+        self._build_net(self.hparams.net)
+
+    def configure_optimizers(self):
+        return torch.optim.Adam(self.net.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+    # ------------------------------------------------------------------------------------------
+    # training: plain classification over the global classes
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        if "x" not in batch:
+            raise ValueError("ClassifierLocalizer trains on snippet batches {'x', 'y'}: set data.train_sampling=snippets")
+        logits = self.net(batch["x"])
+        loss = F.cross_entropy(logits, batch["y"], ignore_index=-1)
+        labelled = batch["y"] >= 0
+        accuracy = (logits.argmax(1) == batch["y"])[labelled].float().mean()
+        self.log("train/loss", loss, prog_bar=True, batch_size=len(batch["y"]))
+        self.log("train/acc", accuracy, batch_size=len(batch["y"]))
+        return loss
+
+    # ------------------------------------------------------------------------------------------
+    # localization by nearest demo snippet
+
+    @torch.no_grad()
+    def localize(self, support_x, support_y, query_x, n_way: int | None = None) -> torch.Tensor:
+        """One unpadded episode -> the target's ``(Nq, K)`` class probabilities (K = ``n_way``,
+        default: the demo's largest label + 1)."""
+        n_way = int(support_y.max()) + 1 if n_way is None else int(n_way)
+        _, scores = nearest_snippet_labels(self.net.features(support_x), support_y, self.net.features(query_x), n_way)
+        return scores.softmax(dim=1)
+
+    def label(self, probs: torch.Tensor, smoothed: bool = False) -> torch.Tensor:
+        """``(Nq,)`` labels: argmax (the nearest demo snippet's label) or the temporal decoding."""
+        if not smoothed:
+            return probs.argmax(dim=1)
+        hp = self.hparams
+        return temporal.decode(probs, hp.decoding, switch_penalty=hp.switch_penalty, median_window=hp.median_window)
+
+    def _evaluate_batch(self, batch: dict, aggregator: ProtocolAggregator) -> None:
+        for b in range(batch["support_x"].shape[0]):
+            support, query = batch["support_mask"][b], batch["query_mask"][b]
+            # only the real items: padding would enter BatchNorm's batch statistics
+            probs = self.localize(
+                batch["support_x"][b][support], batch["support_y"][b][support], batch["query_x"][b][query], batch["n_way"]
+            )
+            target = batch["query_y"][b][query].cpu().numpy()
+            confidence = probs.amax(dim=1).cpu().numpy()
+            record = pair_metrics(self.label(probs).cpu().numpy(), target, confidence)
+            smoothed = pair_metrics(self.label(probs, smoothed=True).cpu().numpy(), target, confidence)
+            record.update({f"{key}_smoothed": value for key, value in smoothed.items()})
+            aggregator.add(int(batch["repeat"][b]), record)
+
+    def _set_name(self, dataloader_idx: int) -> str:
+        names = getattr(self.trainer.datamodule, "test_set_names", None) if self.trainer.datamodule else None
+        if names:
+            return names[dataloader_idx]
+        return "" if dataloader_idx == 0 else str(dataloader_idx)
+
+    def _gathered(self, aggregator: ProtocolAggregator) -> ProtocolAggregator:
+        """Every process's pairs (DDP), so that each rank logs the same protocol numbers."""
+        if self.trainer.world_size <= 1 or not torch.distributed.is_initialized():
+            return aggregator
+        rows = [None] * self.trainer.world_size
+        torch.distributed.all_gather_object(rows, aggregator.as_rows())
+        return ProtocolAggregator.from_rows(np.concatenate(rows), aggregator.names())
+
+    def on_validation_epoch_start(self) -> None:
+        self._aggregators = {"val": ProtocolAggregator()}
+
+    @torch.no_grad()
+    def validation_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
+        self._evaluate_batch(batch, self._aggregators["val"])
+
+    def on_validation_epoch_end(self) -> None:
+        aggregator = self._gathered(self._aggregators["val"])
+        results = aggregator.compute()
+        if results:
+            self.log("val/miou", results["miou"][0], prog_bar=True)
+            self.log("val/acc", results["acc"][0])
+            self.log("val/miou_smoothed", results["miou_smoothed"][0])
+
+    def on_test_epoch_start(self) -> None:
+        self._aggregators = {}
+
+    @torch.no_grad()
+    def test_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
+        aggregator = self._aggregators.setdefault(self._set_name(dataloader_idx), ProtocolAggregator())
+        self._evaluate_batch(batch, aggregator)
+
+    def on_test_epoch_end(self) -> None:
+        for name, aggregator in self._aggregators.items():
+            for metric, (mean, std) in self._gathered(aggregator).compute().items():
+                key = f"test/{metric}_{name}" if name else f"test/{metric}"
+                self.log(key, mean)
+                self.log(f"{key}_std", std)

@@ -1,0 +1,1 @@
+"""Plain ``nn.Module`` networks, built from primitive dicts by :func:`registry.build_net`."""

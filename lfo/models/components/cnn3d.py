@@ -1,0 +1,74 @@
+"""The paper's 3D CNN snippet classifier (REFERENCE §3).
+
+Input ``(N, 3, 16, 64, 64)`` snippets in [0, 1]; three Conv3d + BatchNorm + ReLU blocks, an FC
+layer to the 256-d feature space, and a linear head to ``n_way`` logits. The N snippets are
+independent (only BatchNorm's batch statistics couple them).
+
+Paddings: the original is TensorFlow with "SAME" padding; here each conv pads half its kernel,
+``(3, 3, 3)`` for k7 and ``(1, 1, 1)`` for k3, which gives the same output sizes:
+time 16 -> 16 -> 16 -> 16 (stride 1), space 64 -> 16 -> 4 -> 2 (strides 4, 4, 2), so the last
+block has 16 x 16 x 2 x 2 = 1024 features for the FC layer. (TF pads asymmetrically where the
+padding is odd; the one-pixel offset is immaterial.)
+
+BatchNorm uses the statistics of the current batch in training *and* evaluation
+(``track_running_stats=False``), as the original did: a demo or target video is normalised by
+its own snippets. Running statistics would be meaningless across MAML's adapted copies.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+SNIPPET_SHAPE = (3, 16, 64, 64)
+
+
+def _conv_block(c_in: int, c_out: int, kernel: int, spatial_stride: int) -> list[nn.Module]:
+    return [
+        nn.Conv3d(c_in, c_out, kernel, stride=(1, spatial_stride, spatial_stride), padding=kernel // 2),
+        nn.BatchNorm3d(c_out, track_running_stats=False),
+        nn.ReLU(),
+    ]
+
+
+class Cnn3dBackbone(nn.Sequential):
+    """Snippets ``(N, 3, 16, 64, 64)`` -> features ``(N, feature_dim)``."""
+
+    def __init__(self, in_channels: int = 3, feature_dim: int = 256):
+        super().__init__(
+            *_conv_block(in_channels, 8, 7, 4),
+            *_conv_block(8, 16, 7, 4),
+            *_conv_block(16, 16, 3, 2),
+            nn.Flatten(),
+            nn.Linear(16 * 16 * 2 * 2, feature_dim),
+            nn.ReLU(),
+        )
+        self.in_channels = in_channels
+        self.out_dim = feature_dim
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        expected = (self.in_channels, *SNIPPET_SHAPE[1:])
+        if x.dim() != 5 or tuple(x.shape[1:]) != expected:
+            raise ValueError(f"cnn3d: expected snippets (N, {', '.join(map(str, expected))}), got {tuple(x.shape)}")
+        return super().forward(x)
+
+
+class Cnn3d(nn.Module):
+    """``backbone`` (-> 256-d features) and ``head`` (``nn.Linear`` -> ``n_way`` logits)."""
+
+    def __init__(self, n_way: int, in_channels: int = 3, feature_dim: int = 256, init_std: float = 0.02):
+        super().__init__()
+        if n_way < 1:
+            raise ValueError(f"cnn3d: n_way must be >= 1, got {n_way}")
+        self.backbone = Cnn3dBackbone(in_channels, feature_dim)
+        self.head = nn.Linear(feature_dim, n_way)
+        for module in self.modules():
+            if isinstance(module, (nn.Conv3d, nn.Linear)):
+                nn.init.normal_(module.weight, std=init_std)
+                nn.init.zeros_(module.bias)
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        return self.backbone(x)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.backbone(x))

@@ -1,0 +1,29 @@
+"""Networks by name, built from primitive dicts so that module hyper-parameters stay primitive
+(checkpoints then load with ``weights_only=True``)."""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Mapping
+
+from torch import nn
+
+from lfo.models.components.cnn3d import Cnn3d
+from lfo.models.components.gru import GRUNet
+
+# name -> factory taking the spec's other keys as keyword arguments
+NETS: dict[str, Callable[..., nn.Module]] = {
+    "cnn3d": Cnn3d,
+    "gru": GRUNet,
+}
+
+
+def build_net(spec: Mapping[str, Any]) -> nn.Module:
+    """``{"name": "cnn3d", "n_way": 2}`` -> ``Cnn3d(n_way=2)``."""
+    spec = dict(spec)
+    name = spec.pop("name", None)
+    if name not in NETS:
+        raise ValueError(f"model.net.name: expected one of {sorted(NETS)}, got {name!r}")
+    try:
+        return NETS[name](**spec)
+    except TypeError as error:  # an unknown or missing key of the spec
+        raise ValueError(f"model.net: bad keys for {name!r} ({error})") from error

@@ -1,0 +1,161 @@
+"""``model=reward_pairwise``: one time-ordering network g per subtask, trained on frame pairs.
+
+Loss (paper eq. 3): sigmoid cross-entropy of g(o_t, o_t') against 1(t < t'), per subtask, summed.
+
+Batches (``lfo.data.reward_datamodule``):
+- train / first val loader: ``{"frames": (B, K, 2, H, W, 3) uint8, "label": (B, K)}``;
+- second val (and test) loader: one held-out ground-truth segment at a time,
+  ``{"frames": (T, H, W, 3) uint8, "subtask": int}``.
+
+Metrics: ``train/loss``, ``train/pair_acc``, ``val/loss``, ``val/pair_acc`` and the reward-quality
+metrics of the issue: ``val/spearman_own`` = mean Spearman between time and the cumulative reward of
+subtask k's function along held-out segments of subtask k (should be high), ``val/spearman_other``
+= the same along the other subtasks' segments (should be low or negative); per subtask
+``val/spearman_own_subtask_<k>``, ``val/spearman_other_subtask_<k>``. Test: the same under ``test/``.
+
+The task the reward was learned for (target colours, the demo's subtask order, the demo's
+state-action pairs for behavioural cloning) is copied from the DataModule's ``task_info`` and kept
+in checkpoints, so a reward checkpoint alone is enough to build the RL environments.
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import lightning as L
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from lfo.data.clips import spearman
+from lfo.models.components.reward_net import LearnedReward, TimeOrderNet, frames_to_input
+
+TASK_INFO_KEY = "lfo_reward_task"
+
+
+class RewardPairwiseModule(L.LightningModule):
+    def __init__(
+        self,
+        n_subtasks: int = 2,
+        lr: float = 1e-3,
+        weight_decay: float = 0.0,
+        image_size: int = 64,
+        embed_dim: int = 32,
+        hidden_dim: int = 32,
+        reward_scale: float = 1.0,
+        init_from: str | None = None,
+    ):
+        super().__init__()
+        if n_subtasks < 1:
+            raise ValueError(f"model.n_subtasks must be >= 1, got {n_subtasks}")
+        self.save_hyperparameters()
+        self.nets = nn.ModuleList(TimeOrderNet(image_size, embed_dim, hidden_dim) for _ in range(n_subtasks))
+        self.task_info: dict = {}
+        self._quality: dict[str, list[list[float]]] = {}
+        self._pair_stats: list[torch.Tensor] = []
+        if init_from:
+            self._load_weights(init_from)
+
+    # ---- the task and the rewards --------------------------------------------------------------
+    def setup(self, stage: str) -> None:
+        datamodule = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        info = getattr(datamodule, "task_info", None)
+        if info:
+            n_data = len(info["subtask_colors"])
+            if n_data != self.hparams.n_subtasks:
+                raise ValueError(
+                    f"model.n_subtasks={self.hparams.n_subtasks} but the data's task has {n_data} subtasks "
+                    f"(data.n_subtasks / the demo's goal sequence); set them equal"
+                )
+            self.task_info = dict(info)
+
+    def reward(self, subtask: int, scale: float | None = None) -> LearnedReward:
+        """A frozen copy of subtask ``subtask``'s g as a :class:`LearnedReward` (on this module's device)."""
+        if not 0 <= subtask < len(self.nets):
+            raise ValueError(f"subtask {subtask} not in this reward model (it has {len(self.nets)} subtasks)")
+        scale = self.hparams.reward_scale if scale is None else scale
+        return LearnedReward(copy.deepcopy(self.nets[subtask]), scale=scale)
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint[TASK_INFO_KEY] = self.task_info
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        self.task_info = dict(checkpoint.get(TASK_INFO_KEY, {}))
+
+    def _load_weights(self, path: str) -> None:
+        """``model.init_from``: weights only (fresh optimizer), from a reward checkpoint of the same shape."""
+        state = torch.load(Path(path), map_location="cpu", weights_only=True)
+        state = state.get("state_dict", state)
+        missing, unexpected = self.load_state_dict(state, strict=False)
+        if missing or unexpected:
+            raise ValueError(
+                f"model.init_from={path}: not a reward_pairwise checkpoint with {self.hparams.n_subtasks} "
+                f"subtasks (missing {missing[:3]}, unexpected {unexpected[:3]})"
+            )
+
+    # ---- training ------------------------------------------------------------------------------
+    def _pair_losses(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-subtask mean BCE ``(K,)`` and pair accuracy ``(K,)``."""
+        frames = frames_to_input(batch["frames"], self.device)  # (B, K, 2, 3, H, W)
+        labels = batch["label"].to(self.device)
+        losses, accuracies = [], []
+        for k, net in enumerate(self.nets):
+            logits = net(frames[:, k, 0], frames[:, k, 1])
+            losses.append(F.binary_cross_entropy_with_logits(logits, labels[:, k]))
+            accuracies.append(((logits > 0).float() == labels[:, k]).float().mean())
+        return torch.stack(losses), torch.stack(accuracies)
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        losses, accuracies = self._pair_losses(batch)
+        batch_size = batch["label"].shape[0]
+        self.log("train/loss", losses.mean(), prog_bar=True, batch_size=batch_size)
+        self.log("train/pair_acc", accuracies.mean(), batch_size=batch_size)
+        # the nets are independent: the sum gives each the gradient of its own loss
+        return losses.sum()
+
+    def configure_optimizers(self):
+        return torch.optim.Adam(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
+
+    # ---- validation / test ---------------------------------------------------------------------
+    def _segment_quality(self, segment: dict) -> None:
+        frames = segment["frames"]
+        if frames.shape[0] < 2:
+            return
+        x = frames_to_input(frames, self.device)
+        own = int(segment["subtask"])
+        for k, net in enumerate(self.nets):
+            embeddings = net.embed(x)
+            g = net.order_logit(embeddings[:1].expand_as(embeddings), embeddings)
+            key = "own" if k == own else "other"
+            self._quality.setdefault(key, [[] for _ in self.nets])[k].append(spearman(g).item())
+
+    def validation_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
+        if "label" in batch:
+            losses, accuracies = self._pair_losses(batch)
+            self._pair_stats.append(torch.stack([losses.mean(), accuracies.mean()]).detach())
+        else:
+            self._segment_quality(batch)
+
+    def test_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
+        self.validation_step(batch, batch_idx, dataloader_idx)
+
+    def _log_epoch(self, prefix: str) -> None:
+        if self._pair_stats:
+            loss, accuracy = torch.stack(self._pair_stats).mean(0)
+            self.log(f"{prefix}/loss", loss)
+            self.log(f"{prefix}/pair_acc", accuracy, prog_bar=True)
+        for key, per_subtask in self._quality.items():
+            means = [sum(v) / len(v) for v in per_subtask if v]
+            if means:
+                self.log(f"{prefix}/spearman_{key}", sum(means) / len(means), prog_bar=key == "own")
+            for k, values in enumerate(per_subtask):
+                if values:
+                    self.log(f"{prefix}/spearman_{key}_subtask_{k}", sum(values) / len(values))
+        self._pair_stats, self._quality = [], {}
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_epoch("val")
+
+    def on_test_epoch_end(self) -> None:
+        self._log_epoch("test")

@@ -1,0 +1,383 @@
+"""PPO (stable-baselines3) for one subtask, on the learned or the ground-truth reward.
+
+The RL problem per subtask (REFERENCE §4): a :class:`~lfo.envs.reacher.MultiReacherEnv` showing the
+task's targets with ``goal_sequence=(target of subtask k,)``; the episode ends when that target is
+reached (the env's completion rule) or after 150 steps; success = reached within 150 steps.
+
+Defaults are the original's (REFERENCE §4): MLP 2x64 tanh with a separate value net, n_steps 2048,
+32 minibatches, 10 epochs, lambda 0.95, gamma 0.99, entropy 0, lr 3e-4, clip 0.2, observation
+normalisation; every one is a field of :class:`PPOSettings`. SB3 gets an explicit logger (CSV in
+the run folder, or none), so it never leaves ``SB3-*`` folders in the temp directory.
+
+A *task* here is a small dict, the one the reward DataModule builds and the reward checkpoint keeps:
+``{"task_colors": [colour ids of the shown targets, in env target order],
+"subtask_colors": [colour ids in the demo's order], "n_joints": 2}``.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium.wrappers import TimeLimit
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import Logger, configure
+from stable_baselines3.common.running_mean_std import RunningMeanStd
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecMonitor, VecNormalize
+
+from lfo.envs.colors import color_rgb
+from lfo.envs.reacher import MultiReacherEnv
+from lfo.models.components.reward_net import LearnedReward
+from lfo.rl.wrappers import LearnedRewardVecEnv, RenderFrame
+
+
+@dataclass
+class PPOSettings:
+    total_timesteps: int = 1_000_000
+    n_envs: int = 1
+    n_steps: int = 2048  # per env and rollout
+    n_minibatches: int = 32
+    n_epochs: int = 10
+    gae_lambda: float = 0.95
+    gamma: float = 0.99
+    ent_coef: float = 0.0
+    learning_rate: float = 3e-4
+    clip_range: float = 0.2
+    net_arch: Sequence[int] = (64, 64)
+    normalize_obs: bool = True
+    normalize_reward: bool = False
+    max_episode_steps: int = 150
+    eval_episodes: int = 300
+    # success-vs-steps curve: a deterministic evaluation of `curve_episodes` every `curve_every`
+    # env steps (0: only the training episodes' success, which costs nothing)
+    curve_every: int = 0
+    curve_episodes: int = 50
+    # behavioural-cloning warm start on the demo's state-action pairs of the subtask
+    bc_epochs: int = 0
+    bc_lr: float = 1e-3
+    bc_batch_size: int = 64
+    # SB3 recommends the CPU for small MLP policies; "auto" uses a GPU when there is one
+    device: str = "cpu"
+    # CPU threads for torch while PPO runs (restored after): with tiny nets and batches, more
+    # threads mostly wait on each other (1 was ~18x faster than 2 for g on a busy 2-core machine)
+    torch_threads: int = 1
+    seed: int = 0
+
+    @classmethod
+    def from_dict(cls, values: dict | None) -> "PPOSettings":
+        values = dict(values or {})
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown PPO setting(s) {unknown}; expected some of {sorted(known)}")
+        return cls(**values)
+
+    @property
+    def batch_size(self) -> int:
+        rollout = self.n_steps * self.n_envs
+        if rollout % self.n_minibatches:
+            raise ValueError(
+                f"ppo: n_steps * n_envs = {rollout} is not divisible by n_minibatches = {self.n_minibatches}"
+            )
+        return rollout // self.n_minibatches
+
+
+# ---- environments ------------------------------------------------------------------------------
+def subtask_target(task: dict, subtask: int) -> int:
+    """Target index (in the env) of the task's subtask ``subtask``; clear error if there is none."""
+    subtask_colors = list(task["subtask_colors"])
+    if not 0 <= int(subtask) < len(subtask_colors):
+        raise ValueError(
+            f"subtask {subtask} is not in the task: it has subtasks 0..{len(subtask_colors) - 1} "
+            f"(colours {subtask_colors} in the demo's order)"
+        )
+    task_colors = list(task["task_colors"])
+    color = subtask_colors[int(subtask)]
+    if color not in task_colors:
+        raise ValueError(f"subtask {subtask}'s colour {color} is not among the task's targets {task_colors}")
+    return task_colors.index(color)
+
+
+def make_task_env(task: dict, goal_sequence: Sequence[int], render: bool = True) -> MultiReacherEnv:
+    return MultiReacherEnv(
+        n_targets=len(task["task_colors"]),
+        colors=[color_rgb(c) for c in task["task_colors"]],
+        goal_sequence=tuple(goal_sequence),
+        n_joints=int(task.get("n_joints", 2)),
+        render_mode="rgb_array" if render else None,
+    )
+
+
+def subtask_env_factory(task: dict, subtask: int, max_episode_steps: int = 150,
+                        render: bool = True) -> Callable[[], gym.Env]:
+    """A no-argument constructor of subtask ``subtask``'s env (validated now, built later)."""
+    target = subtask_target(task, subtask)
+
+    def make() -> gym.Env:
+        return TimeLimit(make_task_env(task, (target,), render=render), max_episode_steps)
+
+    return make
+
+
+def make_vec_env(make_env: Callable[[], gym.Env], n_envs: int, reward: LearnedReward | None,
+                 seed: int, normalize_obs: bool = True, normalize_reward: bool = False,
+                 gamma: float = 0.99) -> VecEnv:
+    """The training stack (see :mod:`lfo.rl.wrappers` for why the monitor sits where it does)."""
+    if reward is not None:
+        venv = DummyVecEnv([lambda: RenderFrame(make_env()) for _ in range(n_envs)])
+        venv = LearnedRewardVecEnv(venv, reward)
+    else:
+        venv = DummyVecEnv([make_env for _ in range(n_envs)])
+    venv.seed(seed)
+    venv = VecMonitor(venv)
+    if normalize_obs or normalize_reward:
+        venv = VecNormalize(venv, norm_obs=normalize_obs, norm_reward=normalize_reward, gamma=gamma)
+    return venv
+
+
+def observation_normalizer(venv: VecEnv) -> RunningMeanStd | None:
+    return copy.deepcopy(venv.obs_rms) if isinstance(venv, VecNormalize) and venv.norm_obs else None
+
+
+def normalize(obs: np.ndarray, obs_rms: RunningMeanStd | None, clip: float = 10.0) -> np.ndarray:
+    """What VecNormalize(training=False) does to observations."""
+    if obs_rms is None:
+        return obs
+    return np.clip((obs - obs_rms.mean) / np.sqrt(obs_rms.var + 1e-8), -clip, clip).astype(np.float32)
+
+
+# ---- evaluation --------------------------------------------------------------------------------
+def evaluate_success(policy, make_env: Callable[[], gym.Env], obs_rms: RunningMeanStd | None,
+                     n_episodes: int, seed: int, n_envs: int = 4) -> dict[str, float]:
+    """Deterministic policy on fresh envs: success rate (the env's ``is_success`` when the episode
+    ends), mean true return and episode length over exactly ``n_episodes`` episodes.
+
+    The evaluation env is the training env without the learned reward: the policy sees the same
+    normalised observations, and the reward plays no part in its actions."""
+    n_envs = max(1, min(n_envs, n_episodes))
+    venv = DummyVecEnv([make_env for _ in range(n_envs)])
+    venv.seed(seed)
+    # episodes per env fixed in advance, so short episodes do not bias the sample
+    targets = np.array([(n_episodes + i) // n_envs for i in range(n_envs)])
+    counts = np.zeros(n_envs, dtype=int)
+    returns, lengths = np.zeros(n_envs), np.zeros(n_envs, dtype=int)
+    successes, episode_returns, episode_lengths = [], [], []
+    obs = venv.reset()
+    while (counts < targets).any():
+        actions, _ = policy.predict(normalize(obs, obs_rms), deterministic=True)
+        obs, rewards, dones, infos = venv.step(actions)
+        returns += rewards
+        lengths += 1
+        for i in np.flatnonzero(dones):
+            if counts[i] < targets[i]:
+                successes.append(bool(infos[i].get("is_success", False)))
+                episode_returns.append(returns[i])
+                episode_lengths.append(lengths[i])
+                counts[i] += 1
+            returns[i], lengths[i] = 0.0, 0
+    venv.close()
+    return {
+        "success_rate": float(np.mean(successes)),
+        "true_return": float(np.mean(episode_returns)),
+        "episode_length": float(np.mean(episode_lengths)),
+        "episodes": len(successes),
+    }
+
+
+class TrainingProgress(BaseCallback):
+    """Logs the true return beside the learned one and records the success-vs-steps curve.
+
+    Each rollout: ``rollout/ep_true_rew_mean`` (the env's return of the episodes that ended, last
+    100) and one curve row ``{steps, train_success_rate, train_true_return}``; every ``eval_every``
+    steps also a deterministic evaluation (``eval_success_rate``)."""
+
+    def __init__(self, make_env: Callable[[], gym.Env] | None = None, eval_every: int = 0,
+                 eval_episodes: int = 50, seed: int = 0):
+        super().__init__()
+        self.make_env, self.eval_every, self.eval_episodes, self.seed = make_env, eval_every, eval_episodes, seed
+        self.curve: list[dict] = []
+        self._true_returns: list[float] = []
+        self._successes: list[bool] = []
+        self._next_eval = eval_every
+
+    def _on_step(self) -> bool:
+        for info, done in zip(self.locals["infos"], self.locals["dones"]):
+            if not done:
+                continue
+            true_return = info.get("episode_true_return", info.get("episode", {}).get("r"))
+            if true_return is not None:
+                self._true_returns.append(float(true_return))
+            self._successes.append(bool(info.get("is_success", False)))
+        return True
+
+    def _on_rollout_end(self) -> None:
+        row = {"steps": int(self.num_timesteps)}
+        if self._successes:
+            row["train_success_rate"] = float(np.mean(self._successes))
+        if self._true_returns:
+            row["train_true_return"] = float(np.mean(self._true_returns))
+            self.logger.record("rollout/ep_true_rew_mean", float(np.mean(self._true_returns[-100:])))
+        if self.eval_every and self.make_env is not None and self.num_timesteps >= self._next_eval:
+            result = evaluate_success(self.model, self.make_env, observation_normalizer(self.training_env),
+                                      self.eval_episodes, seed=self.seed + 10_000)
+            row["eval_success_rate"] = result["success_rate"]
+            self.logger.record("eval/success_rate", result["success_rate"])
+            self._next_eval += self.eval_every
+        self.curve.append(row)
+        self._true_returns, self._successes = self._true_returns[-100:], []
+
+
+# ---- behavioural cloning -----------------------------------------------------------------------
+def observations_from_states(states: np.ndarray, target: int, n_joints: int = 2) -> np.ndarray:
+    """Policy observations for goal ``target`` from stored states (``MultiReacherEnv.get_state``
+    layout: angles, velocities, fingertip x y, target x y per target); mirrors the env's
+    ``_observation`` (a test checks the two agree)."""
+    states = np.asarray(states, dtype=np.float64)
+    angles, velocities = states[:, :n_joints], states[:, n_joints : 2 * n_joints]
+    fingertip = states[:, 2 * n_joints : 2 * n_joints + 2]
+    goal = states[:, 2 * n_joints + 2 + 2 * target : 2 * n_joints + 4 + 2 * target]
+    columns = [goal, fingertip - goal, np.cos(angles[:, :1]), np.sin(angles[:, :1]), velocities[:, :1]]
+    for j in range(1, n_joints):
+        columns += [angles[:, j : j + 1], velocities[:, j : j + 1]]
+    return np.concatenate(columns, axis=1).astype(np.float32)
+
+
+def behavior_clone(model: PPO, observations: np.ndarray, actions: np.ndarray, epochs: int,
+                   lr: float, batch_size: int, seed: int) -> float:
+    """Regress the policy's mean action onto the demo's actions (already-normalised observations).
+
+    Only the mean is fitted (MSE), not the log-std: PPO keeps its initial exploration noise."""
+    policy = model.policy
+    device = policy.device
+    x = torch.as_tensor(observations, dtype=torch.float32, device=device)
+    y = torch.as_tensor(np.clip(actions, -1.0, 1.0), dtype=torch.float32, device=device)
+    params = list(policy.mlp_extractor.policy_net.parameters()) + list(policy.action_net.parameters())
+    params += list(policy.features_extractor.parameters()) + list(policy.pi_features_extractor.parameters())
+    optimizer = torch.optim.Adam({id(p): p for p in params}.values(), lr=lr)
+    generator = torch.Generator().manual_seed(seed)
+    loss = torch.tensor(float("nan"))
+    policy.set_training_mode(True)
+    for _ in range(epochs):
+        for batch in torch.randperm(len(x), generator=generator).split(batch_size):
+            features = policy.extract_features(x[batch], policy.pi_features_extractor)
+            mean = policy.action_net(policy.mlp_extractor.forward_actor(features))
+            loss = torch.nn.functional.mse_loss(mean, y[batch])
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+    policy.set_training_mode(False)
+    return float(loss)
+
+
+def demo_subtask_pairs(task: dict, subtask: int) -> tuple[np.ndarray, np.ndarray]:
+    """The demo's (observation, action) pairs of one subtask, from ``task["demo_states"]``,
+    ``task["demo_actions"]`` and ``task["demo_labels"]`` (colour ids per frame)."""
+    missing = [k for k in ("demo_states", "demo_actions", "demo_labels") if k not in task]
+    if missing:
+        raise ValueError(f"behavioural cloning needs the demo's state-action pairs; the task lacks {missing}")
+    labels = np.asarray(task["demo_labels"])
+    mask = labels == task["subtask_colors"][subtask]
+    states, actions = np.asarray(task["demo_states"])[mask], np.asarray(task["demo_actions"])[mask]
+    if len(states) == 0:
+        raise ValueError(f"the demo has no frames of subtask {subtask}")
+    obs = observations_from_states(states, subtask_target(task, subtask), int(task.get("n_joints", 2)))
+    return obs, actions
+
+
+# ---- training ----------------------------------------------------------------------------------
+@dataclass
+class PPORun:
+    model: PPO
+    obs_rms: RunningMeanStd | None
+    curve: list[dict]
+    wall_s: float
+    steps_per_s: float
+    evaluation: dict = field(default_factory=dict)
+
+
+def sb3_logger(output_dir: str | Path | None) -> Logger:
+    """CSV in ``output_dir`` or no output at all; never SB3's default temp folder."""
+    if output_dir is None:
+        return Logger(folder=None, output_formats=[])
+    return configure(str(output_dir), ["csv"])
+
+
+def train_ppo(settings: PPOSettings, make_env: Callable[[], gym.Env], reward: LearnedReward | None = None,
+              output_dir: str | Path | None = None, bc_pairs: tuple[np.ndarray, np.ndarray] | None = None,
+              evaluate: bool = True) -> PPORun:
+    """Train one policy; ``reward=None`` is the ground-truth-reward condition. Evaluates
+    ``settings.eval_episodes`` episodes at the end (when ``evaluate``) and writes ``curve.csv``."""
+    threads = torch.get_num_threads()
+    if settings.torch_threads > 0:
+        torch.set_num_threads(settings.torch_threads)
+    try:
+        return _train_ppo(settings, make_env, reward, output_dir, bc_pairs, evaluate)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train_ppo(settings, make_env, reward, output_dir, bc_pairs, evaluate) -> PPORun:
+    venv = make_vec_env(make_env, settings.n_envs, reward, settings.seed, settings.normalize_obs,
+                        settings.normalize_reward, settings.gamma)
+    model = PPO(
+        "MlpPolicy",
+        venv,
+        n_steps=settings.n_steps,
+        batch_size=settings.batch_size,
+        n_epochs=settings.n_epochs,
+        gamma=settings.gamma,
+        gae_lambda=settings.gae_lambda,
+        ent_coef=settings.ent_coef,
+        learning_rate=settings.learning_rate,
+        clip_range=settings.clip_range,
+        policy_kwargs={"net_arch": {"pi": list(settings.net_arch), "vf": list(settings.net_arch)},
+                       "activation_fn": torch.nn.Tanh},
+        device=settings.device,
+        seed=settings.seed,
+        verbose=0,
+    )
+    model.set_logger(sb3_logger(output_dir))
+    if bc_pairs is not None and settings.bc_epochs > 0:
+        observations, actions = bc_pairs
+        if isinstance(venv, VecNormalize) and venv.norm_obs:
+            venv.obs_rms.update(observations)  # start the statistics from the demo
+            observations = normalize(observations, venv.obs_rms)
+        behavior_clone(model, observations, actions, settings.bc_epochs, settings.bc_lr,
+                       settings.bc_batch_size, settings.seed)
+    progress = TrainingProgress(make_env, settings.curve_every, settings.curve_episodes, settings.seed)
+    start = time.perf_counter()
+    model.learn(total_timesteps=settings.total_timesteps, callback=progress)
+    wall_s = time.perf_counter() - start
+    run = PPORun(model, observation_normalizer(venv), progress.curve, wall_s, model.num_timesteps / wall_s)
+    venv.close()
+    if evaluate and settings.eval_episodes > 0:
+        run.evaluation = evaluate_success(model, make_env, run.obs_rms, settings.eval_episodes,
+                                          seed=settings.seed + 1_000_000)
+    if output_dir is not None:
+        write_curve(run.curve, Path(output_dir) / "curve.csv")
+    return run
+
+
+def write_curve(curve: list[dict], path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    columns = sorted({k for row in curve for k in row}, key=lambda k: (k != "steps", k))
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(curve)
+    tmp.replace(path)
+
+
+def settings_dict(settings: PPOSettings) -> dict:
+    values = asdict(settings)
+    values["net_arch"] = list(values["net_arch"])
+    return values

@@ -1,0 +1,153 @@
+"""The learned reward in RL: render every step, reward = progress of g, true reward kept in ``info``.
+
+Two wrappers share one bookkeeping class (:class:`ProgressTracker`):
+
+- :class:`LearnedRewardWrapper` (``gymnasium.Wrapper``): one env, for use outside SB3 and for
+  ``check_env``;
+- :class:`LearnedRewardVecEnv` (SB3 ``VecEnvWrapper``): every sub-env's frame goes through g in
+  ONE batch per step, which is what makes the learned reward affordable.
+
+Per step: R_t = g(o_0, o_{t+1}) - g(o_0, o_t) with o_0 the episode's first frame; g(o_0, o_t) is
+remembered from the previous step, so each step embeds one frame per env.
+``info["true_reward"]`` holds the env's own reward of the step; at the end of an episode
+``info["episode_true_return"]`` holds its sum (the env's return, for logging beside the learned one).
+
+Wrapping order for PPO (:func:`lfo.rl.ppo.make_vec_env`)::
+
+    VecNormalize(obs only)( VecMonitor( LearnedRewardVecEnv( DummyVecEnv([RenderFrame(TimeLimit(env))]) ) ) )
+
+The learned reward is applied *before* the monitor sees the reward, so ``rollout/ep_rew_mean``
+is the learned return PPO optimises; the true return is logged beside it as
+``rollout/ep_true_rew_mean``.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+
+from lfo.models.components.reward_net import LearnedReward
+
+
+class ProgressTracker:
+    """Per env: the embedding of the episode's first frame o_0 and the last g(o_0, o_t)."""
+
+    def __init__(self, reward: LearnedReward, n_envs: int):
+        self.reward = reward
+        self.n_envs = int(n_envs)
+        self.anchors: torch.Tensor | None = None
+        self.last_progress: torch.Tensor | None = None
+
+    def start(self, frames: np.ndarray, indices: np.ndarray | None = None) -> None:
+        """New episodes begin at ``frames`` (B, H, W, 3) for envs ``indices`` (all when None)."""
+        anchors = self.reward.embed_frames(frames)
+        with torch.no_grad():
+            progress = self.reward.scale * self.reward.net.order_logit(anchors, anchors)
+        if indices is None or self.anchors is None:
+            if indices is not None and len(indices) != self.n_envs:
+                raise RuntimeError("the first start() must cover every env")
+            self.anchors, self.last_progress = anchors, progress
+        else:
+            rows = torch.as_tensor(indices, device=self.anchors.device)
+            self.anchors[rows] = anchors
+            self.last_progress[rows] = progress
+
+    def advance(self, frames: np.ndarray) -> np.ndarray:
+        """Frames after this step (n_envs, H, W, 3) -> learned rewards (n_envs,) float32."""
+        if self.anchors is None:
+            raise RuntimeError("reset() the environment before step()")
+        progress = self.reward.progress(self.anchors, frames)
+        rewards = progress - self.last_progress
+        self.last_progress = progress
+        return rewards.cpu().numpy().astype(np.float32)
+
+
+class RenderFrame(gym.Wrapper):
+    """Puts ``env.render()`` into ``info["frame"]`` after every reset and step.
+
+    Inside a vector env this keeps the *terminal* frame of an episode, which the auto-reset
+    would otherwise replace by the next episode's first frame before anyone could render it."""
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        info["frame"] = self.env.render()
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info["frame"] = self.env.render()
+        return obs, reward, terminated, truncated, info
+
+
+def _check_renders(render_mode) -> None:
+    if render_mode != "rgb_array":
+        raise ValueError(f"the learned reward needs frames: build the env with render_mode='rgb_array', got {render_mode!r}")
+
+
+class LearnedRewardWrapper(gym.Wrapper):
+    """One env: the env's reward replaced by the learned reward (the env's own in ``info``)."""
+
+    def __init__(self, env: gym.Env, reward: LearnedReward):
+        super().__init__(env)
+        _check_renders(env.render_mode)
+        self.tracker = ProgressTracker(reward, n_envs=1)
+        self._true_return = 0.0
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.tracker.start(self.env.render()[None])
+        self._true_return = 0.0
+        return obs, info
+
+    def step(self, action):
+        obs, true_reward, terminated, truncated, info = self.env.step(action)
+        reward = float(self.tracker.advance(self.env.render()[None])[0])
+        self._true_return += float(true_reward)
+        info["true_reward"] = float(true_reward)
+        if terminated or truncated:
+            info["episode_true_return"] = self._true_return
+        return obs, reward, terminated, truncated, info
+
+
+class LearnedRewardVecEnv(VecEnvWrapper):
+    """Vector env: the learned reward of all sub-envs computed in one batch per step.
+
+    The sub-envs must be wrapped in :class:`RenderFrame` (so each step's frame, the terminal one
+    included, arrives in ``info["frame"]``); it is removed from ``info`` here."""
+
+    def __init__(self, venv: VecEnv, reward: LearnedReward):
+        super().__init__(venv)
+        for render_mode in venv.get_attr("render_mode"):
+            _check_renders(render_mode)
+        self.tracker = ProgressTracker(reward, venv.num_envs)
+        self.true_returns = np.zeros(venv.num_envs)
+
+    def _first_frames(self, indices: np.ndarray | None = None) -> np.ndarray:
+        # after a reset (explicit or automatic) the env shows the new episode's first frame
+        return np.stack(self.venv.env_method("render", indices=indices))
+
+    def reset(self):
+        obs = self.venv.reset()
+        self.tracker.start(self._first_frames())
+        self.true_returns[:] = 0.0
+        return obs
+
+    def step_wait(self):
+        obs, true_rewards, dones, infos = self.venv.step_wait()
+        try:
+            frames = np.stack([info.pop("frame") for info in infos])
+        except KeyError:
+            raise RuntimeError("LearnedRewardVecEnv: wrap each sub-env in lfo.rl.wrappers.RenderFrame") from None
+        rewards = self.tracker.advance(frames)
+        self.true_returns += true_rewards
+        for i, info in enumerate(infos):
+            info["true_reward"] = float(true_rewards[i])
+            if dones[i]:
+                info["episode_true_return"] = float(self.true_returns[i])
+        finished = np.flatnonzero(dones)
+        if finished.size:
+            self.tracker.start(self._first_frames(finished), finished)
+            self.true_returns[finished] = 0.0
+        return obs, rewards, dones, infos

@@ -1,0 +1,177 @@
+"""The 3D CNN, the net registry, init_from and the classifier baseline through a real Trainer."""
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+from torch import nn
+from torch.utils.data import DataLoader
+
+from lfo.data.episodes import (
+    EvaluationDataset,
+    SnippetDataset,
+    SnippetVideo,
+    collate_episodes,
+    collate_snippets,
+    evaluation_pairs,
+)
+from lfo.models.checkpoints import init_from_checkpoint
+from lfo.models.classifier_module import ClassifierLocalizer, nearest_snippet_labels
+from lfo.models.components.cnn3d import Cnn3d
+from lfo.models.components.registry import build_net
+
+
+def test_nearest_snippet_labels_hand_case():
+    support = torch.tensor([[0.0, 0.0], [10.0, 0.0], [5.0, 5.0]])
+    labels = torch.tensor([0, 1, -1])  # the "none" demo snippet is ignored
+    query = torch.tensor([[1.0, 0.0], [9.0, 0.0], [4.0, 0.0], [5.0, 4.0]])
+    pred, scores = nearest_snippet_labels(support, labels, query, n_way=3)
+    assert pred.tolist() == [0, 1, 0, 0]
+    assert scores[0, :2].tolist() == pytest.approx([-1.0, -9.0])
+    assert torch.isinf(scores[:, 2]).all()  # class 2 has no demo snippet
+    assert (scores.softmax(1)[:, 2] == 0).all()
+    with pytest.raises(ValueError, match="labelled demo snippet"):
+        nearest_snippet_labels(support, torch.full((3,), -1), query, 2)
+
+
+def test_cnn3d_shapes_init_and_batch_statistics():
+    torch.manual_seed(0)
+    net = build_net({"name": "cnn3d", "n_way": 4})
+    assert isinstance(net, Cnn3d) and isinstance(net.head, nn.Linear)
+    x = torch.rand(5, 3, 16, 64, 64)
+    assert net(x).shape == (5, 4) and net.features(x).shape == (5, 256)
+    assert net.backbone[-2].in_features == 1024  # 16 channels x 16 frames x 2 x 2
+    weights = net.backbone[0].weight
+    assert abs(float(weights.detach().std()) - 0.02) < 0.002 and float(net.backbone[0].bias.detach().abs().max()) == 0.0
+    # batch statistics in eval mode too: a snippet's features depend on its batch
+    net.eval()
+    assert not torch.allclose(net.features(x[:2]), net.features(x)[:2])
+    assert not any(isinstance(b, torch.Tensor) and b.numel() > 1 for b in net.buffers())
+    with pytest.raises(ValueError, match="expected snippets"):
+        net(torch.rand(2, 3, 8, 64, 64))
+
+
+def test_build_net_errors():
+    with pytest.raises(ValueError, match="expected one of"):
+        build_net({"name": "nope"})
+    with pytest.raises(ValueError, match="bad keys"):
+        build_net({"name": "cnn3d", "n_way": 2, "depth": 3})
+
+
+def test_init_from_loads_backbone_and_leaves_head_fresh(tmp_path):
+    torch.manual_seed(0)
+    source = ClassifierLocalizer({"name": "cnn3d", "n_way": 4})
+    path = tmp_path / "classifier.ckpt"
+    torch.save({"state_dict": source.state_dict()}, path)
+    torch.manual_seed(1)
+    target = build_net({"name": "cnn3d", "n_way": 2})
+    fresh_head = target.head.weight.clone()
+    report = init_from_checkpoint(target, path)
+    assert report.missing == ["head.bias", "head.weight"] and report.unexpected == []
+    for key, value in source.net.backbone.state_dict().items():
+        assert torch.equal(target.backbone.state_dict()[key], value)
+    assert torch.equal(target.head.weight, fresh_head)
+    # through the module's own key
+    module = ClassifierLocalizer({"name": "cnn3d", "n_way": 2}, init_from=str(path))
+    assert torch.equal(module.net.backbone[0].weight, source.net.backbone[0].weight)
+    with pytest.raises(FileNotFoundError, match="init_from"):
+        init_from_checkpoint(target, tmp_path / "missing.ckpt")
+    torch.save({"state_dict": {"other.weight": torch.zeros(1)}}, tmp_path / "foreign.ckpt")
+    with pytest.raises(ValueError, match="no 'backbone.' weights"):
+        init_from_checkpoint(target, tmp_path / "foreign.ckpt")
+
+
+# ----------------------------------------------------------------------------------------------
+# end to end on synthetic coloured videos (the real ReacherDataModule: test_reacher_datamodule.py)
+
+COLOURS = np.array([[230, 30, 30], [30, 230, 30], [30, 30, 230], [230, 230, 30], [230, 30, 230], [30, 230, 230]])
+
+
+def coloured_video(task_id, classes, rng, frames_per_subtask=(40, 70)):
+    """Frames of the current class's colour (a blob at a random place) on a grey background."""
+    order = rng.permutation(classes)
+    lengths = rng.integers(*frames_per_subtask, size=len(order))
+    labels = np.repeat(order, lengths)
+    frames = np.full((len(labels), 64, 64, 3), 90, dtype=np.uint8)
+    for t, label in enumerate(labels):
+        y, x = rng.integers(8, 48, size=2)
+        frames[t, y : y + 12, x : x + 12] = COLOURS[label]
+    return SnippetVideo.from_frames(frames, labels, task_id)
+
+
+class ColouredVideos(L.LightningDataModule):
+    """Two-colour tasks; train on tasks 0-1 (colours 0-3), test on them and on task 2 (colours 4-5)."""
+
+    test_set_names = ["same_task", "unseen_task"]
+    n_train_classes = 4
+
+    def __init__(self, seed=0):
+        super().__init__()
+        rng = np.random.default_rng(seed)
+        self.train = [coloured_video(t, [2 * t, 2 * t + 1], rng) for t in (0, 1) for _ in range(3)]
+        self.heldout = [coloured_video(t, [2 * t, 2 * t + 1], rng) for t in (0, 1) for _ in range(2)]
+        self.unseen = [coloured_video(2, [4, 5], rng) for _ in range(3)]
+
+    def train_dataloader(self):
+        return DataLoader(SnippetDataset(self.train, [0, 1, 2, 3]), batch_size=8, shuffle=True, collate_fn=collate_snippets)
+
+    def _episodes(self, videos):
+        pairs = evaluation_pairs(videos, repeats=2, max_pairs_per_task=100)
+        return DataLoader(EvaluationDataset(videos, pairs), batch_size=4, collate_fn=collate_episodes)
+
+    def val_dataloader(self):
+        return self._episodes(self.heldout)
+
+    def test_dataloader(self):
+        return [self._episodes(self.heldout), self._episodes(self.unseen)]
+
+
+def trainer(**kwargs):
+    return L.Trainer(
+        accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False,
+        enable_model_summary=False, inference_mode=False, **kwargs,
+    )
+
+
+def test_classifier_trains_and_localizes_end_to_end(tmp_path):
+    L.seed_everything(0)
+    data = ColouredVideos()
+    model = ClassifierLocalizer({"name": "cnn3d", "n_way": None}, lr=1e-3)
+    fit = trainer(max_steps=8, limit_val_batches=1, num_sanity_val_steps=0)
+    fit.fit(model, datamodule=data)
+    assert model.hparams.net["n_way"] == 4 and model.net.head.out_features == 4
+    assert "val/miou" in fit.callback_metrics and "train/loss" in fit.callback_metrics
+    results = trainer().test(model, datamodule=data)
+    metrics = {k: v for r in results for k, v in r.items()}
+    for name in ("same_task", "unseen_task"):
+        for metric in ("miou", "acc", "f1@10", "f1@25", "f1@50", "map@50", "miou_smoothed", "acc_smoothed"):
+            assert f"test/{metric}_{name}" in metrics and f"test/{metric}_{name}_std" in metrics
+        # colours are easy: the nearest demo snippet is almost always of the right class
+        assert metrics[f"test/miou_{name}"] > 0.8
+    # the checkpoint holds the resolved head size and reloads with weights only
+    path = tmp_path / "model.ckpt"
+    fit.save_checkpoint(path)
+    loaded = ClassifierLocalizer.load_from_checkpoint(path, weights_only=True)
+    assert loaded.net.head.out_features == 4
+    assert torch.equal(loaded.net.head.weight, model.net.head.weight)
+
+
+def test_localizer_interface_matches_nearest_snippet():
+    torch.manual_seed(0)
+    model = ClassifierLocalizer({"name": "cnn3d", "n_way": 4}, decoding="median", median_window=3)
+    rng = np.random.default_rng(0)
+    demo, target = coloured_video(0, [0, 1], rng), coloured_video(0, [0, 1], rng)
+    support_x, query_x = demo.items().float() / 255, target.items().float() / 255
+    support_y = torch.from_numpy(demo.labels)
+    probs = model.localize(support_x, support_y, query_x)
+    assert probs.shape == (len(target), 2) and torch.allclose(probs.sum(1), torch.ones(len(target)))
+    expected, _ = nearest_snippet_labels(model.net.features(support_x), support_y, model.net.features(query_x), 2)
+    assert torch.equal(model.label(probs), expected)
+    smoothed = model.label(probs, smoothed=True)
+    assert smoothed.shape == expected.shape and smoothed.dtype == torch.long
+
+
+def test_classifier_refuses_episode_batches():
+    model = ClassifierLocalizer({"name": "cnn3d", "n_way": 2})
+    with pytest.raises(ValueError, match="train_sampling=snippets"):
+        model.training_step({"support_x": torch.zeros(1)}, 0)

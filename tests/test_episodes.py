@@ -1,0 +1,205 @@
+"""Snippet windows, episode sampling, the evaluation protocol's pairs and collation."""
+
+import itertools
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from lfo.data.episodes import (
+    EpisodeDataset,
+    EpochSampler,
+    EvaluationDataset,
+    ItemSequence,
+    SnippetDataset,
+    SnippetVideo,
+    collate_episodes,
+    collate_snippets,
+    evaluation_pairs,
+    extract_snippets,
+    local_labels,
+    make_episode,
+    snippet_windows,
+    task_classes_of,
+)
+
+
+def synthetic_video(task_id, segment_labels, segment_lengths, rng, size=8):
+    """Frames filled with a colour per label plus the frame index in the blue channel."""
+    frame_labels = np.repeat(segment_labels, segment_lengths)
+    frames = np.zeros((len(frame_labels), size, size, 3), dtype=np.uint8)
+    frames[..., 0] = (np.asarray(frame_labels) * 40 % 256)[:, None, None]
+    frames[..., 1] = rng.integers(0, 256)
+    frames[..., 2] = (np.arange(len(frame_labels)) % 256)[:, None, None]
+    return SnippetVideo.from_frames(frames, frame_labels, task_id)
+
+
+def synthetic_videos(n_tasks=3, per_task=4, seed=0):
+    """Task t shows classes (2t, 2t + 1) in a random order with random subtask lengths."""
+    rng = np.random.default_rng(seed)
+    videos = []
+    for task in range(n_tasks):
+        for _ in range(per_task):
+            order = rng.permutation([2 * task, 2 * task + 1])
+            videos.append(synthetic_video(task, order, rng.integers(40, 80, size=2), rng))
+    return videos
+
+
+def test_snippet_windows_hand_case():
+    labels = np.array([0] * 20 + [1] * 20)  # windows start at 0, 8, 16, 24
+    starts, window_labels = snippet_windows(labels, 16, 8)
+    assert starts.tolist() == [0, 24] and window_labels.tolist() == [0, 1]
+    starts, window_labels = snippet_windows(labels, 16, 8, drop_mixed=False)
+    # middle frames 8, 16, 24, 32
+    assert starts.tolist() == [0, 8, 16, 24] and window_labels.tolist() == [0, 0, 1, 1]
+    assert snippet_windows(labels[:10], 16, 8)[0].size == 0
+    with pytest.raises(ValueError, match="stride"):
+        snippet_windows(labels, 16, 0)
+
+
+def test_extract_snippets_layout():
+    frames = np.zeros((40, 4, 5, 3), dtype=np.uint8)
+    frames[..., 2] = np.arange(40)[:, None, None]
+    snippets = extract_snippets(frames, np.array([0, 24]), 16)
+    assert snippets.shape == (2, 3, 16, 4, 5) and snippets.dtype == torch.uint8
+    assert snippets[1, 2, :, 0, 0].tolist() == list(range(24, 40))
+    assert (snippets[:, :2] == 0).all()
+
+
+def test_local_labels_and_episode():
+    assert local_labels(np.array([5, 7, 9, 5]), (7, 5)).tolist() == [1, 0, -1, 1]
+    videos = synthetic_videos(1, 2)
+    episode = make_episode(videos[0], videos[1], (1, 0), repeat=2)
+    assert episode["support_x"].shape[1:] == (3, 16, 8, 8)
+    assert episode["n_way"] == 2 and episode["repeat"] == 2
+    assert episode["query_y"].tolist() == (1 - videos[1].labels).tolist()
+
+
+def test_episode_sampling_properties():
+    videos = synthetic_videos(n_tasks=3, per_task=4)
+    dataset = EpisodeDataset(videos, episodes_per_epoch=300, seed=1)
+    episodes = [dataset[i] for i in range(300)]
+    for e in episodes:
+        # demo and target come from the episode's task: every label maps into 0..K-1
+        assert e["n_way"] == 2 and e["support_y"].min() >= 0 and e["query_y"].min() >= 0
+    counts = np.bincount([e["task_id"] for e in episodes], minlength=3)
+    assert counts.min() > 60  # uniform over tasks: ~100 each
+    # the class permutation varies: each colour (red channel = global class) gets both local labels
+    local_of_colour = {}
+    for e in episodes:
+        for colour, label in zip(e["support_x"][:, 0, 0, 0, 0].tolist(), e["support_y"].tolist()):
+            local_of_colour.setdefault(colour, set()).add(label)
+    assert len(local_of_colour) == 6 and all(labels == {0, 1} for labels in local_of_colour.values())
+
+
+def test_episode_demo_and_target_are_distinct_videos():
+    videos = synthetic_videos(n_tasks=2, per_task=2)
+    dataset = EpisodeDataset(videos, episodes_per_epoch=50, seed=0)
+    for i in range(50):
+        e = dataset[i]
+        # the green channel identifies a video (constant per video, random across videos)
+        assert e["support_x"][0, 1, 0, 0, 0] != e["query_x"][0, 1, 0, 0, 0]
+
+
+def test_episode_sampling_is_deterministic_and_epochs_differ():
+    videos = synthetic_videos()
+    a, b = EpisodeDataset(videos, 10, seed=3), EpisodeDataset(videos, 10, seed=3)
+    for i in range(10):
+        assert torch.equal(a[i]["query_x"], b[i]["query_x"]) and torch.equal(a[i]["support_y"], b[i]["support_y"])
+    other_seed = EpisodeDataset(videos, 10, seed=4)
+    assert any(not torch.equal(a[i]["query_x"], other_seed[i]["query_x"]) for i in range(10))
+    sampler = EpochSampler(10)
+    epoch0 = list(sampler)
+    sampler.set_epoch(1)
+    assert list(sampler) == list(range(10, 20)) and epoch0 == list(range(10))
+
+
+def test_episodes_identical_with_dataloader_workers():
+    videos = synthetic_videos()
+    dataset = EpisodeDataset(videos, 8, seed=0)
+
+    def batches(workers):
+        loader = DataLoader(dataset, batch_size=4, sampler=EpochSampler(8), num_workers=workers, collate_fn=collate_episodes)
+        return list(loader)
+
+    for single, parallel in zip(batches(0), batches(2)):
+        for key in ("support_x", "query_y", "task_id"):
+            assert torch.equal(single[key], parallel[key])
+
+
+def test_too_few_videos_for_episodes():
+    with pytest.raises(ValueError, match="at least 2 videos"):
+        EpisodeDataset(synthetic_videos(2, 1), 5)
+
+
+def test_evaluation_pairs_protocol():
+    videos = synthetic_videos(n_tasks=2, per_task=4)
+    big = [synthetic_video(5, [10, 11], [40, 40], np.random.default_rng(i)) for i in range(12)]  # 132 pairs
+    videos = videos + big
+    pairs = evaluation_pairs(videos, repeats=3, max_pairs_per_task=100, seed=0)
+    for repeat in range(3):
+        mine = [p for p in pairs if p.repeat == repeat]
+        per_task = {t: [(p.demo, p.target) for p in mine if p.task_id == t] for t in (0, 1, 5)}
+        assert len(per_task[0]) == 12 and len(per_task[1]) == 12  # all 4 * 3 ordered pairs
+        assert set(per_task[0]) == set(itertools.permutations(range(4), 2))
+        assert len(per_task[5]) == 100 and len(set(per_task[5])) == 100
+        assert all(videos[d].task_id == videos[t].task_id and d != t for d, t in per_task[5])
+    draws = [{(p.demo, p.target) for p in pairs if p.repeat == r and p.task_id == 5} for r in range(3)]
+    assert draws[0] != draws[1]  # each repeat draws its own 100 of the 132 pairs
+    assert pairs == evaluation_pairs(videos, repeats=3, max_pairs_per_task=100, seed=0)
+    assert pairs != evaluation_pairs(videos, repeats=3, max_pairs_per_task=100, seed=1)
+    orders = {p.class_order for p in pairs if p.task_id == 5}
+    assert orders == {(10, 11), (11, 10)}
+
+
+def test_evaluation_dataset_carries_repeat():
+    videos = synthetic_videos(n_tasks=1, per_task=3)
+    pairs = evaluation_pairs(videos, repeats=2, max_pairs_per_task=100)
+    dataset = EvaluationDataset(videos, pairs)
+    assert len(dataset) == 12
+    batch = collate_episodes([dataset[i] for i in range(len(dataset))])
+    assert batch["repeat"].tolist() == [0] * 6 + [1] * 6
+
+
+def test_collate_pads_and_masks():
+    videos = synthetic_videos(n_tasks=1, per_task=2)
+    rng = np.random.default_rng(0)
+    short = synthetic_video(0, [0, 1], [16, 16], rng)  # one snippet per subtask
+    episodes = [make_episode(videos[0], short, (0, 1)), make_episode(short, videos[1], (1, 0))]
+    batch = collate_episodes(episodes)
+    ns = [len(videos[0]), len(short)]
+    assert batch["support_x"].shape == (2, max(ns), 3, 16, 8, 8) and batch["support_x"].dtype == torch.float32
+    assert batch["support_mask"].sum(1).tolist() == ns
+    assert batch["query_mask"][0].sum() == 2 and (batch["query_y"][0, 2:] == -1).all()
+    assert float(batch["support_x"].max()) <= 1.0 and float(batch["support_x"].min()) >= 0.0
+    assert (batch["support_x"][1, 2:] == 0).all()
+    assert batch["n_way"] == 2 and batch["task_id"].tolist() == [0, 0] and batch["repeat"].tolist() == [0, 0]
+    assert collate_episodes(episodes, as_float=False)["query_x"].dtype == torch.uint8
+    three_way = dict(episodes[0], n_way=3)
+    with pytest.raises(ValueError, match="n_way"):
+        collate_episodes([episodes[0], three_way])
+
+
+def test_feature_sequences_share_the_machinery():
+    rng = np.random.default_rng(0)
+    seqs = [ItemSequence(torch.randn(n, 500), rng.integers(0, 3, n), task_id=0) for n in (7, 9, 5)]
+    assert task_classes_of(seqs) == {0: (0, 1, 2)}
+    pairs = evaluation_pairs(seqs, repeats=3, max_pairs_per_task=4)
+    batch = collate_episodes([EvaluationDataset(seqs, pairs)[i] for i in range(4)])
+    assert batch["support_x"].shape[0] == 4 and batch["support_x"].shape[2:] == (500,)
+    assert batch["n_way"] == 3
+
+
+def test_snippet_dataset_global_labels():
+    videos = synthetic_videos(n_tasks=2, per_task=2)
+    dataset = SnippetDataset(videos, classes=[3, 2, 1, 0])
+    total = sum(len(v) for v in videos)
+    assert len(dataset) == total
+    x, y = dataset[0]
+    assert x.shape == (3, 16, 8, 8)
+    assert y == 3 - int(videos[0].labels[0])
+    batch = collate_snippets([dataset[i] for i in range(5)])
+    assert batch["x"].shape == (5, 3, 16, 8, 8) and batch["y"].dtype == torch.long
+    with pytest.raises(ValueError, match="not among the classes"):
+        SnippetDataset(videos, classes=[0, 1])

@@ -1,0 +1,282 @@
+"""MetaLocalizer (MAML / Reptile LightningModule) through the real episodes code and a real Trainer.
+
+Small data built here with `lfo.data.episodes`: feature sequences for the GRU net (cheap) and
+random-pixel reacher-like snippet videos for the paper's 3D CNN.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+from torch import nn
+from torch.utils.data import DataLoader
+
+from lfo.data.episodes import (
+    EpisodeDataset,
+    EpochSampler,
+    EvaluationDataset,
+    ItemSequence,
+    SnippetVideo,
+    collate_episodes,
+    evaluation_pairs,
+    make_episode,
+)
+from lfo.decoding import HoldOutClassDataset
+from lfo.models.meta_localizer_module import MetaLocalizer
+
+FEATURE_DIM = 8
+GRU_SPEC = {"name": "gru", "input_dim": FEATURE_DIM, "n_way": 2, "fc_dim": 16, "hidden_dim": 16}
+CNN_SPEC = {"name": "cnn3d", "n_way": 2}
+
+
+def feature_sequences(n_tasks=2, videos_per_task=3, seed=0):
+    """Videos of two segments (one per class of the task); features = class centre + noise."""
+    rng = np.random.default_rng(seed)
+    centres = rng.normal(size=(2 * n_tasks, FEATURE_DIM)).astype(np.float32)
+    sequences = []
+    for task in range(n_tasks):
+        classes = (2 * task, 2 * task + 1)
+        for _ in range(videos_per_task):
+            order = rng.permutation(classes)
+            lengths = rng.integers(4, 8, size=2)
+            labels = np.repeat(order, lengths)
+            values = centres[labels] + 0.3 * rng.normal(size=(len(labels), FEATURE_DIM)).astype(np.float32)
+            sequences.append(ItemSequence(torch.from_numpy(values), labels, task))
+    return sequences
+
+
+def snippet_videos(n_videos=2, frames=48, seed=0):
+    """One task, random pixels, two goals of 24 frames each: 4 pure 16-frame snippets per video."""
+    rng = np.random.default_rng(seed)
+    videos = []
+    for _ in range(n_videos):
+        pixels = rng.integers(0, 256, size=(frames, 64, 64, 3), dtype=np.uint8)
+        labels = np.repeat(rng.permutation([0, 1]), frames // 2)
+        videos.append(SnippetVideo.from_frames(pixels, labels, task_id=0))
+    return videos
+
+
+class EpisodeDataModule(L.LightningDataModule):
+    """Training episodes and two evaluation sets, the way the reacher DataModule presents them."""
+
+    test_set_names = ["same_task", "unseen_task"]
+    n_way = 2
+
+    def __init__(self, sequences, batch_size=2, episodes_per_epoch=4, hold_out=False):
+        super().__init__()
+        self.sequences, self.batch_size, self.episodes_per_epoch = sequences, batch_size, episodes_per_epoch
+        self.hold_out = hold_out
+
+    def train_dataloader(self):
+        dataset = EpisodeDataset(self.sequences, self.episodes_per_epoch, seed=0)
+        return DataLoader(
+            dataset, self.batch_size, sampler=EpochSampler(self.episodes_per_epoch), collate_fn=collate_episodes
+        )
+
+    def _evaluation(self, seed):
+        dataset = EvaluationDataset(self.sequences, evaluation_pairs(self.sequences, repeats=2, max_pairs_per_task=2, seed=seed))
+        if self.hold_out:
+            dataset = HoldOutClassDataset(dataset)
+        return DataLoader(dataset, self.batch_size, collate_fn=collate_episodes)
+
+    def val_dataloader(self):
+        return self._evaluation(seed=1)
+
+    def test_dataloader(self):
+        return [self._evaluation(seed=2), self._evaluation(seed=3)]
+
+
+def _trainer(tmp_path, inference_mode=False, max_steps=2):
+    return L.Trainer(
+        accelerator="cpu",
+        max_steps=max_steps,
+        limit_val_batches=1,
+        limit_test_batches=2,
+        inference_mode=inference_mode,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        default_root_dir=tmp_path,
+    )
+
+
+def _batch(sequences, n=2):
+    dataset = EvaluationDataset(sequences, evaluation_pairs(sequences, repeats=1, max_pairs_per_task=1))
+    return collate_episodes([dataset[i] for i in range(n)])
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("algorithm", ["maml", "reptile"])
+def test_fit_and_test_with_a_real_trainer_gru(tmp_path, algorithm):
+    torch.manual_seed(0)
+    model = MetaLocalizer(net=GRU_SPEC, algorithm=algorithm, inner_lr=0.1, inner_steps=2, lr=1e-3)
+    trainer = _trainer(tmp_path)
+    data = EpisodeDataModule(feature_sequences())
+    trainer.fit(model, datamodule=data)
+    assert trainer.global_step == 2
+    metrics = trainer.callback_metrics
+    for key in ("train/loss", "train/query_loss", "train/support_loss", "val/miou", "val/acc", "val/miou_smoothed"):
+        assert torch.isfinite(metrics[key]), key
+
+    trainer.test(model, datamodule=data)
+    metrics = trainer.callback_metrics
+    for name in EpisodeDataModule.test_set_names:
+        for metric in ("miou", "acc", "miou_smoothed", "f1@10", "f1@50_smoothed", "map@50"):
+            assert 0.0 <= metrics[f"test/{metric}_{name}"] <= 1.0, (metric, name)
+            assert metrics[f"test/{metric}_{name}_std"] >= 0.0
+    assert "test/none_precision_same_task" not in metrics  # none_threshold is off
+
+
+@pytest.mark.parametrize("algorithm", ["maml", "reptile"])
+def test_fit_with_the_papers_cnn_and_reload_the_checkpoint(tmp_path, algorithm):
+    init = tmp_path / "classifier.ckpt"
+    torch.save({"state_dict": MetaLocalizer(net=CNN_SPEC).state_dict()}, init)
+    torch.manual_seed(0)
+    # n_way null: taken from the datamodule at setup, then stored in the hyper-parameters
+    model = MetaLocalizer(net={"name": "cnn3d", "n_way": None}, algorithm=algorithm, inner_steps=1, init_from=str(init))
+    trainer = _trainer(tmp_path, max_steps=1)
+    trainer.fit(model, datamodule=EpisodeDataModule(snippet_videos(), batch_size=2, episodes_per_epoch=2))
+    assert torch.isfinite(trainer.callback_metrics["train/query_loss"])
+    assert 0.0 <= trainer.callback_metrics["val/miou"] <= 1.0
+
+    path = tmp_path / "meta.ckpt"
+    trainer.save_checkpoint(path)
+    init.unlink()  # the checkpoint holds the weights: loading it must not need the init file
+    loaded = MetaLocalizer.load_from_checkpoint(path, weights_only=True)
+    assert loaded.hparams.algorithm == algorithm and loaded.hparams.net == CNN_SPEC
+    assert loaded.hparams.init_from is None
+    for a, b in zip(model.state_dict().values(), loaded.state_dict().values()):
+        assert torch.equal(a, b)
+
+
+def test_a_training_step_changes_every_weight_and_meta_training_lowers_the_query_loss():
+    torch.manual_seed(0)
+    model = MetaLocalizer(net=GRU_SPEC, algorithm="maml", inner_lr=0.1, inner_steps=2, lr=3e-3)
+    model.log = lambda *args, **kwargs: None
+    batch = _batch(feature_sequences(), n=2)
+    optimizer = model.configure_optimizers()
+    losses = []
+    for _ in range(15):
+        optimizer.zero_grad()
+        loss = model.training_step(batch, 0)
+        loss.backward()
+        if not losses:
+            assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.net.parameters())
+        optimizer.step()
+        losses.append(loss.item())
+    assert losses[-1] < losses[0] - 0.1
+
+
+def test_head_only_inner_loop_adapts_the_head_and_meta_trains_every_weight():
+    torch.manual_seed(0)
+    model = MetaLocalizer(net=GRU_SPEC, algorithm="maml", inner_params="head", inner_lr=0.5, inner_steps=3)
+    model.log = lambda *args, **kwargs: None
+    batch = _batch(feature_sequences(), n=2)
+    model.training_step(batch, 0).backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.net.parameters())
+
+    real = batch["support_mask"][0]
+    support_x, support_y = batch["support_x"][0][real], batch["support_y"][0][real]
+    adapted = model.adapt(support_x, support_y)
+    adapted_backbone = dict(adapted[0].named_parameters())
+    for name, weight in model.net.backbone.named_parameters():
+        assert torch.equal(adapted_backbone[name], weight), name
+    head_before = model.net.head.weight
+    assert not torch.equal(dict(adapted[1].named_parameters())["module.weight"], head_before)
+    with torch.no_grad():
+        before = nn.functional.cross_entropy(model.net(support_x), support_y)
+        after = nn.functional.cross_entropy(adapted(support_x), support_y)
+    assert after < before
+
+
+def test_validation_adapts_even_under_inference_mode(tmp_path):
+    torch.manual_seed(0)
+    model = MetaLocalizer(net=GRU_SPEC, algorithm="maml", inner_lr=0.5, inner_steps=5)
+    data = EpisodeDataModule(feature_sequences())
+    trainer = _trainer(tmp_path, inference_mode=True)
+    trainer.validate(model, datamodule=data)
+    adapted_miou = trainer.callback_metrics["val/miou"]
+    assert torch.isfinite(adapted_miou)
+
+
+def test_evaluation_uses_batch_statistics_and_does_not_touch_the_weights():
+    torch.manual_seed(0)
+    model = MetaLocalizer(net=CNN_SPEC, algorithm="maml", inner_steps=1).eval()
+    batch = _batch(snippet_videos(), n=1)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    probs = model.localize(batch["support_x"][0], batch["support_y"][0], batch["query_x"][0])
+    assert probs.shape == (4, 2) and torch.allclose(probs.sum(-1), torch.ones(4))
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+    # batch statistics: a snippet's probabilities depend on the other snippets of its video
+    alone = model.localize(batch["support_x"][0], batch["support_y"][0], batch["query_x"][0][:2])
+    assert not torch.allclose(alone, probs[:2])
+
+
+def test_init_from_loads_the_backbone_and_leaves_the_head_fresh(tmp_path, caplog):
+    torch.manual_seed(1)
+    source = MetaLocalizer(net=CNN_SPEC)
+    path = tmp_path / "classifier.ckpt"
+    torch.save({"state_dict": source.state_dict()}, path)
+
+    torch.manual_seed(2)
+    fresh = MetaLocalizer(net=CNN_SPEC)
+    torch.manual_seed(2)
+    with caplog.at_level(logging.INFO, logger="lfo.models.checkpoints"):
+        model = MetaLocalizer(net=CNN_SPEC, init_from=str(path))
+    for name, weight in model.net.backbone.state_dict().items():
+        assert torch.equal(weight, source.net.backbone.state_dict()[name]), name
+    for name, weight in model.net.head.state_dict().items():
+        assert torch.equal(weight, fresh.net.head.state_dict()[name]), name
+    assert not torch.equal(model.net.head.weight, source.net.head.weight)  # (biases start at zero in both)
+    assert "head.weight" in caplog.text  # reported as missing (left fresh)
+
+
+def test_none_of_the_above_on_episodes_whose_demo_lacks_a_goal(tmp_path):
+    torch.manual_seed(0)
+    model = MetaLocalizer(net=GRU_SPEC, algorithm="maml", inner_lr=0.5, inner_steps=3, none_threshold=0.75)
+    data = EpisodeDataModule(feature_sequences(), hold_out=True)
+    trainer = _trainer(tmp_path)
+    trainer.test(model, datamodule=data)
+    metrics = trainer.callback_metrics
+    for name in EpisodeDataModule.test_set_names:
+        recall = metrics[f"test/none_recall_{name}"]
+        assert 0.0 <= recall <= 1.0
+    rows = model.none_threshold_sweep("same_task", [0.5, 0.75, 0.99])
+    assert [row["threshold"] for row in rows] == [0.5, 0.75, 0.99]
+    # the held-out class is never predicted; a higher threshold finds more of its snippets
+    assert rows[0]["none_recall"] <= rows[1]["none_recall"] <= rows[2]["none_recall"]
+    assert rows[2]["none_recall"] > 0.5
+    for probs, target in model.test_predictions["same_task"]:
+        assert (target == -1).any()
+        assert (probs == 0.0).all(axis=0).any()  # one class column is zero: the held-out one
+
+
+def test_episode_of_another_width_is_a_clear_error():
+    model = MetaLocalizer(net=GRU_SPEC)
+    sequences = feature_sequences()
+    episode = make_episode(sequences[0], sequences[1], class_order=[0, 1, 2])
+    with pytest.raises(ValueError, match="n_way=3"):
+        model.training_step(collate_episodes([episode]), 0)
+
+
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        ({"algorithm": "protonet"}, "model.algorithm"),
+        ({"reptile_inner_optimizer": "rmsprop"}, "model.reptile_inner_optimizer"),
+        ({"decoding": "crf"}, "model.decoding"),
+        ({"none_threshold": 1.5}, "model.none_threshold"),
+        ({"inner_steps": 0}, "model.inner_steps"),
+        ({"algorithm": "reptile", "inner_params": "head"}, "model.inner_params"),
+    ],
+)
+def test_bad_hyperparameters_name_the_key(bad, match):
+    with pytest.raises(ValueError, match=match):
+        MetaLocalizer(net=GRU_SPEC, **bad)

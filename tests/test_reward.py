@@ -1,0 +1,236 @@
+"""Reward learning: g, clips, the reward module and DataModule, the learned reward's sign."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+
+from lfo.data import clips as C
+from lfo.data.reward_datamodule import RewardClipDataModule
+from lfo.models.components.reward_net import LearnedReward, TimeOrderNet, frames_to_input
+from lfo.models.reward_module import RewardPairwiseModule
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    # tiny convnets on a shared 2-core machine: one thread is several times faster than two
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@dataclass
+class FakeVideo:
+    """The fields of lfo.data.reacher_videos.Video that reward learning reads."""
+
+    frames: np.ndarray
+    labels: np.ndarray
+    goal_sequence: tuple
+    colors: tuple = (10, 11)
+    states: np.ndarray = field(default_factory=lambda: np.zeros((1, 12), np.float32))
+    actions: np.ndarray = field(default_factory=lambda: np.zeros((1, 2), np.float32))
+    task_id: int = 0
+
+
+def moving_square_video(rng: np.random.Generator, lengths=(60, 60), colors=(10, 11)) -> FakeVideo:
+    """Subtask 0: a red square slides left to right; subtask 1: a blue square slides top to bottom."""
+    frames, labels = [], []
+    for k, (length, color) in enumerate(zip(lengths, colors)):
+        offset = rng.integers(0, 8)
+        for t in range(length):
+            frame = np.zeros((64, 64, 3), np.uint8)
+            p = int(4 + (52 - offset) * t / (length - 1)) + offset // 2
+            q = int(rng.integers(10, 40))
+            if k == 0:
+                frame[q : q + 12, p : p + 8, 0] = 255
+            else:
+                frame[p : p + 8, q : q + 12, 2] = 255
+            frames.append(frame)
+            labels.append(color)
+    n = len(frames)
+    return FakeVideo(np.stack(frames), np.array(labels), tuple(colors),
+                     states=np.zeros((n, 12), np.float32), actions=np.zeros((n, 2), np.float32))
+
+
+# ---- g and the reward module -----------------------------------------------------------------------
+def test_time_order_net_shapes_and_frame_conversion():
+    net = TimeOrderNet()
+    frames = torch.randint(0, 256, (5, 64, 64, 3), dtype=torch.uint8)
+    x = frames_to_input(frames, "cpu")
+    assert x.shape == (5, 3, 64, 64) and 0.0 <= x.min() and x.max() <= 1.0
+    assert torch.allclose(x[1, 2], frames[1, :, :, 2].float() / 255)
+    assert net(x, x.flip(0)).shape == (5,)
+    assert net.embed(x).shape == (5, 32)
+    with pytest.raises(ValueError, match="H, W, 3"):
+        frames_to_input(torch.zeros(2, 3, 64, 64, dtype=torch.uint8), "cpu")
+
+
+def test_learned_reward_is_the_difference_of_g_along_the_sequence():
+    reward = LearnedReward(TimeOrderNet(), scale=2.0)
+    frames = torch.randint(0, 256, (2, 6, 64, 64, 3), dtype=torch.uint8)
+    rewards = reward(frames)
+    assert rewards.shape == (2, 5)
+    # R_t = g(o_0, o_{t+1}) - g(o_0, o_t)
+    anchors = reward.embed_frames(frames[:, 0])
+    g3 = reward.progress(anchors, frames[:, 3])
+    g4 = reward.progress(anchors, frames[:, 4])
+    assert torch.allclose(rewards[:, 3], g4 - g3, atol=1e-5)
+    assert torch.allclose(reward.cumulative_reward(frames)[:, 1:].diff(dim=1), rewards[:, 1:], atol=1e-5)
+    assert not reward.training and not any(p.requires_grad for p in reward.parameters())
+    reward.train()
+    assert not reward.net.training  # stays in inference mode: BatchNorm uses running statistics
+
+
+def _datamodule(videos, **kwargs) -> RewardClipDataModule:
+    defaults = dict(videos=videos, n_subtasks=2, min_clip_length=33, train_pairs_per_epoch=320, val_pairs=64,
+                    batch_size=32, seed=0)
+    return RewardClipDataModule(**{**defaults, **kwargs})
+
+
+def test_g_learns_the_order_of_a_synthetic_monotone_sequence(tmp_path):
+    rng = np.random.default_rng(0)
+    videos = [moving_square_video(rng) for _ in range(10)]
+    L.seed_everything(0)
+    datamodule = _datamodule(videos)
+    module = RewardPairwiseModule(n_subtasks=2)
+    trainer = L.Trainer(max_steps=120, accelerator="cpu", logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, default_root_dir=tmp_path)
+    trainer.fit(module, datamodule=datamodule)
+    trainer.validate(module, datamodule=datamodule, verbose=False)
+    metrics = trainer.callback_metrics
+    assert metrics["val/pair_acc"] > 0.9
+    assert metrics["val/spearman_own"] > 0.9
+    assert "val/spearman_other" in metrics and "val/spearman_own_subtask_1" in metrics
+    # the module kept the task for the RL side, and a reward copy works on frames
+    assert module.task_info["subtask_colors"] == [10, 11]
+    segment = videos[datamodule.val_videos[0]]
+    rewards = module.reward(0)(torch.from_numpy(segment.frames[:60])[None])
+    assert rewards.sum() > 0
+
+
+def test_untrained_g_does_not_order_the_sequence():
+    # the metric above can fail: a random g gives no consistent order on held-out segments
+    rng = np.random.default_rng(1)
+    videos = [moving_square_video(rng) for _ in range(10)]
+    datamodule = _datamodule(videos)
+    datamodule.setup()
+    module = RewardPairwiseModule(n_subtasks=2).eval()
+    values = []
+    with torch.no_grad():
+        for segment in C.SegmentDataset([v.frames for v in videos], datamodule.quality_segments):
+            module._segment_quality(segment)
+    values = module._quality["own"][0] + module._quality["own"][1]
+    assert abs(np.mean(values)) < 0.9
+
+
+def test_checkpoint_keeps_task_and_loads_weights_only(tmp_path):
+    rng = np.random.default_rng(2)
+    videos = [moving_square_video(rng) for _ in range(6)]
+    trainer = L.Trainer(max_steps=2, accelerator="cpu", logger=False, enable_progress_bar=False,
+                        enable_model_summary=False, default_root_dir=tmp_path, limit_val_batches=1)
+    module = RewardPairwiseModule(n_subtasks=2)
+    trainer.fit(module, datamodule=_datamodule(videos))
+    path = tmp_path / "reward.ckpt"
+    trainer.save_checkpoint(path)
+    loaded = RewardPairwiseModule.load_from_checkpoint(path, weights_only=True)
+    assert loaded.task_info["subtask_colors"] == [10, 11]
+    assert torch.equal(loaded.task_info["demo_labels"], torch.as_tensor(videos[0].labels))
+    for a, b in zip(module.parameters(), loaded.parameters()):
+        assert torch.equal(a, b)
+
+
+def test_subtask_count_mismatch_is_a_clear_error(tmp_path):
+    rng = np.random.default_rng(3)
+    videos = [moving_square_video(rng) for _ in range(6)]
+    trainer = L.Trainer(max_steps=1, accelerator="cpu", logger=False, enable_progress_bar=False,
+                        enable_model_summary=False, default_root_dir=tmp_path)
+    with pytest.raises(ValueError, match="n_subtasks=3"):
+        trainer.fit(RewardPairwiseModule(n_subtasks=3), datamodule=_datamodule(videos))
+    with pytest.raises(ValueError, match="subtask 2 not in this reward model"):
+        RewardPairwiseModule(n_subtasks=2).reward(2)
+
+
+# ---- clips -------------------------------------------------------------------------------------------
+def test_true_ranges_and_snippet_clips():
+    assert C.true_ranges(np.array([0, 1, 1, 0, 1], bool)) == [(1, 3), (4, 5)]
+    assert C.true_ranges(np.zeros(3, bool)) == []
+    # snippets 16 frames every 8: snippets 0,1 -> subtask 0 (frames 0..23), 3 -> subtask 1 (24..39), 2 -> none
+    clips = C.snippet_clips(7, np.array([0, 0, -1, 1]), n_frames=40, n_subtasks=2)
+    assert clips == [C.Clip(7, 0, 0, 24), C.Clip(7, 1, 24, 40)]
+
+
+def test_clip_sources_and_short_clips_dropped():
+    rng = np.random.default_rng(4)
+    videos = [moving_square_video(rng, lengths=(60, 30)) for _ in range(3)]
+    gt = C.gt_clips(videos, [0, 1], subtask_colors=[10, 11])
+    assert [(c.video, c.subtask, c.start, c.end) for c in gt[:2]] == [(0, 0, 0, 60), (0, 1, 60, 90)]
+    kept = C.drop_short(gt, 33)  # the 30-frame clips go
+    assert {c.subtask for c in kept} == {0}
+    whole = C.unsegmented_clips(videos, [2], n_subtasks=2)
+    assert whole == [C.Clip(2, 0, 0, 90), C.Clip(2, 1, 0, 90)]
+
+
+def test_split_is_by_video_and_keeps_the_demo_in_training():
+    rng = np.random.default_rng(0)
+    train, val = C.split_videos(range(10), 0.2, rng, keep_in_train=[3])
+    assert len(val) == 2 and 3 in train and not set(train) & set(val)
+    assert sorted(train + val) == list(range(10))
+
+
+def test_pairs_are_distinct_frames_of_one_clip_labelled_by_order():
+    frames = [np.arange(100, dtype=np.uint8)[:, None, None, None].repeat(2, 1).repeat(2, 2).repeat(3, 3)]
+    grouped = [[C.Clip(0, 0, 10, 50)], [C.Clip(0, 1, 60, 100)]]
+    dataset = C.FramePairDataset(frames, grouped, length=200, seed=0)
+    for i in range(200):
+        item = dataset[i]
+        assert item["frames"].shape == (2, 2, 2, 2, 3)
+        for k, (low, high) in enumerate([(10, 50), (60, 100)]):
+            t, t_other = int(item["frames"][k, 0, 0, 0, 0]), int(item["frames"][k, 1, 0, 0, 0])
+            assert low <= t < high and low <= t_other < high and t != t_other
+            assert item["label"][k] == float(t < t_other)
+    assert torch.equal(dataset[5]["frames"], dataset[5]["frames"])  # an index is a reproducible draw
+    labels = torch.stack([dataset[i]["label"] for i in range(200)])
+    assert 0.3 < labels.mean() < 0.7
+
+
+def test_spearman():
+    assert C.spearman(torch.arange(10.0)).item() == pytest.approx(1.0)
+    assert C.spearman(-torch.arange(10.0) ** 2).item() == pytest.approx(-1.0)
+
+
+def test_too_few_clips_is_a_clear_error_before_training():
+    rng = np.random.default_rng(5)
+    videos = [moving_square_video(rng, lengths=(60, 20)) for _ in range(6)]
+    with pytest.raises(ValueError, match=r"subtask\(s\) \[1\] have \[0\] usable clips"):
+        _datamodule(videos).setup()
+    with pytest.raises(ValueError, match="min_clips=2"):
+        _datamodule(videos, clip_source="single_demo", min_clips=2).setup()
+
+
+def test_datamodule_sources_and_bad_config():
+    rng = np.random.default_rng(6)
+    videos = [moving_square_video(rng) for _ in range(10)]
+    single = _datamodule(videos, clip_source="single_demo", demo_index=4)
+    single.setup()
+    assert all(c.video == 4 for group in single.train_clips for c in group)
+    assert len(single.val_dataloader()) == 1  # only the held-out segments
+    whole = _datamodule(videos, clip_source="unsegmented")
+    whole.setup()
+    assert all(c.length == 120 for group in whole.train_clips for c in group)
+    gt = _datamodule(videos)
+    gt.setup()
+    batch = next(iter(gt.train_dataloader()))
+    assert batch["frames"].shape == (32, 2, 2, 64, 64, 3) and batch["frames"].dtype == torch.uint8
+    assert not set(gt.train_videos) & set(gt.val_videos)
+    assert {c.video for c in gt.quality_segments} <= set(gt.val_videos)
+    with pytest.raises(ValueError, match="clip_source"):
+        _datamodule(videos, clip_source="oracle")
+    with pytest.raises(ValueError, match="localizer_ckpt"):
+        _datamodule(videos, clip_source="localizer")
+    with pytest.raises(ValueError, match="n_subtasks=3"):
+        _datamodule(videos, n_subtasks=3).setup()

@@ -1,0 +1,247 @@
+"""RL on learned rewards: the wrappers, PPO, the PPOEvaluation callback, chained execution."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+from gymnasium.wrappers import TimeLimit
+from stable_baselines3.common.env_checker import check_env
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from lfo.callbacks.ppo_evaluation import PPOEvaluation
+from lfo.data.reward_datamodule import RewardClipDataModule
+from lfo.envs.colors import color_rgb
+from lfo.envs.experts import ReachingExpert
+from lfo.envs.reacher import MultiReacherEnv
+from lfo.models.components.reward_net import LearnedReward, TimeOrderNet
+from lfo.models.reward_module import RewardPairwiseModule
+from lfo.rl.chain import SubtaskPolicy, run_chained
+from lfo.rl.ppo import (PPOSettings, observations_from_states, subtask_env_factory, subtask_target,
+                        train_ppo)
+from lfo.rl.wrappers import LearnedRewardVecEnv, LearnedRewardWrapper, RenderFrame
+
+COLORS = (10, 11)
+TASK = {"task_colors": list(COLORS), "subtask_colors": [11, 10], "n_joints": 2}
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    # tiny networks on a shared 2-core machine: one thread is several times faster than two
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@dataclass
+class RecordedVideo:
+    """What lfo.data.reacher_videos.Video holds, recorded from the scripted expert."""
+
+    frames: np.ndarray
+    labels: np.ndarray
+    states: np.ndarray
+    actions: np.ndarray
+    goal_sequence: tuple
+    colors: tuple = COLORS
+    task_id: int = 0
+
+
+def record_expert(order: tuple[int, int], seed: int) -> RecordedVideo:
+    """The expert reaching the task's targets in ``order`` (target indices); labels = goal colour ids."""
+    env = MultiReacherEnv(n_targets=2, colors=[color_rgb(c) for c in COLORS], goal_sequence=order)
+    expert = ReachingExpert()
+    obs, info = env.reset(seed=seed, options={"min_start_distance": 0.1})
+    frames, labels, states, actions = [env.render()], [COLORS[info["target"]]], [env.get_state()], []
+    for _ in range(400):
+        action = expert(obs)
+        obs, _, terminated, _, info = env.step(action)
+        actions.append(action)
+        if terminated:
+            break
+        frames.append(env.render())
+        labels.append(COLORS[info["target"]])
+        states.append(env.get_state())
+    env.close()
+    assert terminated, "the expert should finish a two-target task in 400 steps"
+    return RecordedVideo(np.stack(frames), np.array(labels), np.stack(states), np.stack(actions),
+                         tuple(COLORS[i] for i in order))
+
+
+@pytest.fixture(scope="module")
+def expert_videos() -> list[RecordedVideo]:
+    return [record_expert((0, 1) if i % 2 else (1, 0), seed=i) for i in range(10)]
+
+
+def _random_reward() -> LearnedReward:
+    torch.manual_seed(0)
+    return LearnedReward(TimeOrderNet())
+
+
+def _subtask_env(render_mode="rgb_array", max_steps=30):
+    env = MultiReacherEnv(n_targets=2, colors=[color_rgb(c) for c in COLORS], goal_sequence=(0,),
+                          render_mode=render_mode)
+    return TimeLimit(env, max_steps)
+
+
+# ---- wrappers ---------------------------------------------------------------------------------------
+def test_learned_reward_wrapper_passes_check_env():
+    env = LearnedRewardWrapper(_subtask_env(), _random_reward())
+    # the render check closes the env and SB3 then resets it again, which MultiReacherEnv refuses;
+    # rendering is exercised on every step of the wrapper anyway
+    check_env(env, skip_render_check=True)
+    env.close()
+
+
+def test_wrapper_refuses_an_env_without_frames():
+    with pytest.raises(ValueError, match="rgb_array"):
+        LearnedRewardWrapper(_subtask_env(render_mode=None), _random_reward())
+
+
+def test_vector_reward_is_batched_and_matches_the_single_env_wrapper():
+    reward = _random_reward()
+    n_envs, steps = 2, 30  # the 30-step limit ends both episodes on the last step
+    venv = LearnedRewardVecEnv(DummyVecEnv([lambda: RenderFrame(_subtask_env()) for _ in range(n_envs)]), reward)
+    venv.seed(7)
+    singles = [LearnedRewardWrapper(_subtask_env(), reward) for _ in range(n_envs)]
+    for i, env in enumerate(singles):
+        env.reset(seed=7 + i)
+    venv.reset()
+    rng = np.random.default_rng(0)
+    for step in range(steps):
+        actions = rng.uniform(-1, 1, size=(n_envs, 2)).astype(np.float32)
+        _, rewards, dones, infos = venv.step(actions)
+        for i, env in enumerate(singles):
+            _, reward_i, terminated, truncated, info_i = env.step(actions[i])
+            assert rewards[i] == pytest.approx(reward_i, abs=1e-5)
+            assert infos[i]["true_reward"] == pytest.approx(info_i["true_reward"])
+            assert "frame" not in infos[i]
+            assert dones[i] == (terminated or truncated) == (step == steps - 1)
+            if dones[i]:
+                assert infos[i]["episode_true_return"] == pytest.approx(info_i["episode_true_return"])
+    # after the auto-reset every env's anchor is the new episode's first frame
+    first_frames = np.stack(venv.env_method("render"))
+    assert torch.allclose(venv.tracker.anchors, reward.embed_frames(first_frames), atol=1e-5)
+    venv.close()
+
+
+# ---- PPO pieces ---------------------------------------------------------------------------------------
+def test_observations_from_states_match_the_env():
+    env = MultiReacherEnv(n_targets=2, goal_sequence=(1,))
+    obs, _ = env.reset(seed=3)
+    for _ in range(5):
+        obs, *_ = env.step(env.action_space.sample())
+    assert np.allclose(observations_from_states(env.get_state()[None], target=1)[0], obs, atol=1e-5)
+    env.close()
+
+
+def test_subtask_not_in_task_and_bad_settings_are_clear_errors():
+    assert subtask_target(TASK, 0) == 1 and subtask_target(TASK, 1) == 0
+    with pytest.raises(ValueError, match="subtask 2 is not in the task"):
+        subtask_env_factory(TASK, 2)
+    with pytest.raises(ValueError, match="unknown PPO setting"):
+        PPOSettings.from_dict({"n_step": 10})
+    with pytest.raises(ValueError, match="not divisible"):
+        _ = PPOSettings(n_steps=100, n_minibatches=32).batch_size
+    with pytest.raises(ValueError, match="subtask 5"):
+        PPOEvaluation(subtasks=[5]).on_fit_start(None, type("M", (), {"task_info": TASK})())
+
+
+def test_tiny_ppo_learned_and_true_reward_leave_no_sb3_temp_folders(tmp_path):
+    before = {p for p in os.listdir(tempfile.gettempdir()) if p.startswith("SB3-")}
+    settings = PPOSettings(total_timesteps=128, n_steps=64, n_minibatches=4, n_epochs=1, n_envs=2,
+                           eval_episodes=3, max_episode_steps=20, curve_every=64, curve_episodes=2)
+    make_env = subtask_env_factory(TASK, 0, settings.max_episode_steps)
+    learned = train_ppo(settings, make_env, _random_reward(), output_dir=tmp_path / "learned")
+    true = train_ppo(settings, make_env, None, output_dir=None)
+    for run in (learned, true):
+        assert run.model.num_timesteps == 128
+        assert run.evaluation["episodes"] == 3 and 0.0 <= run.evaluation["success_rate"] <= 1.0
+    assert (tmp_path / "learned" / "curve.csv").read_text().startswith("steps,")
+    progress = (tmp_path / "learned" / "progress.csv").read_text()
+    assert "rollout/ep_rew_mean" in progress and "rollout/ep_true_rew_mean" in progress
+    assert "eval_success_rate" in learned.curve[-1]
+    after = {p for p in os.listdir(tempfile.gettempdir()) if p.startswith("SB3-")}
+    assert after == before
+
+
+# ---- chained execution -------------------------------------------------------------------------------
+class RecordingExpert:
+    """SB3-style predict() around the scripted expert; counts its calls."""
+
+    def __init__(self):
+        self.expert, self.calls = ReachingExpert(), 0
+
+    def predict(self, obs, deterministic=True):
+        self.calls += 1
+        return np.stack([self.expert(o) for o in obs]), None
+
+
+class StandStill(RecordingExpert):
+    def predict(self, obs, deterministic=True):
+        self.calls += 1
+        return np.zeros((len(obs), 2), np.float32), None
+
+
+def test_chained_execution_switches_policy_when_a_subtask_completes():
+    policies = [SubtaskPolicy(RecordingExpert()), SubtaskPolicy(RecordingExpert())]
+    result = run_chained(policies, TASK, n_trials=3, seed=0, max_steps_per_subtask=150, record=True)
+    assert result["success_rate"] == 1.0 and result["subtask_reached"] == [1.0, 1.0]
+    for used in result["trials"]:
+        switch = used.index(1)
+        assert switch > 0 and set(used[:switch]) == {0} and set(used[switch:]) == {1}
+    assert policies[0].model.calls > 0 and policies[1].model.calls > 0
+    # a second policy that never reaches its target: the first subtask still completes, the task fails
+    stuck = run_chained([SubtaskPolicy(RecordingExpert()), SubtaskPolicy(StandStill())], TASK, n_trials=2,
+                        seed=0, max_steps_per_subtask=150)
+    assert stuck["success_rate"] == 0.0 and stuck["subtask_reached"][0] == 1.0
+    with pytest.raises(ValueError, match="2 subtasks"):
+        run_chained(policies[:1], TASK, n_trials=1, seed=0)
+
+
+# ---- learned reward on the reacher and the callback ---------------------------------------------------
+def _fit_reward(videos, tmp_path, max_steps, callbacks=()) -> tuple[RewardPairwiseModule, L.Trainer]:
+    L.seed_everything(0)
+    datamodule = RewardClipDataModule(videos=videos, n_subtasks=2, train_pairs_per_epoch=32 * max_steps,
+                                      val_pairs=64, batch_size=32, seed=0)
+    module = RewardPairwiseModule(n_subtasks=2)
+    trainer = L.Trainer(max_steps=max_steps, accelerator="cpu", logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, default_root_dir=tmp_path,
+                        callbacks=list(callbacks), num_sanity_val_steps=0)
+    trainer.fit(module, datamodule=datamodule)
+    return module, trainer
+
+
+def test_reward_sign_approaching_and_leaving_the_subtask_target(expert_videos, tmp_path):
+    """The sign of R_t along a two-step execution g was trained on (how well g generalises to new
+    executions is what val/spearman_own measures, on held-out videos)."""
+    module, trainer = _fit_reward(expert_videos, tmp_path, max_steps=150)
+    signs = []
+    for v in trainer.datamodule.train_videos[:4]:
+        video = expert_videos[v]
+        first_color = video.goal_sequence[0]
+        switch = int(np.flatnonzero(video.labels != first_color)[0])
+        rewards = module.reward(TASK["subtask_colors"].index(first_color))(torch.from_numpy(video.frames)[None])[0]
+        # towards the first goal: positive; away from it, towards the second goal: negative
+        signs.append((rewards[: switch - 1].sum().item() > 0, rewards[switch:].sum().item() < 0))
+    assert all(approach and leave for approach, leave in signs), signs
+
+
+def test_tiny_ppo_runs_through_the_callback(expert_videos, tmp_path):
+    callback = PPOEvaluation(
+        ppo={"total_timesteps": 64, "n_steps": 32, "n_minibatches": 2, "n_epochs": 1, "eval_episodes": 2,
+             "max_episode_steps": 16, "bc_epochs": 1},
+        gt_reward=True, behavior_cloning=True, chain_trials=2,
+    )
+    _, trainer = _fit_reward(expert_videos[:6], tmp_path, max_steps=2, callbacks=[callback])
+    metrics = trainer.callback_metrics
+    for key in ["ppo/success_rate", "ppo/true_return", "ppo/success_rate_subtask_1", "ppo_gt/success_rate",
+                "ppo/whole_task_success"]:
+        assert key in metrics, key
+    assert (tmp_path / "ppo" / "final" / "results.json").is_file()
+    assert (tmp_path / "ppo" / "final" / "ppo_subtask_0" / "progress.csv").is_file()
