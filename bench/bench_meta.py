@@ -2,9 +2,10 @@
 
     .venv/bin/python bench/bench_meta.py [--episodes 4] [--snippets 25] [--iters 5] [--device cpu]
 
-For MAML second order, MAML first order and Reptile (meta-batch `--episodes`, `--snippets` demo and
+For MAML second order, MAML first order, MAML adapting the head only, and Reptile (meta-batch `--episodes`, `--snippets` demo and
 target snippets each, the paper's 3D CNN), one meta-iteration = `training_step` + backward + Adam
-step, exactly what the Trainer runs. FLOPs are counted by `torch.utils.flop_counter` (matmuls and
+step, exactly what the Trainer runs; one evaluation pair = adapting on one demo and labelling
+one target, what validation and the test protocol pay per pair. FLOPs are counted by `torch.utils.flop_counter` (matmuls and
 convolutions, double-backward included), so FLOP/s compare how well each loop uses the machine
 with a plain forward and a forward+backward of the same network on all the episodes' snippets in
 one batch. Prints a markdown table and writes it as JSON with `--json`.
@@ -25,7 +26,10 @@ from lfo.models.meta_localizer_module import MetaLocalizer
 SETTINGS = {
     "maml, 2nd order": dict(algorithm="maml", first_order=False),
     "maml, 1st order": dict(algorithm="maml", first_order=True),
-    "reptile": dict(algorithm="reptile"),
+    "maml, 2nd order, head only": dict(algorithm="maml", first_order=False, inner_params="head"),
+    "reptile (5 steps on demo+target; eval 10 on demo)": dict(
+        algorithm="reptile", inner_lr=0.01, inner_steps=5, eval_inner_steps=10
+    ),
 }
 
 
@@ -55,19 +59,28 @@ def _sync(device):
 
 
 def _time(fn, iters, device):
+    """(wall seconds, process CPU seconds) per call. CPU seconds (all threads) are the robust
+    figure on a shared machine: other processes stretch the wall time, not our CPU time."""
     fn()  # warm-up (allocator, kernels)
     _sync(device)
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     for _ in range(iters):
         fn()
     _sync(device)
-    return (time.perf_counter() - start) / iters
+    return (time.perf_counter() - start) / iters, (time.process_time() - start_cpu) / iters
 
 
 def _flops(fn):
     with FlopCounterMode(display=False) as counter:
         fn()
     return counter.get_total_flops()
+
+
+def _row(what, fn, iters, device):
+    wall, cpu = _time(fn, iters, device)
+    flops = _flops(fn)
+    return {"what": what, "s": wall, "cpu_s": cpu, "it_per_s": 1 / wall, "flops": flops,
+            "gflop_per_s": flops / wall / 1e9, "gflop_per_cpu_s": flops / cpu / 1e9}
 
 
 def main():
@@ -85,7 +98,8 @@ def main():
     rows = []
 
     for name, setting in SETTINGS.items():
-        module = MetaLocalizer(net={"name": "cnn3d", "n_way": 2}, inner_steps=args.inner_steps, **setting).to(device)
+        setting = {"inner_steps": args.inner_steps, **setting}
+        module = MetaLocalizer(net={"name": "cnn3d", "n_way": 2}, **setting).to(device)
         optimizer = module.configure_optimizers()
 
         def meta_iteration():
@@ -94,9 +108,12 @@ def main():
             optimizer.step()
 
         module.log = lambda *a, **k: None  # no Trainer attached: logging is a no-op here
-        seconds = _time(meta_iteration, args.iters, device)
-        flops = _flops(meta_iteration)
-        rows.append({"what": f"meta-iteration, {name}", "s": seconds, "it_per_s": 1 / seconds, "flops": flops})
+        rows.append(_row(f"meta-iteration, {name}", meta_iteration, args.iters, device))
+
+        def evaluate_episode():  # what validation/test pay per (demo, target) pair
+            module.localize(batch["support_x"][0], batch["support_y"][0], batch["query_x"][0])
+
+        rows.append(_row(f"evaluation pair, {name}", evaluate_episode, args.iters, device))
 
     net = module.net
     all_snippets = torch.cat([batch["support_x"].flatten(0, 1), batch["query_x"].flatten(0, 1)])
@@ -110,20 +127,19 @@ def main():
         net(all_snippets).logsumexp(-1).sum().backward()
 
     for name, fn in (("forward", forward), ("forward+backward", forward_backward)):
-        seconds = _time(fn, args.iters, device)
-        rows.append(
-            {"what": f"plain {name}, {len(all_snippets)} snippets", "s": seconds, "it_per_s": 1 / seconds, "flops": _flops(fn)}
-        )
+        rows.append(_row(f"plain {name}, {len(all_snippets)} snippets (one batch)", fn, args.iters, device))
 
     machine = f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}"
     if device.type == "cuda":
         machine = torch.cuda.get_device_name(device)
     print(f"\n{machine}; meta-batch {args.episodes}, {args.snippets}+{args.snippets} snippets, {args.inner_steps} inner steps\n")
-    print("| what | s / iteration | iterations / s | GFLOP / iteration | GFLOP/s |")
-    print("|---|---|---|---|---|")
-    for row in rows:
-        row["gflop_per_s"] = row["flops"] / row["s"] / 1e9
-        print(f"| {row['what']} | {row['s']:.3f} | {row['it_per_s']:.2f} | {row['flops'] / 1e9:.2f} | {row['gflop_per_s']:.1f} |")
+    print("| what | wall s / it | it / s | CPU s / it | GFLOP / it | GFLOP/s (wall) | GFLOP per CPU s |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(
+            f"| {r['what']} | {r['s']:.3f} | {r['it_per_s']:.2f} | {r['cpu_s']:.3f} | {r['flops'] / 1e9:.2f} "
+            f"| {r['gflop_per_s']:.1f} | {r['gflop_per_cpu_s']:.1f} |"
+        )
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"machine": machine, "args": vars(args), "rows": rows}, f, indent=2)

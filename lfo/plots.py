@@ -4,10 +4,12 @@
   the target's prediction), one colour per episode-local label; grey for "none of the above" (-1).
 - `cumulative_reward_figure`: the running sum of one or more per-step reward series along one
   execution, with the ground-truth subtask of each step shaded behind, as in the paper's Fig. 4.
-- `save_figure`: PNG written to a temporary name then renamed (no half-written images), figure closed.
+- `save_figure`: PNG written to a temporary name then renamed (no half-written images).
 
-Matplotlib runs on the non-interactive Agg backend: these are called from training callbacks and
-command-line tools on machines without a display.
+Figures are plain ``matplotlib.figure.Figure`` objects drawn by the Agg canvas, never through
+pyplot: no display is needed (training callbacks, command-line tools, clusters), no global backend
+is switched (a notebook keeps its inline backend and shows the returned figure), and nothing stays
+registered in pyplot's figure manager.
 """
 
 from __future__ import annotations
@@ -18,18 +20,15 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import matplotlib
+import numpy as np
+import torch
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import ListedColormap, to_rgb
+from matplotlib.figure import Figure
+from matplotlib.patches import Patch
+from matplotlib.ticker import MaxNLocator
 
-matplotlib.use("Agg")
-
-import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first)
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from matplotlib.colors import ListedColormap, to_rgb  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-from matplotlib.patches import Patch  # noqa: E402
-from matplotlib.ticker import MaxNLocator  # noqa: E402
-
-from lfo.metrics import segments_from_labels  # noqa: E402
+from lfo.metrics import segments_from_labels
 
 NONE_LABEL = -1
 NONE_COLOR = (0.6, 0.6, 0.6)
@@ -52,7 +51,7 @@ def _as_labels(labels, name: str) -> np.ndarray:
 
 def default_label_colors(n_labels: int) -> list[tuple[float, float, float]]:
     """Distinct colours for labels 0..n-1 (tab10, then tab20 beyond ten labels)."""
-    palette = plt.get_cmap("tab10" if n_labels <= 10 else "tab20")
+    palette = matplotlib.colormaps["tab10" if n_labels <= 10 else "tab20"]
     return [tuple(palette(i % palette.N)[:3]) for i in range(n_labels)]
 
 
@@ -99,7 +98,8 @@ def barcode_figure(
         rows[-1] = (f"target: prediction (acc {accuracy:.2f})", pred)
 
     height = 0.6 + 0.6 * len(rows)
-    fig, axes = plt.subplots(len(rows), 1, figsize=(8, height), squeeze=False, layout="constrained")
+    fig = _agg_figure(figsize=(8, height), layout="constrained")
+    axes = fig.subplots(len(rows), 1, squeeze=False)
     target_length = max(len(pred), 1)
     for ax, (row_name, labels) in zip(axes[:, 0], rows):
         strip = (labels + 1)[None, :] if labels.size else np.zeros((1, 1), dtype=np.int64)
@@ -139,7 +139,8 @@ def cumulative_reward_figure(
     """
     if not rewards:
         raise ValueError("cumulative_reward_figure needs at least one reward series")
-    fig, ax = plt.subplots(figsize=(7, 3.5))
+    fig = _agg_figure(figsize=(7, 3.5))
+    ax = fig.subplots()
     length = 0
     for name, series in rewards.items():
         values = series.detach().cpu().numpy() if isinstance(series, torch.Tensor) else np.asarray(series)
@@ -172,8 +173,14 @@ def cumulative_reward_figure(
     return fig
 
 
+def _agg_figure(**kwargs) -> Figure:
+    fig = Figure(**kwargs)
+    FigureCanvasAgg(fig)
+    return fig
+
+
 def save_figure(fig: Figure, path: str | Path, dpi: int = 100) -> Path:
-    """Write `fig` as PNG to `path` (atomically: temporary name, then rename) and close it."""
+    """Write `fig` as PNG to `path` (atomically: temporary name, then rename)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
@@ -184,6 +191,4 @@ def save_figure(fig: Figure, path: str | Path, dpi: int = 100) -> Path:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    finally:
-        plt.close(fig)
     return path

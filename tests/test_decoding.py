@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from lfo.decoding import (
+    HoldOutClassDataset,
     decode,
     hold_out_class,
     median_filter_probs,
@@ -135,3 +136,16 @@ def test_hold_out_class_removes_it_from_the_demo_and_marks_it_none_in_the_target
     assert episode["query_y"].tolist() == [2, 2, 0, 1, 1]  # the input is left as it was
     with pytest.raises(ValueError, match="held_out"):
         hold_out_class(episode, held_out=3)
+
+
+def test_hold_out_class_dataset_cycles_through_the_classes():
+    episode = {
+        "support_x": torch.zeros(4, 1),
+        "support_y": torch.tensor([0, 0, 1, 1]),
+        "query_x": torch.zeros(3, 1),
+        "query_y": torch.tensor([0, 1, 1]),
+        "n_way": 2,
+    }
+    dataset = HoldOutClassDataset([episode] * 3)
+    assert len(dataset) == 3
+    assert [dataset[i]["query_y"].tolist() for i in range(3)] == [[-1, 1, 1], [0, -1, -1], [-1, 1, 1]]

@@ -2,7 +2,7 @@
 
 import cv2
 import lightning as L
-import matplotlib.pyplot as plt
+import matplotlib
 import numpy as np
 import pytest
 import torch
@@ -39,7 +39,6 @@ def test_barcode_rows_show_demo_truth_and_prediction_in_label_colours():
     assert demo_ax.get_xlim() == (0.0, 5.0)
     legend = [t.get_text() for t in fig.legends[0].get_texts()]
     assert legend == ["none", "orange", "green"]
-    plt.close(fig)
 
 
 def test_barcode_without_ground_truth_and_with_default_colours():
@@ -48,7 +47,6 @@ def test_barcode_without_ground_truth_and_with_default_colours():
     np.testing.assert_array_equal(_strip_values(fig.axes[1]), [3, 3, 1, 2])
     # three labels get three different colours
     assert len({tuple(c) for c in _strip_colors(fig.axes[0])}) == 3
-    plt.close(fig)
 
 
 @pytest.mark.parametrize(
@@ -66,13 +64,16 @@ def test_barcode_rejects_bad_labels(args, kwargs, message):
         plots.barcode_figure(*args, **kwargs)
 
 
-def test_save_figure_writes_a_png_and_closes_the_figure(tmp_path):
+def test_save_figure_writes_a_png_and_leaves_pyplot_alone(tmp_path):
+    import matplotlib.pyplot as plt
+
+    backend = matplotlib.get_backend()
     fig = plots.barcode_figure([0, 1], [0, 1], [1, 1])
     path = plots.save_figure(fig, tmp_path / "sub" / "barcode.png")
     image = cv2.imread(str(path))
     assert image is not None and image.ndim == 3 and image.shape[0] > 50
     assert [p.name for p in path.parent.iterdir()] == ["barcode.png"]
-    assert not plt.fignum_exists(fig.number)
+    assert plt.get_fignums() == [] and matplotlib.get_backend() == backend
 
 
 def test_save_figure_leaves_nothing_behind_on_failure(tmp_path, monkeypatch):
@@ -102,7 +103,6 @@ def test_cumulative_reward_curves_and_subtask_shading():
     np.testing.assert_allclose(spans[0].get_facecolor()[:3], to_rgb("orange"))
     legend = [t.get_text() for t in ax.get_legend().get_texts()]
     assert legend == ["learned", "ground truth", "orange", "green"]
-    plt.close(fig)
 
 
 def test_cumulative_reward_rejects_bad_series():

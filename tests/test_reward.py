@@ -234,3 +234,71 @@ def test_datamodule_sources_and_bad_config():
         _datamodule(videos, clip_source="localizer")
     with pytest.raises(ValueError, match="n_subtasks=3"):
         _datamodule(videos, n_subtasks=3).setup()
+
+
+# ---- clips from a localizer checkpoint ------------------------------------------------------------------
+def _save_module(module: L.LightningModule, path, class_path: str):
+    """A checkpoint as train.py writes it (weights, hyper-parameters, the module's class)."""
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
+                "pytorch-lightning_version": L.__version__, "lfo_module_class": class_path}, path)
+    return path
+
+
+def test_localizer_checkpoint_labels_every_target_snippet(tmp_path):
+    from lfo.data.reward_datamodule import localize_videos
+    from lfo.models.meta_localizer_module import MetaLocalizer
+
+    torch.manual_seed(0)
+    ckpt = _save_module(MetaLocalizer(net={"name": "cnn3d", "n_way": 2}, inner_steps=1), tmp_path / "loc.ckpt",
+                        "lfo.models.meta_localizer_module.MetaLocalizer")
+    rng = np.random.default_rng(7)
+    demo, target = moving_square_video(rng), moving_square_video(rng, lengths=(50, 70))
+    (labels,) = localize_videos(ckpt, demo, [target], subtask_colors=[10, 11])
+    assert labels.shape == ((120 - 16) // 8 + 1,) and set(labels.tolist()) <= {-1, 0, 1}
+
+
+def test_wrong_localizer_checkpoints_are_clear_errors_before_training(tmp_path):
+    from lfo.models.meta_localizer_module import MetaLocalizer
+
+    rng = np.random.default_rng(8)
+    videos = [moving_square_video(rng) for _ in range(6)]
+    three_steps = _save_module(MetaLocalizer(net={"name": "cnn3d", "n_way": 3}), tmp_path / "three.ckpt",
+                               "lfo.models.meta_localizer_module.MetaLocalizer")
+    reward = _save_module(RewardPairwiseModule(), tmp_path / "reward.ckpt",
+                          "lfo.models.reward_module.RewardPairwiseModule")
+    with pytest.raises(ValueError, match="a localizer for 3-step tasks, but the task has 2 subtasks"):
+        _datamodule(videos, clip_source="localizer", localizer_ckpt=str(three_steps)).setup()
+    with pytest.raises(ValueError, match="RewardPairwiseModule checkpoint, expected MetaLocalizer"):
+        _datamodule(videos, clip_source="localizer", localizer_ckpt=str(reward)).setup()
+    with pytest.raises((ValueError, FileNotFoundError), match="missing.ckpt"):
+        _datamodule(videos, clip_source="localizer", localizer_ckpt=str(tmp_path / "missing.ckpt")).setup()
+
+
+def test_localizer_source_uses_the_demo_segments_and_the_predicted_snippets(monkeypatch):
+    import lfo.data.reward_datamodule as reward_data
+
+    rng = np.random.default_rng(9)
+    videos = [moving_square_video(rng) for _ in range(10)]
+
+    def perfect_localizer(ckpt, demo, targets, subtask_colors, smoothed=False):
+        # every snippet of frames 0..63 -> subtask 0, every later one -> subtask 1
+        return [np.where(np.arange((len(v.frames) - 16) // 8 + 1) * 8 + 16 <= 64, 0, 1) for v in targets]
+
+    monkeypatch.setattr(reward_data, "localize_videos", perfect_localizer)
+    datamodule = _datamodule(videos, clip_source="localizer", localizer_ckpt="unused.ckpt", demo_index=2)
+    datamodule.setup()
+    demo_clips = [c for group in datamodule.train_clips for c in group if c.video == 2]
+    assert [(c.start, c.end) for c in demo_clips] == [(0, 60), (60, 120)]  # the demo's own segments
+    others = [c for c in datamodule.train_clips[0] if c.video != 2]
+    assert others and all((c.start, c.end) == (0, 64) for c in others)
+
+
+def test_end_of_training_writes_the_cumulative_reward_figure(tmp_path):
+    rng = np.random.default_rng(10)
+    videos = [moving_square_video(rng) for _ in range(6)]
+    trainer = L.Trainer(max_steps=2, accelerator="cpu", logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, default_root_dir=tmp_path,
+                        limit_val_batches=1)
+    trainer.fit(RewardPairwiseModule(n_subtasks=2), datamodule=_datamodule(videos))
+    png = tmp_path / "plots" / "reward_cumulative.png"
+    assert png.is_file() and png.read_bytes()[:4] == b"\x89PNG"

@@ -245,3 +245,36 @@ def test_tiny_ppo_runs_through_the_callback(expert_videos, tmp_path):
         assert key in metrics, key
     assert (tmp_path / "ppo" / "final" / "results.json").is_file()
     assert (tmp_path / "ppo" / "final" / "ppo_subtask_0" / "progress.csv").is_file()
+
+
+def test_configs_compose_and_run_reward_training_with_ppo_evaluation(expert_videos, tmp_path):
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.utils import instantiate
+
+    from lfo import runs
+
+    GlobalHydra.instance().clear()
+    root = Path(__file__).resolve().parents[1]
+    with initialize_config_dir(config_dir=str(root / "configs"), version_base="1.3"):
+        cfg = compose(config_name="train", overrides=[
+            "model=reward_pairwise", "data=reward_clips", "callbacks=[default,ppo_evaluation]",
+            f"paths.output_dir={tmp_path}", "data.batch_size=8", "data.val_pairs=16",
+            "callbacks.ppo_evaluation.ppo.total_timesteps=32", "callbacks.ppo_evaluation.ppo.n_steps=32",
+            "callbacks.ppo_evaluation.ppo.n_minibatches=2", "callbacks.ppo_evaluation.ppo.n_epochs=1",
+            "callbacks.ppo_evaluation.ppo.eval_episodes=1", "callbacks.ppo_evaluation.ppo.max_episode_steps=8",
+            "callbacks.ppo_evaluation.subtasks=[1]",
+        ])
+    datamodule = instantiate(cfg.data, videos=expert_videos[:6])
+    module = instantiate(cfg.model)
+    callbacks = runs.instantiate_group(cfg.callbacks)
+    trainer = L.Trainer(max_steps=2, limit_val_batches=1, logger=False, enable_progress_bar=False,
+                        enable_model_summary=False, default_root_dir=tmp_path,
+                        callbacks=[c for c in callbacks if not isinstance(c, L.pytorch.callbacks.ProgressBar)])
+    trainer.fit(module, datamodule=datamodule)
+    assert "ppo/success_rate_subtask_1" in trainer.callback_metrics
+    assert "ppo/success_rate_subtask_0" not in trainer.callback_metrics
+    assert list((tmp_path / "checkpoints").glob("*.ckpt"))
+    assert (tmp_path / "plots" / "reward_cumulative.png").is_file()

@@ -41,7 +41,6 @@ class PPOEvaluation(L.Callback):
         super().__init__()
         # bad settings fail here, before any training
         self.settings = PPOSettings.from_dict(dict(ppo) if ppo is not None else None)
-        _ = self.settings.batch_size
         if every_n_epochs < 0 or chain_trials < 0:
             raise ValueError(f"callbacks.ppo_evaluation: every_n_epochs and chain_trials must be >= 0, "
                              f"got {every_n_epochs}, {chain_trials}")

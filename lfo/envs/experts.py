@@ -78,12 +78,20 @@ class _InverseKinematics:
         links, tip_offset = arm_geometry(n_joints)
         self.lengths = np.array(links[:-1] + (tip_offset,))
         self.max_reach = float(self.lengths.sum())
+        self._bend_cache: dict[float, float] = {}
 
     def _chain_point(self, bend: float) -> complex:
         """Fingertip as a complex number with joint 0 at angle 0 and every distal joint at ``bend``."""
         return sum(length * np.exp(1j * bend * i) for i, length in enumerate(self.lengths))
 
     def _bend_for_reach(self, reach: float) -> float:
+        if self.n_joints == 2:  # law of cosines
+            l1, l2 = self.lengths
+            return math.acos(np.clip((reach**2 - l1**2 - l2**2) / (2 * l1 * l2), math.cos(JOINT_LIMIT), 1.0))
+        if reach in self._bend_cache:  # the goal, hence its reach, is fixed for a whole subtask
+            return self._bend_cache[reach]
+        if len(self._bend_cache) > 1024:
+            self._bend_cache.clear()
         low, high = 0.0, JOINT_LIMIT
         for _ in range(40):
             middle = 0.5 * (low + high)
@@ -91,7 +99,8 @@ class _InverseKinematics:
                 low = middle
             else:
                 high = middle
-        return 0.5 * (low + high)
+        self._bend_cache[reach] = 0.5 * (low + high)
+        return self._bend_cache[reach]
 
     def solve(self, point: np.ndarray, current: np.ndarray) -> np.ndarray:
         reach = float(np.clip(np.hypot(*point), abs(self._chain_point(JOINT_LIMIT)) + 1e-6, self.max_reach - 1e-6))

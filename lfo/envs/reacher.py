@@ -13,7 +13,9 @@ Rebuild of the original implementation's Roboschool multi-target reacher (REFERE
 - Targets: visual-only spheres (radius 0.025), one per quadrant (placement in
   :meth:`MultiReacherEnv._sample_targets`).
 - Camera: top-down, eye (0, 0, 0.3) looking at (0, 0, 0.01), field of view 80° so the whole
-  reachable disc (targets included) fills the 64×64 image; TinyRenderer, headless.
+  reachable disc (targets included) fills the 64×64 image; TinyRenderer, headless, no shadows,
+  light from above. The ground is the image background (see ``render``); the arena border at
+  ±0.3 lies outside this view.
 
 Reward (ground truth, for RL baselines): ``100 · (d_t - d_{t+1}) - 0.01 · |a|²`` with ``d`` the
 fingertip distance to the goal pursued during the step (on the step that completes a subtask
@@ -51,6 +53,7 @@ ARM_HEIGHT = 0.01
 JOINT_LIMIT = 3.0
 ARENA_HALF_SIZE = 0.3
 REACH = 0.21
+MAX_JOINT_SPEED = 100.0  # rad/s, pybullet's cap (also the URDF's velocity limit)
 TARGET_MIN_RADIUS = REACH / 1.3
 CAMERA_EYE = (0.0, 0.0, 0.3)
 CAMERA_TARGET = (0.0, 0.0, 0.01)
@@ -58,7 +61,7 @@ CAMERA_FOV_DEG = 80.0
 DENSITY = 1000.0  # kg/m³, MuJoCo's default, as in the original MJCF
 ARM_RGBA = (0.0, 0.4, 0.6, 1.0)
 FINGERTIP_RGBA = (0.0, 0.8, 0.6, 1.0)
-GROUND_RGBA = (0.9, 0.9, 0.9, 1.0)
+GROUND_RGB = (229, 229, 229)  # the original's ground, rgba 0.9 0.9 0.9, as TinyRenderer lit it
 BORDER_RGBA = (0.9, 0.4, 0.6, 1.0)
 
 
@@ -78,6 +81,11 @@ def fingertip_position(joint_angles: np.ndarray, n_joints: int) -> np.ndarray:
     lengths = np.array(links[:-1] + (tip_offset,))
     absolute = np.cumsum(joint_angles)
     return np.array([np.sum(lengths * np.cos(absolute)), np.sum(lengths * np.sin(absolute))])
+
+
+def state_dim(n_joints: int, n_targets: int) -> int:
+    """Length of :meth:`MultiReacherEnv.get_state`."""
+    return 2 * n_joints + 2 + 2 * n_targets
 
 
 def link_mass_properties(n_joints: int) -> tuple[list[tuple[float, float, float]], float]:
@@ -119,7 +127,7 @@ def _arm_urdf(n_joints: int) -> str:
             f"<collision>{geometry}</collision></link>"
         )
         kind = "continuous" if i == 0 else "revolute"
-        limit = "" if i == 0 else f'<limit lower="{-JOINT_LIMIT}" upper="{JOINT_LIMIT}" effort="1" velocity="100"/>'
+        limit = "" if i == 0 else f'<limit lower="{-JOINT_LIMIT}" upper="{JOINT_LIMIT}" effort="1" velocity="{MAX_JOINT_SPEED}"/>'
         parts.append(
             f'<joint name="joint{i}" type="{kind}"><parent link="{parent}"/><child link="link{i}"/>'
             f'<origin xyz="{joint_origin}"/><axis xyz="0 0 1"/>{limit}'
@@ -194,8 +202,11 @@ class MultiReacherEnv(gym.Env):
         self._colors = self._check_colors(colors)
         self._goal_sequence = self._check_goal_sequence(goal_sequence)
 
-        obs_dim = 9 if self.n_joints == 2 else 9 + 2 * (self.n_joints - 2)
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float32)
+        # Bounds: arena, offsets across it, cos/sin, pybullet's joint-speed cap, joint angles.
+        high = [ARENA_HALF_SIZE] * 2 + [2 * ARENA_HALF_SIZE] * 2 + [1.0, 1.0, MAX_JOINT_SPEED]
+        high += [math.pi, MAX_JOINT_SPEED] * (self.n_joints - 1)
+        high = np.asarray(high, dtype=np.float32)
+        self.observation_space = spaces.Box(-high, high, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.n_joints,), dtype=np.float32)
 
         self._client = None
@@ -226,8 +237,8 @@ class MultiReacherEnv(gym.Env):
         client.setTimeStep(TIMESTEP)
         client.setPhysicsEngineParameter(numSubSteps=0)
 
-        ground = client.createVisualShape(client.GEOM_BOX, halfExtents=[1, 1, 0.005], rgbaColor=GROUND_RGBA)
-        client.createMultiBody(baseMass=0, baseVisualShapeIndex=ground, basePosition=[0, 0, -0.005])
+        # No ground body: TinyRenderer spends two thirds of a frame shading a plane that fills
+        # the image, so render() paints the background (depth = far plane) in the ground's colour.
         border_long = client.createVisualShape(
             client.GEOM_BOX, halfExtents=[ARENA_HALF_SIZE + 0.02, 0.02, 0.01], rgbaColor=BORDER_RGBA
         )
@@ -378,7 +389,8 @@ class MultiReacherEnv(gym.Env):
                math.cos(self._angles[0]), math.sin(self._angles[0]), self._velocities[0]]
         for angle, velocity in zip(self._angles[1:], self._velocities[1:]):
             obs += [angle, velocity]
-        return np.asarray(obs, dtype=np.float32)
+        obs = np.asarray(obs, dtype=np.float32)
+        return np.clip(obs, self.observation_space.low, self.observation_space.high)
 
     def _info(self, subtask_completed: bool) -> dict:
         return {
@@ -398,12 +410,12 @@ class MultiReacherEnv(gym.Env):
 
     @property
     def state_dim(self) -> int:
-        return 2 * self.n_joints + 2 + 2 * self.n_targets
+        return state_dim(self.n_joints, self.n_targets)
 
     def render(self):
         if self.render_mode is None:
             return None
-        _, _, rgba, _, _ = self._client.getCameraImage(
+        _, _, rgba, depth, _ = self._client.getCameraImage(
             self.image_size,
             self.image_size,
             viewMatrix=self._view_matrix,
@@ -413,8 +425,10 @@ class MultiReacherEnv(gym.Env):
             lightDirection=[0, 0, 1],
             flags=self._client.ER_NO_SEGMENTATION_MASK,
         )
-        rgba = np.asarray(rgba, dtype=np.uint8).reshape(self.image_size, self.image_size, 4)
-        return np.ascontiguousarray(rgba[:, :, :3])
+        shape = (self.image_size, self.image_size)
+        frame = np.array(np.asarray(rgba, dtype=np.uint8).reshape(*shape, 4)[:, :, :3])
+        frame[np.asarray(depth).reshape(shape) >= 1.0] = GROUND_RGB
+        return frame
 
     def close(self):
         if self._client is not None:

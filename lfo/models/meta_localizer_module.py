@@ -302,23 +302,25 @@ class MetaLocalizer(L.LightningModule):
         query_loss = masked_cross_entropy(probs.clamp_min(1e-12).log(), query_y)
         target = query_y.cpu().numpy()
         confidence = probs.max(dim=-1).values.cpu().numpy()
-        raw = pair_metrics(self.label(probs).cpu().numpy(), target, confidence)
+        pred = self.label(probs).cpu().numpy()
+        raw = pair_metrics(pred, target, confidence)
         smoothed = pair_metrics(self.label(probs, smoothed=True).cpu().numpy(), target, confidence)
-        return probs, query_loss, raw, smoothed
+        return probs, pred, query_loss, raw, smoothed
 
-    def validation_step(self, batch: dict, batch_idx: int) -> None:
+    def validation_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
         mious, accs, smoothed_mious, losses = [], [], [], []
         for support_x, support_y, query_x, query_y in self._episodes(batch):
-            _, query_loss, raw, smoothed = self._evaluate_episode(support_x, support_y, query_x, query_y)
+            _, _, query_loss, raw, smoothed = self._evaluate_episode(support_x, support_y, query_x, query_y)
             mious.append(raw["miou"])
             accs.append(raw["acc"])
             smoothed_mious.append(smoothed["miou"])
             losses.append(query_loss.item())
-        batch_size = len(mious)
-        self.log("val/miou", float(np.mean(mious)), prog_bar=True, batch_size=batch_size)
-        self.log("val/acc", float(np.mean(accs)), batch_size=batch_size)
-        self.log("val/miou_smoothed", float(np.mean(smoothed_mious)), batch_size=batch_size)
-        self.log("val/query_loss", float(np.mean(losses)), batch_size=batch_size)
+        # epoch means over the pairs (batch-size weighted), averaged over processes under DDP
+        options = dict(batch_size=len(mious), sync_dist=True)
+        self.log("val/miou", float(np.mean(mious)), prog_bar=True, **options)
+        self.log("val/acc", float(np.mean(accs)), **options)
+        self.log("val/miou_smoothed", float(np.mean(smoothed_mious)), **options)
+        self.log("val/query_loss", float(np.mean(losses)), **options)
 
     def _test_set_name(self, dataloader_idx: int) -> str:
         names = getattr(self.trainer.datamodule, "test_set_names", None) if self.trainer.datamodule else None
@@ -335,42 +337,35 @@ class MetaLocalizer(L.LightningModule):
         none_counts = self._none_counts.setdefault(name, np.zeros(3, dtype=np.int64))
         repeats = batch["repeat"].tolist()
         for repeat, (support_x, support_y, query_x, query_y) in zip(repeats, self._episodes(batch)):
-            probs, _, raw, smoothed = self._evaluate_episode(support_x, support_y, query_x, query_y)
+            probs, pred, _, raw, smoothed = self._evaluate_episode(support_x, support_y, query_x, query_y)
             record = dict(raw)
             record.update({f"{key}_smoothed": value for key, value in smoothed.items()})
             aggregator.add(repeat, record)
-            pred = self.label(probs).cpu().numpy()
             target = query_y.cpu().numpy()
             none_counts += temporal.none_counts(pred, target)
             self.test_predictions.setdefault(name, []).append((probs.cpu().numpy(), target))
 
     def on_test_epoch_end(self) -> None:
         for name, aggregator in self._test_aggregators.items():
-            aggregator = self._gather(aggregator)
+            rows = np.concatenate(self._from_every_process(aggregator.as_rows()))
+            aggregator = ProtocolAggregator.from_rows(rows, aggregator.names())
             for metric, (mean, std) in aggregator.compute().items():
                 key = f"test/{metric}_{name}" if name else f"test/{metric}"
                 self.log(key, mean, sync_dist=False)
                 self.log(f"{key}_std", std, sync_dist=False)
             if self.hparams.none_threshold is not None:
-                precision, recall = temporal.precision_recall(*self._gather_counts(self._none_counts[name]))
+                precision, recall = temporal.precision_recall(*np.sum(self._from_every_process(self._none_counts[name]), axis=0))
                 suffix = f"_{name}" if name else ""
                 self.log(f"test/none_precision{suffix}", precision, sync_dist=False)
                 self.log(f"test/none_recall{suffix}", recall, sync_dist=False)
 
-    def _gather(self, aggregator: ProtocolAggregator) -> ProtocolAggregator:
-        """All processes' pairs (DDP): every rank then logs the same protocol numbers."""
+    def _from_every_process(self, value) -> list:
+        """[value] of each process under DDP (so every rank logs the same protocol numbers)."""
         if self.trainer.world_size <= 1 or not torch.distributed.is_initialized():
-            return aggregator
+            return [value]
         gathered = [None] * self.trainer.world_size
-        torch.distributed.all_gather_object(gathered, aggregator.as_rows())
-        return ProtocolAggregator.from_rows(np.concatenate(gathered), aggregator.names())
-
-    def _gather_counts(self, counts: np.ndarray) -> np.ndarray:
-        if self.trainer.world_size <= 1 or not torch.distributed.is_initialized():
-            return counts
-        gathered = [None] * self.trainer.world_size
-        torch.distributed.all_gather_object(gathered, counts)
-        return np.sum(gathered, axis=0)
+        torch.distributed.all_gather_object(gathered, value)
+        return gathered
 
     def none_threshold_sweep(self, set_name: str, thresholds) -> list[dict]:
         """Precision/recall of "none" and mIoU on the last test run's pairs of `set_name`, per threshold."""

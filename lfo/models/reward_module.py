@@ -13,6 +13,10 @@ subtask k's function along held-out segments of subtask k (should be high), ``va
 = the same along the other subtasks' segments (should be low or negative); per subtask
 ``val/spearman_own_subtask_<k>``, ``val/spearman_other_subtask_<k>``. Test: the same under ``test/``.
 
+With ``figure`` the end of training writes ``<run>/plots/reward_cumulative.png`` (the paper's
+Fig. 3): the cumulative reward of every subtask's function along the first held-out two-step
+video, with the ground-truth subtask shaded (:func:`subtask_reward_curves` gives the numbers).
+
 The task the reward was learned for (target colours, the demo's subtask order, the demo's
 state-action pairs for behavioural cloning) is copied from the DataModule's ``task_info`` and kept
 in checkpoints, so a reward checkpoint alone is enough to build the RL environments.
@@ -24,6 +28,7 @@ import copy
 from pathlib import Path
 
 import lightning as L
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -45,6 +50,7 @@ class RewardPairwiseModule(L.LightningModule):
         hidden_dim: int = 32,
         reward_scale: float = 1.0,
         init_from: str | None = None,
+        figure: bool = True,
     ):
         super().__init__()
         if n_subtasks < 1:
@@ -154,8 +160,40 @@ class RewardPairwiseModule(L.LightningModule):
                     self.log(f"{prefix}/spearman_{key}_subtask_{k}", sum(values) / len(values))
         self._pair_stats, self._quality = [], {}
 
+    def on_fit_end(self) -> None:
+        datamodule = getattr(self.trainer, "datamodule", None)
+        if not self.hparams.figure or not getattr(datamodule, "val_videos", None) or not self.task_info:
+            return
+        if self.trainer.is_global_zero:
+            video = datamodule.videos[datamodule.val_videos[0]]
+            path = Path(self.trainer.default_root_dir) / "plots" / "reward_cumulative.png"
+            write_reward_figure(self, video.frames, video.labels, path)
+
     def on_validation_epoch_end(self) -> None:
         self._log_epoch("val")
 
     def on_test_epoch_end(self) -> None:
         self._log_epoch("test")
+
+
+def subtask_reward_curves(module: RewardPairwiseModule, frames) -> dict[int, torch.Tensor]:
+    """Per-step learned reward ``(T-1,)`` of every subtask's function along one execution ``(T, H, W, 3)``."""
+    frames = torch.as_tensor(frames)[None]
+    return {k: module.reward(k)(frames)[0].cpu() for k in range(len(module.nets))}
+
+
+def write_reward_figure(module: RewardPairwiseModule, frames, labels, path: str | Path) -> Path:
+    """The paper's Fig. 3 for one execution: cumulative reward of each subtask's function; the
+    subtask being executed (from the per-frame colour ``labels``) shaded behind."""
+    from lfo import plots
+    from lfo.envs.colors import color_rgb
+
+    colors = list(module.task_info["subtask_colors"])
+    labels = np.asarray(labels)
+    subtask_of_step = np.array([colors.index(c) if c in colors else -1 for c in labels[1:]])
+    curves = {f"subtask {k} (colour {colors[k]})": r for k, r in subtask_reward_curves(module, frames).items()}
+    fig = plots.cumulative_reward_figure(
+        curves, subtask_labels=subtask_of_step, subtask_names=[f"executing subtask {k}" for k in range(len(colors))],
+        subtask_colors=[color_rgb(c) for c in colors], title="cumulative learned reward along a two-step execution",
+    )
+    return plots.save_figure(fig, path)

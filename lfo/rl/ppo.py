@@ -31,7 +31,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger, configure
 from stable_baselines3.common.running_mean_std import RunningMeanStd
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecMonitor, VecNormalize
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor, VecNormalize
 
 from lfo.envs.colors import color_rgb
 from lfo.envs.reacher import MultiReacherEnv
@@ -39,10 +39,15 @@ from lfo.models.components.reward_net import LearnedReward
 from lfo.rl.wrappers import LearnedRewardVecEnv, RenderFrame
 
 
+VEC_ENVS = {"dummy": DummyVecEnv, "subproc": SubprocVecEnv}
+
+
 @dataclass
 class PPOSettings:
     total_timesteps: int = 1_000_000
     n_envs: int = 1
+    # "dummy": all envs in this process; "subproc": one process per env (renders in parallel)
+    vec_env: str = "dummy"
     n_steps: int = 2048  # per env and rollout
     n_minibatches: int = 32
     n_epochs: int = 10
@@ -78,7 +83,13 @@ class PPOSettings:
         unknown = sorted(set(values) - known)
         if unknown:
             raise ValueError(f"unknown PPO setting(s) {unknown}; expected some of {sorted(known)}")
-        return cls(**values)
+        settings = cls(**values)
+        _ = settings.batch_size  # divisibility checked now, not after reward training
+        return settings
+
+    def __post_init__(self):
+        if self.vec_env not in VEC_ENVS:
+            raise ValueError(f"ppo.vec_env: expected one of {sorted(VEC_ENVS)}, got {self.vec_env!r}")
 
     @property
     def batch_size(self) -> int:
@@ -129,13 +140,14 @@ def subtask_env_factory(task: dict, subtask: int, max_episode_steps: int = 150,
 
 def make_vec_env(make_env: Callable[[], gym.Env], n_envs: int, reward: LearnedReward | None,
                  seed: int, normalize_obs: bool = True, normalize_reward: bool = False,
-                 gamma: float = 0.99) -> VecEnv:
+                 gamma: float = 0.99, vec_env: str = "dummy") -> VecEnv:
     """The training stack (see :mod:`lfo.rl.wrappers` for why the monitor sits where it does)."""
+    vec_class = VEC_ENVS[vec_env]
     if reward is not None:
-        venv = DummyVecEnv([lambda: RenderFrame(make_env()) for _ in range(n_envs)])
+        venv = vec_class([lambda: RenderFrame(make_env()) for _ in range(n_envs)])
         venv = LearnedRewardVecEnv(venv, reward)
     else:
-        venv = DummyVecEnv([make_env for _ in range(n_envs)])
+        venv = vec_class([make_env for _ in range(n_envs)])
     venv.seed(seed)
     venv = VecMonitor(venv)
     if normalize_obs or normalize_reward:
@@ -326,7 +338,7 @@ def train_ppo(settings: PPOSettings, make_env: Callable[[], gym.Env], reward: Le
 
 def _train_ppo(settings, make_env, reward, output_dir, bc_pairs, evaluate) -> PPORun:
     venv = make_vec_env(make_env, settings.n_envs, reward, settings.seed, settings.normalize_obs,
-                        settings.normalize_reward, settings.gamma)
+                        settings.normalize_reward, settings.gamma, settings.vec_env)
     model = PPO(
         "MlpPolicy",
         venv,

@@ -1,0 +1,106 @@
+"""PPO env steps per second with the learned reward vs the ground-truth reward, in ONE run.
+
+    .venv/bin/python bench/bench_ppo_reward.py [--steps 8192] [--n-envs 1 2] [--vec-env dummy|subproc]
+        [--reward-ckpt R.ckpt] [--json out.json]
+
+For each ``--n-envs`` value: the same PPO (REFERENCE §4 settings, ``n_steps`` 2048 per env) on
+subtask 0 of a two-target task, once with the env's reward and once with the learned reward
+(every step rendered, g on all envs' frames in one batch), alternating, so both see the same
+machine load. The learned reward is the given reward checkpoint's subtask 0, or an untrained g
+(the cost does not depend on the weights). Also times the parts of one step in isolation: env
+step, render, g on a batch of ``n_envs`` frames. Target: learned/ground-truth >= 0.6.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+
+import numpy as np
+import torch
+
+from lfo.models.components.reward_net import LearnedReward, TimeOrderNet
+from lfo.rl.ppo import PPOSettings, subtask_env_factory, train_ppo
+
+TASK = {"task_colors": [0, 1], "subtask_colors": [0, 1], "n_joints": 2}
+
+
+def learned_reward(ckpt: str | None) -> LearnedReward:
+    if ckpt is None:
+        torch.manual_seed(0)
+        return LearnedReward(TimeOrderNet())
+    from lfo.models.reward_module import RewardPairwiseModule
+
+    return RewardPairwiseModule.load_from_checkpoint(ckpt, map_location="cpu", weights_only=True).reward(0)
+
+
+def time_parts(reward: LearnedReward, n_envs: int, repeats: int = 300) -> dict[str, float]:
+    """Milliseconds per call of each part of a learned-reward step, measured alone."""
+    env = subtask_env_factory(TASK, 0)()
+    env.reset(seed=0)
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(repeats, 2)).astype(np.float32)
+    start = time.perf_counter()
+    for a in actions:
+        _, _, terminated, truncated, _ = env.step(a)
+        if terminated or truncated:
+            env.reset()
+    step_ms = (time.perf_counter() - start) / repeats * 1e3
+    start = time.perf_counter()
+    for _ in range(repeats):
+        frame = env.render()
+    render_ms = (time.perf_counter() - start) / repeats * 1e3
+    env.close()
+    frames = np.repeat(frame[None], n_envs, axis=0)
+    anchors = reward.embed_frames(frames)
+    start = time.perf_counter()
+    for _ in range(repeats):
+        reward.progress(anchors, frames)
+    g_ms = (time.perf_counter() - start) / repeats * 1e3
+    return {"env_step_ms": step_ms, "render_ms": render_ms, f"g_batch{n_envs}_ms": g_ms}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=8192, help="PPO env steps per measurement")
+    parser.add_argument("--n-envs", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--repeats", type=int, default=2, help="alternating measurements per condition")
+    parser.add_argument("--vec-env", default="dummy", choices=["dummy", "subproc"],
+                        help="vector env of the learned-reward condition (ground truth: always dummy, its fastest)")
+    parser.add_argument("--reward-ckpt", default=None)
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args()
+
+    reward = learned_reward(args.reward_ckpt)
+    results = {"machine": platform.processor() or platform.machine(), "torch_threads": 1, "steps": args.steps,
+               "rows": []}
+    torch.set_num_threads(1)
+    for n_envs in args.n_envs:
+        gt_settings = PPOSettings(total_timesteps=args.steps, n_envs=n_envs, n_steps=2048, eval_episodes=0, seed=0)
+        learned_settings = PPOSettings(**{**vars(gt_settings), "vec_env": args.vec_env})
+        speeds = {"ground_truth": [], "learned": []}
+        for _ in range(args.repeats):
+            for name, condition, settings in (("ground_truth", None, gt_settings), ("learned", reward, learned_settings)):
+                run = train_ppo(settings, subtask_env_factory(TASK, 0), condition, output_dir=None, evaluate=False)
+                speeds[name].append(run.steps_per_s)
+        row = {"n_envs": n_envs, "learned_vec_env": args.vec_env,
+               "gt_steps_per_s": float(np.median(speeds["ground_truth"])),
+               "learned_steps_per_s": float(np.median(speeds["learned"])),
+               **time_parts(reward, n_envs)}
+        row["ratio"] = row["learned_steps_per_s"] / row["gt_steps_per_s"]
+        results["rows"].append(row)
+        print(json.dumps(row), flush=True)
+    print("| n_envs | ground truth steps/s | learned steps/s | ratio | env step ms | render ms | g ms |")
+    print("|---|---|---|---|---|---|---|")
+    for row in results["rows"]:
+        g_key = next(k for k in row if k.startswith("g_batch"))
+        print(f"| {row['n_envs']} | {row['gt_steps_per_s']:.0f} | {row['learned_steps_per_s']:.0f} | "
+              f"{row['ratio']:.2f} | {row['env_step_ms']:.3f} | {row['render_ms']:.3f} | {row[g_key]:.3f} |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

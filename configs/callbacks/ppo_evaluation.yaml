@@ -1,0 +1,47 @@
+# PPO on the learned rewards at the end of reward training (and/or every N epochs), per subtask:
+# logs ppo/success_rate, ppo/true_return (+ per subtask, ppo_gt/* with gt_reward, ppo/whole_task_success
+# with chain_trials). Use: python train.py model=reward_pairwise data=reward_clips "callbacks=[default,ppo_evaluation]"
+ppo_evaluation:
+  _target_: lfo.callbacks.ppo_evaluation.PPOEvaluation
+  every_n_epochs: 0
+  at_train_end: true
+  # subtask ids to train (null: all)
+  subtasks: null
+  # also train the ground-truth-reward condition (ppo_gt/*)
+  gt_reward: false
+  # pre-train each policy on the demo's state-action pairs of its subtask (needs ppo.bc_epochs >= 1)
+  behavior_cloning: false
+  # whole-task trials of the chained subtask policies (0: none; the paper's protocol is 300)
+  chain_trials: 0
+  output_dir: ${paths.output_dir}
+  # REFERENCE §4 defaults (lfo.rl.ppo.PPOSettings)
+  ppo:
+    total_timesteps: 1000000
+    n_envs: 1
+    # dummy (one process) | subproc (one process per env)
+    vec_env: dummy
+    n_steps: 2048
+    n_minibatches: 32
+    n_epochs: 10
+    gae_lambda: 0.95
+    gamma: 0.99
+    ent_coef: 0.0
+    learning_rate: 3.0e-4
+    clip_range: 0.2
+    net_arch: [64, 64]
+    normalize_obs: true
+    normalize_reward: false
+    max_episode_steps: 150
+    eval_episodes: 300
+    curve_every: 0
+    curve_episodes: 50
+    bc_epochs: 0
+    bc_lr: 1.0e-3
+    bc_batch_size: 64
+    device: cpu
+    torch_threads: 1
+    seed: ${seed}
+
+# the reward model trains for a fixed number of steps and logs no val/miou: keep the last weights
+model_checkpoint:
+  monitor: null

@@ -1,0 +1,24 @@
+# @package _global_
+# Table I, panel C (REFERENCE §1): reacher, 2-step tasks over 36 colours; 36 unseen colours, a bad
+# (under-damped) reaching policy and a three-joint arm. Runs the classifier column, then the meta-learning column initialised from the
+# classifier's weights (head excluded), as the original did.
+#   python train.py experiment=table1_c
+defaults:
+  - override /data: reacher
+
+task_name: table1_c
+data:
+  preset: c
+
+suite:
+  name: table1_c
+  kind: table1
+  panel: c
+  results_doc: ${paths.root_dir}/docs/results.md
+  columns:
+    classifier: [model=classifier, trainer.max_steps=2000, trainer.val_check_interval=500]
+    meta_learning:
+      - model=maml_cnn3d
+      - "model.init_from={classifier}/checkpoints/last.ckpt"
+      - trainer.max_steps=2000
+      - trainer.val_check_interval=250

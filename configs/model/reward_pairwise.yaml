@@ -1,0 +1,18 @@
+# @package _global_
+# Time-ordering reward networks g, one per subtask (REFERENCE §4, paper eq. 3-4):
+# `python train.py model=reward_pairwise data=reward_clips "callbacks=[default,ppo_evaluation]"`.
+# R_t = g(o_0, o_{t+1}) - g(o_0, o_t); metrics val/pair_acc, val/spearman_own, val/spearman_other.
+model:
+  _target_: lfo.models.reward_module.RewardPairwiseModule
+  n_subtasks: ${data.n_subtasks}
+  lr: 1.0e-3
+  weight_decay: 0.0
+  image_size: 64
+  embed_dim: 32
+  hidden_dim: 32
+  # multiplies every learned reward (the paper: 1)
+  reward_scale: 1.0
+  # fine-tune from a reward checkpoint (weights only); resuming is ckpt_path=
+  init_from: null
+  # write plots/reward_cumulative.png (the paper's Fig. 3) at the end of training
+  figure: true

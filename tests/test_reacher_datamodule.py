@@ -1,0 +1,181 @@
+"""ReacherDataModule on a tiny generated preset A (real pybullet videos), its configs, and the
+classifier baseline trained and tested through it with a real Trainer."""
+
+from pathlib import Path
+
+import hydra
+import lightning as L
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from lfo.data.reacher_datamodule import ReacherDataModule, split_heldout
+from lfo.models.classifier_module import ClassifierLocalizer
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+# 3 of preset A's 6 colour pairs, 4 videos each, in both splits: ~24 videos, ~4 500 frames
+TINY = {"preset": "a", "videos_per_task": 4, "dataset_overrides": {"n_tasks": 3}}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    # the 2 build cores are shared: two OpenMP threads spinning against other processes run
+    # the 3D CNN ~5x slower than one thread
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def data_dir(request):
+    # pytest's cache survives between runs; ensure_dataset regenerates only if the config changed
+    return str(request.config.cache.mkdir("lfo_reacher_tiny"))
+
+
+def tiny(data_dir, **kwargs) -> ReacherDataModule:
+    datamodule = ReacherDataModule(data_dir=data_dir, **{**TINY, **kwargs})
+    datamodule.prepare_data()
+    datamodule.setup("fit")
+    return datamodule
+
+
+def test_split_heldout_rules():
+    rng = np.random.default_rng(0)
+    tasks = [0] * 100 + [1] * 10 + [2] * 4 + [3] * 1
+    train, heldout = split_heldout(tasks, 0.2, 2, rng)
+    assert sorted(train + heldout) == list(range(len(tasks)))
+    held_per_task = np.bincount([tasks[i] for i in heldout], minlength=4).tolist()
+    assert held_per_task == [20, 2, 2, 0]  # 20 %, at least 2, always 2 left to train on
+    # preset C: 3 videos per task cannot keep 2 + 2; 20 % of the videos come from whole tasks
+    tasks = [t for t in range(30) for _ in range(3)]
+    train, heldout = split_heldout(tasks, 0.2, 2, np.random.default_rng(0))
+    held_tasks = np.bincount([tasks[i] for i in heldout], minlength=30)
+    assert set(held_tasks.tolist()) == {0, 2} and held_tasks.sum() == round(0.2 * 90 / 2) * 2
+    assert split_heldout(tasks, 0.2, 2, np.random.default_rng(0)) == (train, heldout)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"meta_batch_size": -1}, "data.meta_batch_size"),
+        ({"num_workers": -2}, "data.num_workers"),
+        ({"train_sampling": "videos"}, "data.train_sampling"),
+        ({"preset": "z"}, "data.preset"),
+        ({"videos_per_task": 1}, "data.videos_per_task"),
+        ({"snippet_length": 200}, "shortest video"),
+        ({"snippet_length": 48}, "shortest subtask"),
+        ({"dataset_overrides": {"task_length": 5}}, "task_length"),
+        ({"dataset_overrides": {"colors": [0, 1, 2]}}, "colors"),
+        ({"dataset_overrides": {"videos_per_tsak": 3}}, "unknown reacher dataset keys"),
+    ],
+)
+def test_impossible_values_fail_before_any_work(tmp_path, kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        ReacherDataModule(data_dir=str(tmp_path), **kwargs)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_setup_splits_and_names(data_dir):
+    dm = tiny(data_dir, train_sampling="snippets")
+    assert dm.test_set_names == ["same_task", "unseen_task"]
+    assert dm.n_way == 2 and dm.n_train_classes == len(dm.train_classes) >= 3
+    assert set(dm.train_classes) <= {0, 1, 2, 3}
+    assert len(dm.train_videos) == len(dm.heldout_videos) == 6  # 2 + 2 of 4 per task
+    held = np.bincount([v.task_id for v in dm.heldout_videos])
+    assert held.tolist() == [2, 2, 2]
+    assert not {id(v) for v in dm.train_videos} & {id(v) for v in dm.heldout_videos}
+    # the same split under the same seed, another under another seed
+    again = tiny(data_dir)
+    assert [v.starts.tolist() for v in again.heldout_videos] == [v.starts.tolist() for v in dm.heldout_videos]
+    other = tiny(data_dir, seed=1)
+    assert [len(v) for v in other.heldout_videos] != [len(v) for v in dm.heldout_videos]
+
+
+def test_prepare_data_reuses_the_dataset(data_dir):
+    tiny(data_dir)
+    files = {p: p.stat().st_mtime_ns for p in Path(data_dir).glob("*.h5")}
+    tiny(data_dir)
+    assert {p: p.stat().st_mtime_ns for p in Path(data_dir).glob("*.h5")} == files
+
+
+def test_episode_batches(data_dir):
+    dm = tiny(data_dir, meta_batch_size=3, episodes_per_epoch=6)
+    batch = next(iter(dm.train_dataloader()))
+    b, ns = batch["support_mask"].shape
+    assert b == 3 and batch["support_x"].shape == (3, ns, 3, 16, 64, 64)
+    assert batch["support_x"].dtype == torch.float32 and 0.0 <= float(batch["support_x"].min())
+    assert float(batch["support_x"].max()) <= 1.0 and float(batch["support_x"].max()) > 0.5
+    assert batch["n_way"] == 2 and batch["repeat"].tolist() == [0, 0, 0]
+    for side in ("support", "query"):
+        real = batch[f"{side}_y"][batch[f"{side}_mask"]]
+        assert set(real.tolist()) == {0, 1}  # both subtasks of every 2-step video
+        assert (batch[f"{side}_x"][~batch[f"{side}_mask"]] == 0).all()
+    again = next(iter(tiny(data_dir, meta_batch_size=3, episodes_per_epoch=6, num_workers=1).train_dataloader()))
+    assert torch.equal(again["query_x"], batch["query_x"]) and torch.equal(again["support_y"], batch["support_y"])
+
+
+def test_snippet_batches_have_global_labels(data_dir):
+    dm = tiny(data_dir, train_sampling="snippets", snippet_batch_size=8)
+    loader = dm.train_dataloader()
+    batch = next(iter(loader))
+    assert batch["x"].shape == (8, 3, 16, 64, 64) and batch["x"].dtype == torch.float32
+    assert batch["y"].min() >= 0 and batch["y"].max() < dm.n_train_classes
+    total = sum(len(v) for v in dm.train_videos)
+    assert len(loader) == total // 8
+    # a snippet's class is its colour id's position in train_classes
+    dataset = loader.dataset
+    video = dm.train_videos[0]
+    assert dm.train_classes[dataset[0][1]] == int(video.labels[0])
+
+
+def test_evaluation_loaders_follow_the_protocol(data_dir):
+    dm = tiny(data_dir, val_repeats=1, val_max_pairs_per_task=1, eval_repeats=3, max_pairs_per_task=100)
+    assert len(dm.val_dataloader().dataset) == 3  # 3 tasks x 1 pair
+    dm.setup("test")
+    same_task, unseen = dm.test_dataloader()
+    # per repeat: all ordered pairs, 3 tasks x 2 (2 held-out videos) and 3 tasks x 12 (4 videos)
+    assert [p.repeat for p in same_task.dataset.pairs] == [0] * 6 + [1] * 6 + [2] * 6
+    assert len(unseen.dataset.pairs) == 3 * 3 * 12
+    assert all(unseen.dataset.sequences[p.demo].task_id == p.task_id for p in unseen.dataset.pairs)
+    # the unseen split's colours, never the training ones
+    classes = {c for p in unseen.dataset.pairs for c in p.class_order}
+    assert classes <= {4, 5, 6, 7}
+    first = next(iter(unseen))
+    assert first["support_x"].shape[2:] == (3, 16, 64, 64) and first["repeat"].tolist() == [0] * 4
+
+
+def test_configs_compose_and_instantiate(tmp_path):
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        cfg = compose(
+            config_name="train",
+            overrides=["model=classifier", "data=reacher", f"paths.data_dir={tmp_path}", "paths.output_dir=" + str(tmp_path)],
+        )
+    assert cfg.data.train_sampling == "snippets" and cfg.data.preset == "a"
+    datamodule = hydra.utils.instantiate(cfg.data)
+    model = hydra.utils.instantiate(cfg.model)
+    assert isinstance(datamodule, ReacherDataModule) and isinstance(model, ClassifierLocalizer)
+    assert model.hparams.net == {"name": "cnn3d", "n_way": None} and model.hparams.lr == 1e-4
+    assert list(tmp_path.iterdir()) == []  # nothing generated before prepare_data
+
+
+def test_classifier_end_to_end_on_reacher_videos(data_dir, tmp_path):
+    L.seed_everything(0)
+    dm = ReacherDataModule(
+        data_dir=data_dir, train_sampling="snippets", snippet_batch_size=8, eval_repeats=2, max_pairs_per_task=2, **TINY
+    )
+    model = ClassifierLocalizer({"name": "cnn3d", "n_way": None})
+    trainer = L.Trainer(
+        accelerator="cpu", max_steps=3, limit_val_batches=1, num_sanity_val_steps=0, limit_train_batches=3,
+        logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+        inference_mode=False, default_root_dir=tmp_path,
+    )
+    trainer.fit(model, datamodule=dm)
+    assert model.net.head.out_features == dm.n_train_classes
+    assert 0.0 <= float(trainer.callback_metrics["val/miou"]) <= 1.0
+    metrics = trainer.test(model, datamodule=dm)
+    flat = {k: v for result in metrics for k, v in result.items()}
+    for key in ("test/miou_same_task", "test/miou_unseen_task", "test/acc_same_task", "test/acc_unseen_task",
+                "test/miou_same_task_std", "test/f1@50_unseen_task", "test/map@50_same_task"):
+        assert key in flat and np.isfinite(flat[key])
