@@ -8,7 +8,7 @@ setup:
 	@bash scripts/bootstrap.sh
 
 demo: setup
-	$(PY) -m lfo.demo
+	$(PY) train.py experiment=demo
 
 test: setup
 	$(PY) -m pytest -m "not slow" -q $(PYTEST_ARGS)

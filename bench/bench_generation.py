@@ -7,6 +7,8 @@ expert acceptance rates, and optionally the wall time of a whole preset.
 Generation: preset A's 6 training tasks with ``--videos-per-task`` videos each, written to a
 temporary HDF5 file by ``generate_dataset`` (everything counted: workers' start-up, rendering,
 compression, writing), once per worker count, same seed, so each run makes the same frames.
+``frames_per_cpu_s`` divides by the CPU time of this process and its workers: on a machine shared
+with other jobs it says what the generator would do on cores of its own.
 Read speed: ``VideoStore.load("train")`` of that file, then of a gzip copy of it.
 Acceptance: the first attempt of ``--acceptance`` demos per expert setting, judged by the
 original rule (finished within 500 frames, every subtask longer than 50 frames), rendered off.
@@ -18,6 +20,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -45,17 +48,27 @@ ACCEPTANCE_SETTINGS = {
 }
 
 
+def cpu_seconds() -> float:
+    """User + system CPU time of this process and its finished children (the pool's workers)."""
+    total = 0.0
+    for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN):
+        usage = resource.getrusage(who)
+        total += usage.ru_utime + usage.ru_stime
+    return total
+
+
 def bench_generation(videos_per_task: int, worker_counts: list[int], work_dir: Path) -> tuple[list[dict], Path]:
     config = {"preset": "A", "videos_per_task": videos_per_task, "unseen_videos_per_task": 0}
     rows, path = [], None
     for n_workers in worker_counts:
         path = work_dir / f"generation_{n_workers}.h5"
-        started = time.perf_counter()
+        started, cpu_started = time.perf_counter(), cpu_seconds()
         manifest = generate_dataset(config, path, n_workers=n_workers, progress=False)
-        seconds = time.perf_counter() - started
+        seconds, cpu = time.perf_counter() - started, cpu_seconds() - cpu_started
         frames = manifest["splits"]["train"]["n_frames"]
         rows.append({"workers": n_workers, "videos": manifest["splits"]["train"]["n_videos"],
-                     "frames": frames, "seconds": round(seconds, 2), "frames_per_s": round(frames / seconds, 1)})
+                     "frames": frames, "seconds": round(seconds, 2), "frames_per_s": round(frames / seconds, 1),
+                     "cpu_seconds": round(cpu, 2), "frames_per_cpu_s": round(frames / cpu, 1)})
     return rows, path
 
 
@@ -74,13 +87,14 @@ def bench_reading(path: Path, work_dir: Path) -> list[dict]:
     rows = []
     for name, file in (("lzf", path), ("gzip", gzip_path)):
         store = VideoStore(file)
-        started = time.perf_counter()
+        started, cpu_started = time.perf_counter(), time.process_time()
         videos = store.load("train")
-        seconds = time.perf_counter() - started
+        seconds, cpu = time.perf_counter() - started, time.process_time() - cpu_started
         frames = sum(len(v) for v in videos)
         rows.append({"compression": name, "file_mb": round(file.stat().st_size / 2**20, 1),
                      "raw_mb": round(frames * 64 * 64 * 3 / 2**20, 1), "load_seconds": round(seconds, 3),
-                     "frames_per_s": round(frames / seconds)})
+                     "frames_per_s": round(frames / seconds), "cpu_seconds": round(cpu, 3),
+                     "frames_per_cpu_s": round(frames / cpu)})
     return rows
 
 

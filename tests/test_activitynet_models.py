@@ -99,12 +99,13 @@ def test_each_activitynet_model_trains_and_tests_through_lightning(model, fixtur
     datamodule = instantiate(cfg.data)
     module = instantiate(cfg.model)
     trainer = L.Trainer(
-        max_steps=2, limit_val_batches=1, logger=False, enable_checkpointing=False,
+        max_epochs=1, limit_train_batches=2, limit_val_batches=1, logger=False, enable_checkpointing=False,
         enable_progress_bar=False, enable_model_summary=False, inference_mode=False, default_root_dir=tmp_path,
     )
     trainer.fit(module, datamodule=datamodule)
+    metrics = dict(trainer.callback_metrics)  # test() starts its own metrics
     trainer.test(module, datamodule=datamodule)
-    metrics = trainer.callback_metrics
+    metrics.update(trainer.callback_metrics)
     for key in ("val/miou", "val/acc", "test/miou", "test/acc", "test/miou_validation", "test/acc_validation"):
         assert key in metrics and 0.0 <= float(metrics[key]) <= 1.0, key
     split = json.loads((tmp_path / "class_split.json").read_text())

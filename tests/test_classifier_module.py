@@ -181,6 +181,22 @@ def test_localizer_interface_matches_nearest_snippet():
     assert smoothed.shape == expected.shape and smoothed.dtype == torch.long
 
 
+def test_feature_cache_gives_the_same_metrics():
+    from lfo.metrics import ProtocolAggregator
+
+    torch.manual_seed(0)
+    model = ClassifierLocalizer({"name": "cnn3d", "n_way": 4}).eval()
+    batches = list(ColouredVideos().test_dataloader()[1])  # 3 videos, 6 ordered pairs, 2 repeats
+    cached, uncached = ProtocolAggregator(), ProtocolAggregator()
+    with torch.no_grad():
+        for batch in batches:
+            model._evaluate_batch(batch, cached)
+            anonymous = {k: v for k, v in batch.items() if k not in ("support_video", "query_video")}
+            model._evaluate_batch(anonymous, uncached)
+    assert len(model._feature_cache) == 3  # one forward per video, not per episode side
+    assert np.allclose(cached.as_rows(), uncached.as_rows())
+
+
 def test_classifier_refuses_episode_batches():
     model = ClassifierLocalizer({"name": "cnn3d", "n_way": 2})
     with pytest.raises(ValueError, match="train_sampling=snippets"):

@@ -160,6 +160,8 @@ def test_evaluation_dataset_carries_repeat():
     assert len(dataset) == 12
     batch = collate_episodes([dataset[i] for i in range(len(dataset))])
     assert batch["repeat"].tolist() == [0] * 6 + [1] * 6
+    assert batch["support_video"].tolist() == [p.demo for p in pairs]
+    assert batch["query_video"].tolist() == [p.target for p in pairs]
 
 
 def test_collate_pads_and_masks():

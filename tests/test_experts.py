@@ -86,3 +86,15 @@ def test_make_expert_names():
     assert isinstance(make_expert("underdamped"), UnderdampedReachingExpert)
     with pytest.raises(ValueError, match="unknown expert"):
         make_expert("perfect")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("n_joints", [2, 3])
+def test_expert_acceptance_rate_over_200_demos(n_joints):
+    env = MultiReacherEnv(n_joints=n_joints, render_mode=None)
+    expert = ReachingExpert(n_joints=n_joints)
+    rng = np.random.default_rng(0)
+    results = [run_demo(env, expert, seed, goal_sequence=list(rng.permutation(4)[:2])) for seed in range(200)]
+    env.close()
+    acceptance = np.mean([accepted(lengths, finished) for lengths, _, finished in results])
+    assert acceptance >= 0.98, acceptance

@@ -278,3 +278,26 @@ def test_configs_compose_and_run_reward_training_with_ppo_evaluation(expert_vide
     assert "ppo/success_rate_subtask_0" not in trainer.callback_metrics
     assert list((tmp_path / "checkpoints").glob("*.ckpt"))
     assert (tmp_path / "plots" / "reward_cumulative.png").is_file()
+
+
+def test_behavior_cloning_fits_the_demo_actions(expert_videos):
+    from stable_baselines3 import PPO
+
+    from lfo.rl.ppo import behavior_clone, demo_subtask_pairs
+
+    video = expert_videos[1]
+    task = {**TASK, "subtask_colors": list(video.goal_sequence), "demo_states": video.states,
+            "demo_actions": video.actions, "demo_labels": video.labels}
+    observations, actions = demo_subtask_pairs(task, 0)
+    assert len(observations) == int((video.labels == video.goal_sequence[0]).sum())
+    model = PPO("MlpPolicy", DummyVecEnv([lambda: _subtask_env()]), seed=0, device="cpu")
+
+    def error() -> float:
+        predicted, _ = model.predict(observations, deterministic=True)
+        return float(np.mean((predicted - np.clip(actions, -1, 1)) ** 2))
+
+    before = error()
+    behavior_clone(model, observations, actions, epochs=30, lr=1e-3, batch_size=32, seed=0)
+    assert error() < 0.5 * before
+    with pytest.raises(ValueError, match="state-action pairs"):
+        demo_subtask_pairs(TASK, 0)

@@ -11,3 +11,8 @@ check_val_every_n_epoch: 1
 log_every_n_steps: 10
 deterministic: false
 enable_model_summary: false
+# null: all batches
+limit_train_batches: null
+limit_val_batches: null
+limit_test_batches: null
+num_sanity_val_steps: 0

@@ -78,13 +78,16 @@ class PPOEvaluation(L.Callback):
 
     # ---- when to run ---------------------------------------------------------------------------
     def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        # PPO runs on CPU in one process: with several devices only rank 0 does it
+        if not trainer.is_global_zero:
+            return
         if self.every_n_epochs and (trainer.current_epoch + 1) % self.every_n_epochs == 0:
             metrics = self.run(trainer, pl_module, tag=f"epoch_{trainer.current_epoch}")
             for name, value in metrics.items():
-                pl_module.log(name, value)
+                pl_module.log(name, value, rank_zero_only=True)
 
     def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        if not self.at_train_end:
+        if not self.at_train_end or not trainer.is_global_zero:
             return
         metrics = self.run(trainer, pl_module, tag="final")
         # self.log is closed in on_train_end: write to the loggers and callback_metrics directly

@@ -6,12 +6,12 @@ they chain over a goal sequence by themselves: the observation always describes 
 
 - :class:`ReachingExpert`: inverse kinematics for the goal, then a joint-space velocity profile
   (speed proportional to the remaining joint error, capped at ``max_joint_speed``) tracked by a
-  proportional velocity loop. Moderate speeds on purpose: a subtask must last more than 50
-  frames for the original rejection rule, and the 36-of-40 completion window adds ~40 frames
-  to the travel time.
+  velocity loop scaled by the arm's mass matrix. Moderate speeds on purpose: a subtask must last
+  more than 50 frames for the original rejection rule, and the 36-of-40 completion window adds
+  ~40 frames to the travel time (about 90 frames per subtask on average).
 - :class:`UnderdampedReachingExpert`: the same inverse kinematics with a stiff, lightly damped
-  joint PD: it overshoots and oscillates around each target before settling (panel C's
-  "bad policy arm").
+  joint PD (damping ratio 0.2): it overshoots and oscillates around each target before settling
+  (panel C's "bad policy arm").
 """
 
 import math
@@ -70,7 +70,8 @@ class _InverseKinematics:
 
     Two joints: the analytic two-link solution (elbow left/right). Three joints: the two distal
     joints bend by the same angle φ (a one-parameter family, so the solution is unique up to the
-    sign of φ), φ found by bisection on the reach, which decreases monotonically in φ on [0, π].
+    sign of φ), φ found by bisection on the reach, which decreases monotonically in φ on [0, 3] (the
+    joint limit). Its reach is 0.08..0.21; targets lie at 0.16..0.21.
     """
 
     def __init__(self, n_joints: int):
@@ -163,7 +164,7 @@ class UnderdampedReachingExpert(ReachingExpert):
 
     Args:
         natural_frequency: ω (rad/s).
-        damping_ratio: ζ (the good expert is effectively over-damped; 1 would be critical).
+        damping_ratio: ζ (1 would be critical damping).
     """
 
     def __init__(self, n_joints: int = 2, natural_frequency: float = 5.0, damping_ratio: float = 0.2):

@@ -42,7 +42,7 @@ import pybullet
 from gymnasium import spaces
 from pybullet_utils import bullet_client
 
-from lfo.envs.colors import N_COLORS, color_rgb
+from lfo.envs.colors import color_rgb
 
 TIMESTEP = 0.0165
 MAX_TORQUE = 0.05
@@ -196,8 +196,6 @@ class MultiReacherEnv(gym.Env):
         self.image_size = int(image_size)
         self.render_mode = render_mode
         if colors is None:
-            if self.n_targets > N_COLORS:
-                raise ValueError("more targets than palette colours")
             colors = [color_rgb(i) for i in range(self.n_targets)]
         self._colors = self._check_colors(colors)
         self._goal_sequence = self._check_goal_sequence(goal_sequence)

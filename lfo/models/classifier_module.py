@@ -87,6 +87,7 @@ class ClassifierLocalizer(L.LightningModule):
         if net.get("n_way") is not None:
             self._build_net(net)
         self._aggregators: dict[str, ProtocolAggregator] = {}
+        self._feature_cache: dict[tuple[int, int], torch.Tensor] = {}
 
     def _build_net(self, spec: dict) -> None:
         self.net = build_net(spec)
@@ -141,13 +142,29 @@ class ClassifierLocalizer(L.LightningModule):
         hp = self.hparams
         return temporal.decode(probs, hp.decoding, switch_penalty=hp.switch_penalty, median_window=hp.median_window)
 
-    def _evaluate_batch(self, batch: dict, aggregator: ProtocolAggregator) -> None:
+    def _video_features(self, x: torch.Tensor, video: int, dataloader_idx: int) -> torch.Tensor:
+        """Features of one video's real items, computed once per evaluation epoch: they do not
+        depend on the episode (BatchNorm normalises each video by its own items)."""
+        if video < 0:
+            return self.net.features(x)
+        key = (dataloader_idx, video)
+        if key not in self._feature_cache:
+            self._feature_cache[key] = self.net.features(x)
+        return self._feature_cache[key]
+
+    def _evaluate_batch(self, batch: dict, aggregator: ProtocolAggregator, dataloader_idx: int = 0) -> None:
+        no_ids = torch.full_like(batch["repeat"], -1)
         for b in range(batch["support_x"].shape[0]):
             support, query = batch["support_mask"][b], batch["query_mask"][b]
             # only the real items: padding would enter BatchNorm's batch statistics
-            probs = self.localize(
-                batch["support_x"][b][support], batch["support_y"][b][support], batch["query_x"][b][query], batch["n_way"]
+            support_features = self._video_features(
+                batch["support_x"][b][support], int(batch.get("support_video", no_ids)[b]), dataloader_idx
             )
+            query_features = self._video_features(
+                batch["query_x"][b][query], int(batch.get("query_video", no_ids)[b]), dataloader_idx
+            )
+            _, scores = nearest_snippet_labels(support_features, batch["support_y"][b][support], query_features, batch["n_way"])
+            probs = scores.softmax(dim=1)
             target = batch["query_y"][b][query].cpu().numpy()
             confidence = probs.amax(dim=1).cpu().numpy()
             record = pair_metrics(self.label(probs).cpu().numpy(), target, confidence)
@@ -170,13 +187,14 @@ class ClassifierLocalizer(L.LightningModule):
         return ProtocolAggregator.from_rows(np.concatenate(rows), aggregator.names())
 
     def on_validation_epoch_start(self) -> None:
-        self._aggregators = {"val": ProtocolAggregator()}
+        self._aggregators, self._feature_cache = {"val": ProtocolAggregator()}, {}
 
     @torch.no_grad()
     def validation_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
-        self._evaluate_batch(batch, self._aggregators["val"])
+        self._evaluate_batch(batch, self._aggregators["val"], dataloader_idx)
 
     def on_validation_epoch_end(self) -> None:
+        self._feature_cache = {}
         aggregator = self._gathered(self._aggregators["val"])
         results = aggregator.compute()
         if results:
@@ -185,14 +203,15 @@ class ClassifierLocalizer(L.LightningModule):
             self.log("val/miou_smoothed", results["miou_smoothed"][0])
 
     def on_test_epoch_start(self) -> None:
-        self._aggregators = {}
+        self._aggregators, self._feature_cache = {}, {}
 
     @torch.no_grad()
     def test_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
         aggregator = self._aggregators.setdefault(self._set_name(dataloader_idx), ProtocolAggregator())
-        self._evaluate_batch(batch, aggregator)
+        self._evaluate_batch(batch, aggregator, dataloader_idx)
 
     def on_test_epoch_end(self) -> None:
+        self._feature_cache = {}
         for name, aggregator in self._aggregators.items():
             for metric, (mean, std) in self._gathered(aggregator).compute().items():
                 key = f"test/{metric}_{name}" if name else f"test/{metric}"

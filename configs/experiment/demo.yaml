@@ -1,0 +1,28 @@
+# @package _global_
+# `make demo`: Table I panel A on a reduced preset A, end to end on a 2-core CPU.
+# Generates the videos (cached in ${paths.data_dir}), trains the classifier baseline, meta-trains
+# MAML from the classifier's weights, evaluates both on same-task and unseen-task pairs and prints
+# the table beside the paper's numbers. Results stay in the run folder (not docs/).
+defaults:
+  - override /data: reacher
+
+task_name: demo
+data:
+  preset: a
+  videos_per_task: 20
+  dataset_overrides:
+    unseen_videos_per_task: 10
+
+suite:
+  name: demo
+  kind: table1
+  panel: a
+  results_dir: ${paths.output_dir}
+  columns:
+    classifier: [model=classifier, trainer.max_steps=300, trainer.val_check_interval=100]
+    meta_learning:
+      - model=maml_cnn3d
+      - "model.init_from={classifier}/checkpoints/last.ckpt"
+      - model.first_order=true
+      - trainer.max_steps=300
+      - trainer.val_check_interval=100

@@ -1,0 +1,91 @@
+"""train.py and eval.py through the real configs: composition, bad input, a tiny end-to-end run."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = [
+    "debug=fast",
+    "data.videos_per_task=3",
+    "+data.dataset_overrides.unseen_videos_per_task=3",
+    "callbacks.progress_bar=null",
+]
+
+
+def _compose(overrides):
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        return compose(config_name="train", overrides=overrides)
+
+
+def _run(script, overrides, tmp_path, **kwargs):
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / script), *overrides],
+        cwd=tmp_path, capture_output=True, text=True, timeout=900, **kwargs,
+    )
+    return proc
+
+
+def test_overrides_reach_the_config():
+    cfg = _compose(["data.videos_per_task=4", "trainer.max_steps=30", "paths.data_dir=/some/dir",
+                    "paths.output_dir=/other/dir"])
+    assert cfg.data.videos_per_task == 4
+    assert cfg.trainer.max_steps == 30
+    assert cfg.data.data_dir == "/some/dir"
+    assert cfg.paths.output_dir == "/other/dir"
+    # the classifier switches the data to single-snippet batches
+    assert cfg.model._target_.endswith("ClassifierLocalizer") and cfg.data.train_sampling == "snippets"
+
+
+def test_meta_model_keeps_episodes():
+    cfg = _compose(["model=maml_cnn3d"])
+    assert cfg.data.train_sampling == "episodes"
+    assert cfg.model.algorithm == "maml"
+
+
+@pytest.mark.parametrize("override", ["model=no_such_model", "data.no_such_key=1"])
+def test_unknown_group_or_key_fails_in_hydra(override):
+    with pytest.raises(ConfigCompositionException):
+        _compose([override])
+
+
+def test_impossible_value_fails_before_any_work(tmp_path):
+    proc = _run("train.py", ["data.videos_per_task=-2", f"paths.data_dir={tmp_path}/data",
+                             f"paths.output_dir={tmp_path}/out"], tmp_path)
+    assert proc.returncode != 0
+    assert "videos_per_task" in proc.stderr + proc.stdout
+    assert not (tmp_path / "data").exists() or not any((tmp_path / "data").iterdir())
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("train")
+    out = tmp / "out"
+    proc = _run("train.py", TINY + [f"paths.data_dir={tmp}/data", f"paths.output_dir={out}"], tmp)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return tmp, out
+
+
+def test_classifier_end_to_end_writes_metrics(trained_run):
+    _, out = trained_run
+    metrics = json.loads((out / "metrics.json").read_text())
+    for key in ["test/miou_same_task", "test/miou_unseen_task", "test/acc_same_task", "test/acc_unseen_task"]:
+        assert 0.0 <= metrics[key] <= 1.0, key
+    assert (out / "config.yaml").is_file()
+    assert (out / "checkpoints" / "last.ckpt").is_file()
+
+
+def test_eval_on_the_trained_checkpoint(trained_run):
+    tmp, out = trained_run
+    eval_out = tmp / "eval"
+    proc = _run("eval.py", [f"ckpt_path={out}/checkpoints/last.ckpt", "data.videos_per_task=3",
+                            "+data.dataset_overrides.unseen_videos_per_task=3", "trainer.limit_test_batches=2",
+                            f"paths.data_dir={tmp}/data", f"paths.output_dir={eval_out}"], tmp)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    metrics = json.loads((eval_out / "metrics.json").read_text())
+    assert 0.0 <= metrics["test/miou_same_task"] <= 1.0
