@@ -121,14 +121,15 @@ def bench_acceptance(n_demos: int) -> list[dict]:
 
 
 def bench_full_preset(preset: str, n_workers: int, work_dir: Path) -> dict:
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), cpu_seconds()
     manifest = generate_dataset({"preset": preset}, work_dir / f"full_{preset}.h5", n_workers=n_workers, progress=True)
-    seconds = time.perf_counter() - started
+    seconds, cpu = time.perf_counter() - started, cpu_seconds() - cpu_started
     frames = sum(s["n_frames"] for s in manifest["splits"].values())
     videos = sum(s["n_videos"] for s in manifest["splits"].values())
     rejected = sum(s["rejected"] for s in manifest["splits"].values())
     return {"preset": preset, "workers": n_workers, "videos": videos, "frames": frames, "rejected": rejected,
             "seconds": round(seconds, 1), "frames_per_s": round(frames / seconds, 1),
+            "cpu_seconds": round(cpu, 1), "frames_per_cpu_s": round(frames / cpu, 1),
             "file_mb": round((work_dir / f"full_{preset}.h5").stat().st_size / 2**20, 1)}
 
 

@@ -91,7 +91,12 @@ def main():
     parser.add_argument("--iters", type=int, default=5)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--json", default=None, help="also write the rows here")
+    parser.add_argument(
+        "--threads", type=int, default=None, help="torch CPU threads (on a shared machine 1 avoids OpenMP spinning)"
+    )
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     torch.manual_seed(0)
     batch = _episode_batch(args.episodes, args.snippets, 2, device)

@@ -284,6 +284,51 @@ def _device(name: str) -> torch.device:
         raise LocalizeError(f"device: expected auto, cpu, cuda or cuda:<n>, got {name!r}") from None
 
 
+@dataclass
+class Demo:
+    video: VideoFrames
+    steps: Segments
+    names: list[str]  # label id k is names[k]
+    starts: np.ndarray  # first frame of each labelled snippet
+    labels: np.ndarray  # its label id
+
+
+def prepare_demo(cfg: LocalizeConfig, n_way: int, length: int, size: tuple[int, int]) -> Demo:
+    """The demo video and its steps, checked against each other and the checkpoint; its labelled snippets."""
+    video = read_video(cfg.demo, size)
+    steps = read_boundaries(cfg.boundaries)
+    check_within(steps, video)
+    names = steps.names
+    if len(names) > n_way:
+        raise LocalizeError(
+            f"{steps.path}: {len(names)} distinct labels {names}, but the checkpoint was meta-trained for "
+            f"{n_way}-way episodes (at most {n_way} steps per demo)"
+        )
+    # like the training data: windows that mix two steps are dropped; frames outside every step are not trained on
+    starts, labels = snippet_windows(steps.frame_labels(len(video.frames), names), length, SNIPPET_STRIDE)
+    labelled = labels >= 0
+    starts, labels = starts[labelled], labels[labelled]
+    missing = sorted(set(range(len(names))) - set(labels.tolist()))
+    if missing:
+        raise LocalizeError(
+            f"{steps.path}: steps {[names[k] for k in missing]} are shorter than one {length}-frame snippet "
+            f"(no window of the demo lies within them); each step needs at least {length} frames"
+        )
+    return Demo(video, steps, names, starts, labels)
+
+
+def label_target(module, adapted, frames: np.ndarray, n_labels: int, length: int, smoothed: bool, device):
+    """Snippet starts, labels and class probabilities over the demo's ``n_labels`` steps."""
+    starts, _ = snippet_windows(np.zeros(len(frames), dtype=np.int64), length, SNIPPET_STRIDE)
+    probs = module.class_probabilities(adapted, snippets_of(frames, starts, length, device))
+    # a demo with fewer steps than the meta-training episodes: the classes it does not show are no
+    # answer; dropped, not renormalised (as MetaLocalizer.localize does), so mass on them counts
+    # towards "none of the above" when the model has a none_threshold
+    probs = probs[:, :n_labels]
+    labels = np.asarray(torch.as_tensor(module.label(probs, smoothed=smoothed)).cpu())
+    return starts, labels, probs.cpu().numpy()
+
+
 def localize(cfg: LocalizeConfig) -> dict:
     """Run the command on a config; returns the summary (also written to ``out_dir/summary.json``)."""
     targets = [Path(t) for t in cfg.targets]
@@ -296,34 +341,15 @@ def localize(cfg: LocalizeConfig) -> dict:
         )
     device = _device(cfg.device)
     module, length, size = load_localizer(cfg.ckpt_path, device)
-    notes = []
-
-    demo = read_video(cfg.demo, size)
-    segments = read_boundaries(cfg.boundaries)
-    check_within(segments, demo)
-    names = segments.names
-    if len(names) > module.n_way:
-        raise LocalizeError(
-            f"{segments.path}: {len(names)} distinct labels {names}, but the checkpoint was meta-trained for "
-            f"{module.n_way}-way episodes (at most {module.n_way} steps per demo)"
-        )
+    demo = prepare_demo(cfg, module.n_way, length, size)
+    names = demo.names
+    notes = _resize_notes(demo.video)
     if len(names) < module.n_way:
         notes.append(f"the demo has {len(names)} steps, the checkpoint {module.n_way}-way episodes: "
                      f"only the demo's {len(names)} classes are predicted")
-    demo_starts, demo_labels = snippet_windows(segments.frame_labels(len(demo.frames), names), length, SNIPPET_STRIDE)
-    labelled = demo_labels >= 0
-    demo_starts, demo_labels = demo_starts[labelled], demo_labels[labelled]
-    missing_steps = sorted(set(range(len(names))) - set(demo_labels.tolist()))
-    if missing_steps:
-        raise LocalizeError(
-            f"{segments.path}: steps {[names[k] for k in missing_steps]} are shorter than one {length}-frame snippet "
-            f"(no window of the demo lies within them); each step needs at least {length} frames"
-        )
-    notes += _resize_notes(demo)
-
-    support_x = snippets_of(demo.frames, demo_starts, length, device)
-    support_y = torch.as_tensor(demo_labels, device=device)
-    adapted = module.adapt(support_x, support_y)
+    # adapted once, then applied to every target
+    adapted = module.adapt(snippets_of(demo.video.frames, demo.starts, length, device),
+                           torch.as_tensor(demo.labels, device=device))
 
     out_dir = Path(cfg.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -332,25 +358,20 @@ def localize(cfg: LocalizeConfig) -> dict:
         video = read_video(path, size)
         notes += _resize_notes(video)
         n_frames = len(video.frames)
-        starts, _ = snippet_windows(np.zeros(n_frames, dtype=np.int64), length, SNIPPET_STRIDE)
-        if len(starts) == 0:
+        if n_frames < length:
             raise LocalizeError(f"{path}: {n_frames} frames, fewer than one {length}-frame snippet")
-        probs = module.class_probabilities(adapted, snippets_of(video.frames, starts, length, device))
-        probs = probs[:, : len(names)]
-        probs = probs / probs.sum(dim=1, keepdim=True)
-        labels = np.asarray(torch.as_tensor(module.label(probs, smoothed=cfg.smoothed)).cpu())
-        probs = probs.cpu().numpy()
+        starts, labels, probs = label_target(module, adapted, video.frames, len(names), length, cfg.smoothed, device)
 
         result = {"video": str(path), "n_frames": n_frames, "fps": video.fps, "n_snippets": int(len(starts))}
         gt_labels = None
         if gt_path is not None:
-            gt_segments = read_boundaries(gt_path)
-            check_within(gt_segments, video)
-            unknown = sorted(set(gt_segments.names) - set(names))
+            gt_steps = read_boundaries(gt_path)
+            check_within(gt_steps, video)
+            unknown = sorted(set(gt_steps.names) - set(names))
             if unknown:
                 notes.append(f"{gt_path}: labels {unknown} are not in the demo; scored as none of the above")
             # a snippet's ground truth is its middle frame's step (windows are not dropped here)
-            _, gt_labels = snippet_windows(gt_segments.frame_labels(n_frames, names), length, SNIPPET_STRIDE, drop_mixed=False)
+            _, gt_labels = snippet_windows(gt_steps.frame_labels(n_frames, names), length, SNIPPET_STRIDE, drop_mixed=False)
             result.update(accuracy=snippet_accuracy(labels, gt_labels), miou=snippet_miou(labels, gt_labels))
 
         files = {
@@ -359,11 +380,11 @@ def localize(cfg: LocalizeConfig) -> dict:
             "barcode": out_dir / f"{stem}_barcode.png",
         }
         runs.atomic_write_text(files["snippets"], _snippet_table(starts, length, labels, probs, names))
-        merged = merge_into_segments(labels, starts, length, names, video.fps)
-        runs.atomic_write_text(files["segments"], json.dumps(
-            {"video": str(path), "n_frames": n_frames, "fps": video.fps, "labels": names, "segments": merged}, indent=2
-        ) + "\n")
-        figure = plots.barcode_figure(demo_labels, gt_labels, labels, label_names=names, title=f"{path.name} (demo {demo.path.name})")
+        segments = {"video": str(path), "n_frames": n_frames, "fps": video.fps, "labels": names,
+                    "segments": merge_into_segments(labels, starts, length, names, video.fps)}
+        runs.atomic_write_text(files["segments"], json.dumps(segments, indent=2) + "\n")
+        figure = plots.barcode_figure(demo.labels, gt_labels, labels, label_names=names,
+                                      title=f"{path.name} (demo {demo.video.path.name})")
         plots.save_figure(figure, files["barcode"])
         result["files"] = {k: str(v) for k, v in files.items()}
         results.append(result)
@@ -371,8 +392,8 @@ def localize(cfg: LocalizeConfig) -> dict:
     summary = {
         "ckpt_path": str(cfg.ckpt_path),
         "algorithm": module.hparams.algorithm,
-        "demo": str(demo.path),
-        "boundaries": str(segments.path),
+        "demo": str(demo.video.path),
+        "boundaries": str(demo.steps.path),
         "labels": names,
         "smoothed": bool(cfg.smoothed),
         "snippet_length": length,

@@ -27,6 +27,15 @@ ROOT = Path(__file__).resolve().parents[1]
 SMALL_SPEC = {"n_classes": 25, "train_videos_per_class": 3, "val_videos_per_class": 2, "max_duration_s": 16.0}
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    # tiny GRUs: with 2 threads on a busy 2-core machine a step gets ~25x slower (measured)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 # -- the network ---------------------------------------------------------------------------------
 def test_gru_net_maps_one_video_to_logits_in_time_order():
     net = build_net({"name": "gru", "input_dim": 500, "n_way": 5, "fc_dim": 32, "hidden_dim": 24})
@@ -93,8 +102,8 @@ def test_each_activitynet_model_trains_and_tests_through_lightning(model, fixtur
             "data.eval_repeats=2",
             "model.net.fc_dim=16",
             "model.net.hidden_dim=16",
-            "model.inner_steps=1" if model != "rnn_classifier" else "model.lr=1e-3",
         ]
+        + ([] if model == "rnn_classifier" else ["model.inner_steps=1", "model.eval_inner_steps=1"])
     )
     datamodule = instantiate(cfg.data)
     module = instantiate(cfg.model)
@@ -144,7 +153,10 @@ def test_a_missing_file_is_a_clear_data_error(tmp_path, monkeypatch):
 @pytest.mark.skipif(not (ROOT / "train.py").exists(), reason="train.py not there yet")
 def test_train_py_reptile_gru_on_activitynet_writes_the_test_metrics(fixture_pair, tmp_path):
     features, annotations = fixture_pair
-    env = {**os.environ, FEATURES_ENV: str(features), ANNOTATIONS_ENV: str(annotations), "LFO_ROOT": str(tmp_path)}
+    env = {
+        **os.environ, "OMP_NUM_THREADS": "1", "LFO_ROOT": str(tmp_path),
+        FEATURES_ENV: str(features), ANNOTATIONS_ENV: str(annotations),
+    }
     # exactly `python train.py model=reptile_gru data=activitynet`, plus a tiny budget
     command = [
         sys.executable, "train.py", "model=reptile_gru", "data=activitynet",

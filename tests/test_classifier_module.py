@@ -197,6 +197,25 @@ def test_feature_cache_gives_the_same_metrics():
     assert np.allclose(cached.as_rows(), uncached.as_rows())
 
 
+def test_same_module_serves_feature_sequences_with_a_gru():
+    """The ActivityNet "RNN classifier": one batch = one labelled sequence of 500-d features."""
+    from lfo.data.episodes import ItemSequence
+    from lfo.metrics import ProtocolAggregator
+
+    torch.manual_seed(0)
+    model = ClassifierLocalizer({"name": "gru", "input_dim": 500, "n_way": 6})
+    loss = model.training_step({"x": torch.randn(30, 500), "y": torch.randint(0, 6, (30,))}, 0)
+    loss.backward()
+    assert loss.ndim == 0 and model.net.head.weight.grad is not None
+    rng = np.random.default_rng(0)
+    sequences = [ItemSequence(torch.randn(n, 500), np.repeat(rng.permutation(3), n // 3), task_id=0) for n in (9, 12)]
+    batch = collate_episodes([EvaluationDataset(sequences, evaluation_pairs(sequences, repeats=1))[i] for i in range(2)])
+    aggregator = ProtocolAggregator()
+    with torch.no_grad():
+        model._evaluate_batch(batch, aggregator)
+    assert len(aggregator) == 2 and 0.0 <= aggregator.compute()["miou"][0] <= 1.0
+
+
 def test_classifier_refuses_episode_batches():
     model = ClassifierLocalizer({"name": "cnn3d", "n_way": 2})
     with pytest.raises(ValueError, match="train_sampling=snippets"):

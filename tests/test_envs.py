@@ -1,5 +1,6 @@
 """MultiReacherEnv: API checks, determinism, physics/geometry facts of REFERENCE §2."""
 
+import colorsys
 import math
 import warnings
 
@@ -208,7 +209,7 @@ def test_bad_arguments_fail_clearly():
 def test_palette_has_distinct_colours_and_the_reference_splits():
     assert PALETTE.shape == (N_COLORS, 3) and N_COLORS >= 72
     assert len({tuple(np.round(c, 3)) for c in PALETTE}) == N_COLORS
-    first_block_hues = {round(c * 360) for c in [__import__("colorsys").rgb_to_hsv(*rgb)[0] for rgb in PALETTE[:18]]}
+    first_block_hues = {round(colorsys.rgb_to_hsv(*rgb)[0] * 360) for rgb in PALETTE[:18]}
     assert first_block_hues == {h % 360 for h in range(0, 360, 20)}
     assert list(PALETTE[:18].max(axis=1)) == [1.0] * 18  # V = 1
     assert set(META_TRAIN_COLORS).isdisjoint(UNSEEN_COLORS)

@@ -192,7 +192,7 @@ def test_boundaries_from_csv_and_json_agree(tmp_path):
     (tmp_path / "b.json").write_text(json.dumps({"segments": [{"start": 0, "end": 40, "label": "orange"},
                                                               {"start": 40.0, "end": 90, "label": "green"}]}))
     from_csv, from_json = loc.read_boundaries(tmp_path / "b.csv"), loc.read_boundaries(tmp_path / "b.json")
-    assert (from_csv.starts, from_csv.ends, from_csv.labels) == ([0, 40], [40, 90], ["reach A", "reach B"])
+    assert (from_csv.starts, from_csv.ends, from_csv.labels) == ([0, 40], [40, 90], ["orange", "green"])
     assert (from_json.starts, from_json.ends, from_json.labels) == (from_csv.starts, from_csv.ends, from_csv.labels)
     labels = from_csv.frame_labels(100, from_csv.names)
     assert labels[:40].tolist() == [0] * 40 and labels[40:90].tolist() == [1] * 50 and labels[90:].tolist() == [-1] * 10
@@ -237,6 +237,17 @@ def test_demo_steps_must_fit_the_checkpoint(workspace, tmp_path):
         loc.localize(_config(workspace, tmp_path, boundaries=str(too_short)))
 
 
+def test_a_demo_with_fewer_steps_than_the_checkpoint_predicts_only_its_own(workspace, tmp_path):
+    one_step = tmp_path / "one.csv"
+    one_step.write_text("start,end,label\n0,60,reach A\n")
+    summary = loc.localize(_config(workspace, tmp_path, boundaries=str(one_step), targets=[str(workspace["target"])],
+                                   target_boundaries=None))
+    assert any("the demo has 1 steps, the checkpoint 2-way" in note for note in summary["notes"])
+    with open(tmp_path / "target_snippets.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert {r["label"] for r in rows} == {"reach A"} and [k for k in rows[0] if k.startswith("p_")] == ["p_reach A"]
+
+
 class _NotALocalizer(L.LightningModule):
     def __init__(self):
         super().__init__()
@@ -261,13 +272,28 @@ def test_merge_into_segments_meets_in_the_shared_frames():
     assert merged[1]["start_s"] == 2.0 and merged[1]["end_s"] == 3.6
 
 
-def test_command_line(workspace, tmp_path, capsys):
-    args = [f"ckpt_path={workspace['ckpt']}", f"demo={workspace['demo']}", f"boundaries={workspace['boundaries']}",
-            f"targets=[{workspace['target']}]", f"out_dir={tmp_path / 'cli'}"]
-    done = subprocess.run([sys.executable, "-m", "lfo.localize", *args], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr
-    assert "target.mp4: " in done.stdout and (tmp_path / "cli" / "target_segments.json").is_file()
+def _cli_args(ws, out_dir):
+    return [f"ckpt_path={ws['ckpt']}", f"demo={ws['demo']}", f"boundaries={ws['boundaries']}",
+            f"targets=[{ws['target']}]", f"target_boundaries=[{ws['target_boundaries']}]", f"out_dir={out_dir}"]
+
+
+def test_command_line_arguments(workspace, tmp_path, capsys):
+    args = _cli_args(workspace, tmp_path / "cli")
+    assert loc.main(args) == 0
+    printed = capsys.readouterr().out
+    assert "target.mp4: " in printed and "accuracy" in printed and (tmp_path / "cli" / "target_segments.json").is_file()
     assert loc.main([f"ckpt_path={workspace['ckpt']}", "demo=x.mp4"]) == 2
     assert "missing required arguments: boundaries=..., targets=..." in capsys.readouterr().err
     assert loc.main(args + ["colour=red"]) == 2
     assert "colour" in capsys.readouterr().err
+    assert loc.main(args[:1] + ["demo=absent.mp4"] + args[2:]) == 2
+    assert "absent.mp4: video file not found" in capsys.readouterr().err
+    assert loc.main(["--help"]) == 0 and "python -m lfo.localize" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_documented_command_runs_as_a_module(workspace, tmp_path):
+    done = subprocess.run([sys.executable, "-m", "lfo.localize", *_cli_args(workspace, tmp_path / "cli")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "target.mp4: " in done.stdout and (tmp_path / "cli" / "target_barcode.png").is_file()

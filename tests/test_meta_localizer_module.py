@@ -6,7 +6,9 @@ random-pixel reacher-like snippet videos for the paper's 3D CNN.
 
 from __future__ import annotations
 
+import json
 import logging
+from pathlib import Path
 
 import lightning as L
 import numpy as np
@@ -27,6 +29,8 @@ from lfo.data.episodes import (
 )
 from lfo.decoding import HoldOutClassDataset
 from lfo.models.meta_localizer_module import MetaLocalizer
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 FEATURE_DIM = 8
 GRU_SPEC = {"name": "gru", "input_dim": FEATURE_DIM, "n_way": 2, "fc_dim": 16, "hidden_dim": 16}
@@ -108,6 +112,15 @@ def _trainer(tmp_path, inference_mode=False, max_steps=2):
 def _batch(sequences, n=2):
     dataset = EvaluationDataset(sequences, evaluation_pairs(sequences, repeats=1, max_pairs_per_task=1))
     return collate_episodes([dataset[i] for i in range(n)])
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    # the 2 build cores are shared: two OpenMP threads spinning against other processes are slower
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -280,3 +293,40 @@ def test_episode_of_another_width_is_a_clear_error():
 def test_bad_hyperparameters_name_the_key(bad, match):
     with pytest.raises(ValueError, match=match):
         MetaLocalizer(net=GRU_SPEC, **bad)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("model", ["maml_cnn3d", "reptile_cnn3d"])
+def test_train_through_the_real_configs_on_reacher_videos(model, tmp_path, request):
+    """configs/train.yaml + model=<model> + data=reacher on tiny real pybullet videos (preset A, 3
+    tasks, 4 videos each, in the pytest cache like tests/test_reacher_datamodule.py), then eval."""
+    from hydra import compose, initialize_config_dir
+
+    from lfo.training import evaluate, train
+
+    data_dir = request.config.cache.mkdir("lfo_reacher_tiny")
+    tiny = [
+        "data.videos_per_task=4", "+data.dataset_overrides.n_tasks=3", "data.meta_batch_size=2",
+        "data.eval_batch_size=2", "data.eval_repeats=1", "data.max_pairs_per_task=2", "data.val_max_pairs_per_task=2",
+        "trainer.accelerator=cpu", "trainer.limit_val_batches=1", "trainer.limit_test_batches=1", "logger=none",
+        f"paths.data_dir={data_dir}", "+print_config=false",
+    ]
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        cfg = compose(
+            config_name="train",
+            overrides=[f"model={model}", "trainer.max_steps=1", "trainer.val_check_interval=1", "callbacks.progress_bar=null", *tiny,
+                       f"paths.output_dir={tmp_path / 'train'}"],
+        )
+    metrics = train(cfg)
+    assert cfg.data.train_sampling == "episodes"
+    for key in ("train/query_loss", "val/miou", "test/miou_same_task", "test/miou_unseen_task",
+                "test/miou_smoothed_same_task", "test/f1@50_unseen_task"):
+        assert np.isfinite(metrics[key]), key
+    checkpoint = tmp_path / "train" / "checkpoints" / "last.ckpt"
+    assert checkpoint.is_file()
+
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        cfg = compose(config_name="eval", overrides=[f"ckpt_path={checkpoint}", *tiny, f"paths.output_dir={tmp_path / 'eval'}"])
+    evaluate(cfg)
+    written = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert 0.0 <= written["test/miou_same_task"] <= 1.0

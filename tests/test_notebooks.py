@@ -64,4 +64,7 @@ def test_notebook_runs_on_tiny_settings(name, tmp_path):
     images = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs
               if "image/png" in o.get("data", {})]
     assert images, f"{name}: no figure in the outputs"
+    unrendered = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.outputs
+                  if o.get("data", {}).get("text/plain", "").startswith("<Figure") and "image/png" not in o["data"]]
+    assert not unrendered, f"{name}: a figure came out as text, not as an image"
     assert sorted(NOTEBOOKS.iterdir()) == before, "the notebook wrote into notebooks/ instead of OUTPUT_DIR"

@@ -1,5 +1,7 @@
 """Barcode and cumulative-reward figures, PNG saving, and the segmentation-plot callback in a real Trainer."""
 
+from pathlib import Path
+
 import cv2
 import lightning as L
 import matplotlib
@@ -165,7 +167,7 @@ def test_callback_writes_barcodes_of_the_first_episodes_after_each_validation(tm
     original = plots.barcode_figure
 
     def recording_barcode(demo, gt, pred, **kwargs):
-        drawn.append((np.asarray(demo), np.asarray(gt), np.asarray(pred)))
+        drawn.append((np.asarray(demo), np.asarray(gt), np.asarray(pred), kwargs["label_names"]))
         return original(demo, gt, pred, **kwargs)
 
     monkeypatch.setattr(plots, "barcode_figure", recording_barcode)
@@ -178,7 +180,8 @@ def test_callback_writes_barcodes_of_the_first_episodes_after_each_validation(tm
     assert len(module.localized) == 8
     # padding removed: the strips have each video's own length, and the labels match the episodes
     episodes = [e for batch in _episode_loader() for e in _unbatch(batch)][:4]
-    for (demo, gt, pred), (support_y, query_y) in zip(drawn[:4], episodes):
+    for (demo, gt, pred, names), (support_y, query_y) in zip(drawn[:4], episodes):
+        assert names == ["demo step 0", "demo step 1"]
         np.testing.assert_array_equal(demo, support_y)
         np.testing.assert_array_equal(gt, query_y)
         assert pred.shape == query_y.shape
@@ -221,3 +224,26 @@ def test_callback_on_a_module_without_localize_warns_and_writes_nothing(tmp_path
     with pytest.warns(UserWarning, match="no localize"):
         _fit_with_callback(tmp_path, SegmentationPlots(dirpath=str(tmp_path / "plots")), module=NotALocalizer())
     assert not (tmp_path / "plots").exists()
+
+
+def test_callback_keeps_its_schedule_in_checkpoints(tmp_path):
+    callback = SegmentationPlots(dirpath=str(tmp_path / "first"), n_episodes=1, every_n_validations=2)
+    _fit_with_callback(tmp_path, callback)
+    assert callback.state_dict() == {"validations_seen": 2}
+    # a run resumed after one validation: its next ones are the 2nd (skipped) and the 3rd (plotted)
+    resumed = SegmentationPlots(dirpath=str(tmp_path / "resumed"), n_episodes=1, every_n_validations=2)
+    resumed.load_state_dict({"validations_seen": 1})
+    _fit_with_callback(tmp_path, resumed)
+    assert [p.name for p in (tmp_path / "resumed").iterdir()] == ["val_barcode_ep0_step000004.png"]
+
+
+def test_callback_config_composes_with_the_default_callbacks(tmp_path):
+    import hydra
+    from hydra import compose, initialize_config_dir
+
+    configs = Path(__file__).resolve().parents[1] / "configs"
+    with initialize_config_dir(config_dir=str(configs), version_base="1.3"):
+        cfg = compose("train", overrides=["callbacks=[default,segmentation_plots]", f"paths.output_dir={tmp_path}"])
+    assert {"model_checkpoint", "segmentation_plots"} <= set(cfg.callbacks)
+    callback = hydra.utils.instantiate(cfg.callbacks.segmentation_plots)
+    assert isinstance(callback, SegmentationPlots) and callback.dirpath == tmp_path / "plots"

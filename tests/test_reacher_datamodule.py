@@ -10,12 +10,16 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from lfo.data.reacher_datamodule import ReacherDataModule, split_heldout
+from lfo.data.reacher_datamodule import ReacherDataModule, split_heldout, split_validation
 from lfo.models.classifier_module import ClassifierLocalizer
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-# 3 of preset A's 6 colour pairs, 4 videos each, in both splits: ~24 videos, ~4 500 frames
-TINY = {"preset": "a", "videos_per_task": 4, "dataset_overrides": {"n_tasks": 3}}
+# 3 of preset A's 6 colour pairs, 6 videos each (3 in test_unseen): 27 videos, ~5 000 frames.
+# Per task: 2 held out (same_task), 2 validation, 2 training.
+TINY = {
+    "preset": "a", "videos_per_task": 6, "dataset_overrides": {"n_tasks": 3, "unseen_videos_per_task": 3},
+    "val_videos_per_task": 2,
+}
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -56,11 +60,27 @@ def test_split_heldout_rules():
     assert split_heldout(tasks, 0.2, 2, np.random.default_rng(0)) == (train, heldout)
 
 
+def test_split_validation_keeps_two_training_videos():
+    tasks = [0] * 10 + [1] * 5 + [2] * 3
+    train, val = split_validation(tasks, 3, np.random.default_rng(0))
+    assert sorted(train + val) == list(range(18))
+    assert np.bincount([tasks[i] for i in val], minlength=3).tolist() == [3, 3, 0]
+
+
+def test_validation_falls_back_to_the_heldout_videos(data_dir):
+    # 6 per task - 2 held out leaves 4: not enough for 4 validation videos and 2 training ones
+    dm = tiny(data_dir, val_videos_per_task=4)
+    assert dm.val_videos is dm.heldout_videos and len(dm.train_videos) == 12
+    original = tiny(data_dir, val_videos_per_task=0)
+    assert original.val_videos is original.heldout_videos and len(original.train_videos) == 12
+
+
 @pytest.mark.parametrize(
     "kwargs, message",
     [
         ({"meta_batch_size": -1}, "data.meta_batch_size"),
         ({"num_workers": -2}, "data.num_workers"),
+        ({"val_videos_per_task": -1}, "data.val_videos_per_task"),
         ({"train_sampling": "videos"}, "data.train_sampling"),
         ({"preset": "z"}, "data.preset"),
         ({"videos_per_task": 1}, "data.videos_per_task"),
@@ -82,10 +102,12 @@ def test_setup_splits_and_names(data_dir):
     assert dm.test_set_names == ["same_task", "unseen_task"]
     assert dm.n_way == 2 and dm.n_train_classes == len(dm.train_classes) >= 3
     assert set(dm.train_classes) <= {0, 1, 2, 3}
-    assert len(dm.train_videos) == len(dm.heldout_videos) == 6  # 2 + 2 of 4 per task
-    held = np.bincount([v.task_id for v in dm.heldout_videos])
-    assert held.tolist() == [2, 2, 2]
-    assert not {id(v) for v in dm.train_videos} & {id(v) for v in dm.heldout_videos}
+    assert len(dm.train_videos) == len(dm.val_videos) == len(dm.heldout_videos) == 6
+    for videos in (dm.train_videos, dm.val_videos, dm.heldout_videos):
+        assert np.bincount([v.task_id for v in videos]).tolist() == [2, 2, 2]
+    ids = [{id(v) for v in videos} for videos in (dm.train_videos, dm.val_videos, dm.heldout_videos)]
+    assert not (ids[0] & ids[1] or ids[0] & ids[2] or ids[1] & ids[2])
+    assert dm.val_dataloader().dataset.sequences == dm.val_videos
     # the same split under the same seed, another under another seed
     again = tiny(data_dir)
     assert [v.starts.tolist() for v in again.heldout_videos] == [v.starts.tolist() for v in dm.heldout_videos]
@@ -135,9 +157,9 @@ def test_evaluation_loaders_follow_the_protocol(data_dir):
     assert len(dm.val_dataloader().dataset) == 3  # 3 tasks x 1 pair
     dm.setup("test")
     same_task, unseen = dm.test_dataloader()
-    # per repeat: all ordered pairs, 3 tasks x 2 (2 held-out videos) and 3 tasks x 12 (4 videos)
+    # per repeat: all ordered pairs, 3 tasks x 2 (2 held-out videos) and 3 tasks x 6 (3 videos)
     assert [p.repeat for p in same_task.dataset.pairs] == [0] * 6 + [1] * 6 + [2] * 6
-    assert len(unseen.dataset.pairs) == 3 * 3 * 12
+    assert len(unseen.dataset.pairs) == 3 * 3 * 6
     assert all(unseen.dataset.sequences[p.demo].task_id == p.task_id for p in unseen.dataset.pairs)
     # the unseen split's colours, never the training ones
     classes = {c for p in unseen.dataset.pairs for c in p.class_order}

@@ -221,3 +221,11 @@ def test_manifest_is_json_in_the_file(tiny_store):
         assert f.attrs["lfo_format"] == "lfo.reacher_videos" and bool(f.attrs["complete"])
         assert f["train"]["frames"].compression == "lzf" and f["train"]["frames"].chunks[0] > 1
     assert manifest == tiny_store.manifest
+
+
+def test_command_line_finds_the_existing_dataset(tiny_store, capsys):
+    overrides = [f"{key}={json.dumps(value)}" for key, value in TINY.items() if key != "preset"]
+    reacher_videos.main(["--preset", "A", "--data-dir", str(tiny_store.path.parent)]
+                        + [arg for item in overrides for arg in ("--set", item)])
+    out = capsys.readouterr().out
+    assert str(tiny_store.path) in out and '"n_videos": 4' in out

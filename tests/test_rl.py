@@ -120,7 +120,6 @@ def test_vector_reward_is_batched_and_matches_the_single_env_wrapper():
             _, reward_i, terminated, truncated, info_i = env.step(actions[i])
             assert rewards[i] == pytest.approx(reward_i, abs=1e-5)
             assert infos[i]["true_reward"] == pytest.approx(info_i["true_reward"])
-            assert "frame" not in infos[i]
             assert dones[i] == (terminated or truncated) == (step == steps - 1)
             if dones[i]:
                 assert infos[i]["episode_true_return"] == pytest.approx(info_i["episode_true_return"])

@@ -1,17 +1,21 @@
 # The paper's reacher meta-learner (Table I, "meta-learning"): the 3D CNN of REFERENCE §3 wrapped
 # in learn2learn's MAML. Inner loop: 3 full-batch SGD steps (alpha 0.005) on the demo snippets,
-# second order; outer Adam 1e-4 on the target snippets' loss; the meta-batch is data.batch_size
+# second order; outer Adam 1e-4 on the target snippets' loss; the meta-batch is data.meta_batch_size
 # episodes (4 in the original). BatchNorm normalises each video by its own snippets, always.
 # The original started from the classifier checkpoint at step 2 000: model.init_from=<ckpt>
 # (weights only, head excluded).
 _target_: lfo.models.meta_localizer_module.MetaLocalizer
 net:
   name: cnn3d
-  n_way: ${data.n_way}
+  # null: goals per task, read from the datamodule (n_way) at setup and stored in the checkpoint
+  n_way: null
 algorithm: maml
 inner_lr: 0.005
 inner_steps: 3
 first_order: false
+# all: adapt every weight (the original) | head: adapt only the head on the backbone's features
+# (ANIL; the outer step still trains everything; ~5x cheaper per iteration on the CPU)
+inner_params: all
 # evaluation adapts on the demo with this many steps (null: inner_steps)
 eval_inner_steps: null
 reptile_inner_optimizer: sgd  # unused by MAML

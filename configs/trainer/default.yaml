@@ -6,8 +6,9 @@ max_epochs: -1
 max_steps: 1000
 # validation/test adapt weights (MAML/Reptile): autograd must stay on
 inference_mode: false
-val_check_interval: null
-check_val_every_n_epoch: 1
+# validate every N optimizer steps, across epoch boundaries (episode epochs are arbitrary)
+val_check_interval: 200
+check_val_every_n_epoch: null
 log_every_n_steps: 10
 deterministic: false
 enable_model_summary: false

@@ -42,6 +42,13 @@ class SegmentationPlots(L.Callback):
         self._episodes: list[dict] = []
         self._active = False
 
+    # kept in checkpoints, so that a resumed run keeps plotting every n-th validation on schedule
+    def state_dict(self) -> dict:
+        return {"validations_seen": self._validations_seen}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self._validations_seen = int(state_dict.get("validations_seen", 0))
+
     def on_validation_epoch_start(self, trainer, pl_module):
         self._episodes = []
         self._active = False
@@ -73,6 +80,7 @@ class SegmentationPlots(L.Callback):
                 "query_y": batch["query_y"][i][query_mask].cpu().numpy(),
                 "query_pred": torch.as_tensor(prediction).cpu().numpy(),
                 "task_id": int(batch["task_id"][i]),
+                "n_way": int(batch["n_way"]),
             })
 
     def on_validation_epoch_end(self, trainer, pl_module):
@@ -90,6 +98,7 @@ class SegmentationPlots(L.Callback):
         for index, episode in enumerate(episodes):
             figure = plots.barcode_figure(
                 episode["support_y"], episode["query_y"], episode["query_pred"],
+                label_names=[f"demo step {k}" for k in range(episode["n_way"])],
                 title=f"validation episode {index} (task {episode['task_id']}), step {step}",
             )
             paths.append(plots.save_figure(figure, self.dirpath / f"val_barcode_ep{index}_step{step:06d}.png"))

@@ -10,6 +10,11 @@ Rebuild of the original implementation's Roboschool multi-target reacher (REFERE
   one simulation step per env step, torque = 0.05 · clip(a, -1, 1) (TORQUE_CONTROL after the
   default velocity motors are switched off). No joint or link damping: whatever damping
   there is comes from the controller.
+- Masses: capsules and fingertip of density 1000 (MuJoCo's default, as in the original MJCF);
+  the arm has no collision partners (nothing else collides).
+- Observation (for the current goal): goal x, y; fingertip - goal dx, dy; cos θ0, sin θ0, θ̇0,
+  then θi, θ̇i for each further joint (9-d, 11-d with 3 joints), inside its Box bounds (the
+  arena, pybullet's 100 rad/s joint-speed cap).
 - Targets: visual-only spheres (radius 0.025), one per quadrant (placement in
   :meth:`MultiReacherEnv._sample_targets`).
 - Camera: top-down, eye (0, 0, 0.3) looking at (0, 0, 0.01), field of view 80° so the whole
@@ -368,21 +373,23 @@ class MultiReacherEnv(gym.Env):
         states = self._client.getJointStates(self._arm, self._joints)
         self._angles = np.array([s[0] for s in states])
         self._velocities = np.array([s[1] for s in states])
+        self._fingertip = fingertip_position(self._angles, self.n_joints)
 
     @property
     def fingertip(self) -> np.ndarray:
-        return fingertip_position(self._angles, self.n_joints)
+        """Fingertip (x, y), from the joint angles read after the last reset/step."""
+        return self._fingertip.copy()
 
     @property
     def current_target(self) -> int:
         return self._goal_sequence[self._subtask]
 
     def _distance(self) -> float:
-        return float(np.linalg.norm(self.fingertip - self._target_positions[self.current_target]))
+        return float(np.linalg.norm(self._fingertip - self._target_positions[self.current_target]))
 
     def _observation(self) -> np.ndarray:
         goal = self._target_positions[self.current_target]
-        to_goal = self.fingertip - goal
+        to_goal = self._fingertip - goal
         obs = [goal[0], goal[1], to_goal[0], to_goal[1],
                math.cos(self._angles[0]), math.sin(self._angles[0]), self._velocities[0]]
         for angle, velocity in zip(self._angles[1:], self._velocities[1:]):
@@ -403,7 +410,7 @@ class MultiReacherEnv(gym.Env):
         """Flat float32 state: joint angles (n_joints), joint velocities (n_joints),
         fingertip x, y, then target x, y for each target (2 · n_targets)."""
         return np.concatenate(
-            [self._angles, self._velocities, self.fingertip, self._target_positions.ravel()]
+            [self._angles, self._velocities, self._fingertip, self._target_positions.ravel()]
         ).astype(np.float32)
 
     @property

@@ -85,6 +85,9 @@ def reptile_adapt(
     with torch.enable_grad():  # evaluation loops run under no_grad; cloning and adapting need autograd
         adapted = l2l.clone_module(net)
         l2l.detach_module(adapted, keep_requires_grad=True)
+        for module in adapted.modules():
+            if isinstance(module, nn.RNNBase):
+                module.flatten_parameters()  # cuDNN wants one weight buffer (a no-op on the CPU)
         params = [p for p in adapted.parameters() if p.requires_grad]
         inner_opt = torch.optim.SGD(params, lr=lr) if optimizer == "sgd" else torch.optim.Adam(params, lr=lr)
         for _ in range(steps):

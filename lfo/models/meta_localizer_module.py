@@ -6,7 +6,8 @@ ONE video to `(N, K)` logits, so the same module serves the reacher 3D CNN and t
 
 - MAML (`algorithm="maml"`): clone, `inner_steps` full-batch SGD steps (lr `inner_lr`) on the demo,
   softmax cross-entropy of the adapted clone on the target; the mean over the meta-batch is
-  back-propagated through the inner loop (second order unless `first_order`).
+  back-propagated through the inner loop (second order unless `first_order`). With
+  `inner_params="head"` only the head adapts, on the backbone's features (ANIL): ~5x cheaper.
 - Reptile (`algorithm="reptile"`): an independent copy is trained for `inner_steps` steps on the
   whole episode (demo and target, each video its own forward); the outer gradient is
   theta - mean(theta_adapted) (`lfo.meta.reptile_meta_loss`).
@@ -32,24 +33,17 @@ import learn2learn as l2l
 import lightning as L
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
 from lfo import decoding as temporal
 from lfo.meta import REPTILE_INNER_OPTIMIZERS, maml_adapt, masked_cross_entropy, reptile_adapt, reptile_meta_loss
-from lfo.metrics import NONE_LABEL, ProtocolAggregator, pair_metrics
+from lfo.metrics import ProtocolAggregator, pair_metrics
 from lfo.models.checkpoints import init_from_checkpoint
+from lfo.models.classifier_module import to_primitive
 from lfo.models.components.registry import build_net
 
 ALGORITHMS = ("maml", "reptile")
 INNER_PARAMS = ("all", "head")
-
-
-def _primitive(value):
-    """Hydra hands over DictConfigs; hyper-parameters must stay plain (weights_only checkpoints)."""
-    if isinstance(value, DictConfig):
-        return OmegaConf.to_container(value, resolve=True)
-    return value
 
 
 @contextlib.contextmanager
@@ -111,7 +105,8 @@ class MetaLocalizer(L.LightningModule):
         median_window: int = 5,
     ):
         super().__init__()
-        net = _primitive(net)
+        # Hydra hands over DictConfigs; hyper-parameters must stay plain (weights_only checkpoints)
+        net = dict(to_primitive(net))
         if algorithm not in ALGORITHMS:
             raise ValueError(f"model.algorithm must be one of {ALGORITHMS}, got {algorithm!r}")
         if reptile_inner_optimizer not in REPTILE_INNER_OPTIMIZERS:

@@ -65,19 +65,23 @@ class ProgressTracker:
 
 
 class RenderFrame(gym.Wrapper):
-    """Puts ``env.render()`` into ``info["frame"]`` after every reset and step.
+    """Renders after every reset and step and keeps the images as ``reset_frame`` / ``step_frame``.
 
-    Inside a vector env this keeps the *terminal* frame of an episode, which the auto-reset
-    would otherwise replace by the next episode's first frame before anyone could render it."""
+    Inside a vector env, ``step_frame`` keeps the *terminal* frame of an episode, which the
+    auto-reset would otherwise replace by the next episode's first frame (``reset_frame``) before
+    anyone could render it. Attributes rather than ``info``: SB3 deep-copies every info dict."""
+
+    reset_frame: np.ndarray | None = None
+    step_frame: np.ndarray | None = None
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
-        info["frame"] = self.env.render()
+        self.reset_frame = self.env.render()
         return obs, info
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        info["frame"] = self.env.render()
+        self.step_frame = self.env.render()
         return obs, reward, terminated, truncated, info
 
 
@@ -115,7 +119,7 @@ class LearnedRewardVecEnv(VecEnvWrapper):
     """Vector env: the learned reward of all sub-envs computed in one batch per step.
 
     The sub-envs must be wrapped in :class:`RenderFrame` (so each step's frame, the terminal one
-    included, arrives in ``info["frame"]``); it is removed from ``info`` here."""
+    included, is at hand after the step)."""
 
     def __init__(self, venv: VecEnv, reward: LearnedReward):
         super().__init__(venv)
@@ -124,23 +128,21 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         self.tracker = ProgressTracker(reward, venv.num_envs)
         self.true_returns = np.zeros(venv.num_envs)
 
-    def _first_frames(self, indices: np.ndarray | None = None) -> np.ndarray:
-        # after a reset (explicit or automatic) the env shows the new episode's first frame
-        return np.stack(self.venv.env_method("render", indices=indices))
+    def _frames(self, name: str, indices: np.ndarray | None = None) -> np.ndarray:
+        frames = self.venv.get_attr(name, indices=indices)
+        if any(f is None for f in frames):
+            raise RuntimeError("LearnedRewardVecEnv: wrap each sub-env in lfo.rl.wrappers.RenderFrame")
+        return np.stack(frames)
 
     def reset(self):
         obs = self.venv.reset()
-        self.tracker.start(self._first_frames())
+        self.tracker.start(self._frames("reset_frame"))
         self.true_returns[:] = 0.0
         return obs
 
     def step_wait(self):
         obs, true_rewards, dones, infos = self.venv.step_wait()
-        try:
-            frames = np.stack([info.pop("frame") for info in infos])
-        except KeyError:
-            raise RuntimeError("LearnedRewardVecEnv: wrap each sub-env in lfo.rl.wrappers.RenderFrame") from None
-        rewards = self.tracker.advance(frames)
+        rewards = self.tracker.advance(self._frames("step_frame"))
         self.true_returns += true_rewards
         for i, info in enumerate(infos):
             info["true_reward"] = float(true_rewards[i])
@@ -148,6 +150,7 @@ class LearnedRewardVecEnv(VecEnvWrapper):
                 info["episode_true_return"] = float(self.true_returns[i])
         finished = np.flatnonzero(dones)
         if finished.size:
-            self.tracker.start(self._first_frames(finished), finished)
+            # the sub-envs already auto-reset: their reset_frame is the new episode's first frame
+            self.tracker.start(self._frames("reset_frame", finished), finished)
             self.true_returns[finished] = 0.0
         return obs, rewards, dones, infos

@@ -47,7 +47,9 @@ class GRUBackbone(nn.Module):
         """``(N, input_dim)`` snippets of one video -> ``(N, out_dim)``; a leading batch dimension
         ``(B, N, input_dim)`` (equal-length videos) is accepted too."""
         if x.shape[-1] != self.input_dim or x.dim() not in (2, 3):
-            raise ValueError(f"GRU net: expected (N, {self.input_dim}) or (B, N, {self.input_dim}), got {tuple(x.shape)}")
+            raise ValueError(
+                f"GRU net: expected (N, {self.input_dim}) or (B, N, {self.input_dim}), got {tuple(x.shape)}"
+            )
         one_video = x.dim() == 2
         h = self.snippet_fc(x.unsqueeze(0) if one_video else x)
         with torch.backends.cudnn.flags(enabled=self.use_cudnn and torch.backends.cudnn.enabled):

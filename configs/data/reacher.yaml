@@ -1,0 +1,33 @@
+# Reacher videos of a paper preset (REFERENCE §2), generated once into ${paths.data_dir}, as
+# one-shot localization episodes (lfo/data/reacher_datamodule.py).
+_target_: lfo.data.reacher_datamodule.ReacherDataModule
+data_dir: ${paths.data_dir}
+# a (4 colours, 2-step tasks), b (6 colours, 3-step, 1 distractor), c (36 colours, 2-step)
+preset: a
+# null: the preset's own count (a: 100, b: 40, c: 3)
+videos_per_task: null
+seed: ${seed}
+# episodes (meta-learning) | snippets (classifier baseline; model=classifier sets it)
+train_sampling: episodes
+meta_batch_size: 4
+episodes_per_epoch: 1000
+snippet_batch_size: 32
+eval_batch_size: 4
+# snippets: 16 frames every 8; windows that mix labels are dropped (else: middle frame's label)
+snippet_length: 16
+snippet_stride: 8
+drop_mixed_windows: true
+# per meta-train task: this share of its videos held out (val and the same_task test), >= this many
+heldout_fraction: 0.2
+min_heldout_per_task: 2
+# test protocol: all ordered pairs of held-out videos, at most max_pairs_per_task per task, repeated
+eval_repeats: 3
+max_pairs_per_task: 100
+# validation: this many more videos per task, taken from training (never a test video; 0: the
+# held-out videos, as the original), a cheaper draw of pairs
+val_videos_per_task: 4
+val_repeats: 1
+val_max_pairs_per_task: 20
+num_workers: 0
+# any key of a reacher_videos preset (e.g. {n_tasks: 10, extra_test_videos_per_task: 4})
+dataset_overrides: {}

@@ -1,0 +1,34 @@
+# Frame pairs from one task's clips, for model=reward_pairwise (lfo/data/reward_datamodule.py).
+_target_: lfo.data.reward_datamodule.RewardClipDataModule
+data_dir: ${paths.data_dir}
+# the video store to generate/reuse (any lfo.data.reacher_videos preset key): new videos (seed 1)
+# of preset A's tasks, so a localizer trained on preset A (seed 0) never saw them
+dataset:
+  preset: A
+  seed: 1
+  unseen_videos_per_task: 0
+split: train
+# colour ids of the task (the paper's {orange, green}); null: the split's first task
+task: [0, 1]
+n_subtasks: 2
+# the one-shot demo among the task's videos: its goal order defines subtask 0, 1, ...
+demo_index: 0
+# use only the first N videos of the task (null: all)
+max_videos: null
+# gt | localizer | single_demo | unsegmented
+clip_source: gt
+# clip_source=localizer: a MetaLocalizer checkpoint trained for n_subtasks steps
+localizer_ckpt: null
+# label snippets with the localizer's temporal decoding (Viterbi) instead of per-snippet argmax
+localizer_decoding: false
+# clips of <= 32 frames are dropped (REFERENCE §4)
+min_clip_length: 33
+# fewer usable clips than this for any subtask is an error before training
+min_clips: 1
+# share of the task's videos held out (by video; the demo always trains)
+val_fraction: 0.2
+train_pairs_per_epoch: 3200
+val_pairs: 640
+batch_size: 32
+num_workers: 0
+seed: ${seed}

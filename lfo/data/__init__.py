@@ -1,0 +1,1 @@
+"""Datasets: reacher video generation and storage, episodes, DataModules."""

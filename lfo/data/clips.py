@@ -1,0 +1,198 @@
+"""Reward-learning clips: frame ranges of one subtask, and the frame pairs drawn from them.
+
+REFERENCE §4: for each subtask, the frames of target snippets labelled as that subtask, merged
+into ranges; clips of <= 32 frames dropped; pairs of two distinct frame indices of one clip with
+the label 1(t < t').
+
+A *subtask* is a position in the demo's goal order: subtask k = reaching the demo's k-th goal
+colour. Videos of the same task may reach the goals in another order; their clips of subtask k
+are the frames where they reach that same colour.
+
+Clip sources (``data.clip_source``):
+- ``gt``: ground-truth segments of every training video;
+- ``localizer``: frames of the snippets a localizer labelled k (built in the DataModule, from the
+  per-snippet predictions, with :func:`snippet_clips`), plus the demo's own segments;
+- ``single_demo``: the demo's own ground-truth segments only;
+- ``unsegmented``: each whole video, the same clip for every subtask.
+
+Videos are duck-typed: anything with ``frames (T, H, W, 3) uint8`` and ``labels (T,)`` colour ids
+(:class:`lfo.data.reacher_videos.Video`, or synthetic sequences in tests).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+CLIP_SOURCES = ("gt", "localizer", "single_demo", "unsegmented")
+# REFERENCE §4 drops clips of 32 frames or fewer
+DEFAULT_MIN_CLIP_LENGTH = 33
+
+
+@dataclass(frozen=True)
+class Clip:
+    video: int  # index into the list of videos the clips were cut from
+    subtask: int
+    start: int
+    end: int  # exclusive
+
+    @property
+    def length(self) -> int:
+        return self.end - self.start
+
+
+def true_ranges(mask: np.ndarray) -> list[tuple[int, int]]:
+    """``[(start, end), ...]`` (end exclusive) of each maximal run of True in a 1-d bool array."""
+    mask = np.asarray(mask, dtype=bool)
+    edges = np.diff(np.concatenate([[False], mask, [False]]).astype(np.int8))
+    starts = np.flatnonzero(edges == 1)
+    ends = np.flatnonzero(edges == -1)
+    return list(zip(starts.tolist(), ends.tolist()))
+
+
+def gt_clips(videos: Sequence, video_indices: Sequence[int], subtask_colors: Sequence[int]) -> list[Clip]:
+    """Ground-truth segments: frames whose label is subtask k's colour, merged into ranges."""
+    clips = []
+    for v in video_indices:
+        labels = np.asarray(videos[v].labels)
+        for k, color in enumerate(subtask_colors):
+            clips += [Clip(v, k, s, e) for s, e in true_ranges(labels == color)]
+    return clips
+
+
+def unsegmented_clips(videos: Sequence, video_indices: Sequence[int], n_subtasks: int) -> list[Clip]:
+    """Each whole video is one clip of every subtask (the paper's no-segmentation baseline)."""
+    return [Clip(v, k, 0, len(videos[v].frames)) for v in video_indices for k in range(n_subtasks)]
+
+
+def snippet_clips(
+    video: int,
+    snippet_labels: np.ndarray,
+    n_frames: int,
+    n_subtasks: int,
+    snippet_length: int = 16,
+    snippet_stride: int = 8,
+) -> list[Clip]:
+    """Clips of one video from per-snippet subtask predictions (``-1`` = none of the above).
+
+    Snippet i covers frames ``[i*stride, i*stride + length)``; the frames covered by snippets
+    predicted k are merged into ranges. Overlapping snippets with different predictions put
+    their shared frames into both subtasks' clips, as the original did."""
+    snippet_labels = np.asarray(snippet_labels)
+    clips = []
+    for k in range(n_subtasks):
+        covered = np.zeros(n_frames, dtype=bool)
+        for i in np.flatnonzero(snippet_labels == k):
+            covered[i * snippet_stride : min(i * snippet_stride + snippet_length, n_frames)] = True
+        clips += [Clip(video, k, s, e) for s, e in true_ranges(covered)]
+    return clips
+
+
+def drop_short(clips: Sequence[Clip], min_length: int = DEFAULT_MIN_CLIP_LENGTH) -> list[Clip]:
+    return [c for c in clips if c.length >= min_length]
+
+
+def split_videos(
+    video_indices: Sequence[int], val_fraction: float, rng: np.random.Generator, keep_in_train: Sequence[int] = ()
+) -> tuple[list[int], list[int]]:
+    """Shuffle ``video_indices`` and hold out ``val_fraction`` of them (never those in ``keep_in_train``).
+
+    The split is by video, not by clip, so no held-out frame was ever seen in training."""
+    if not 0.0 < val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction}")
+    candidates = [v for v in video_indices if v not in set(keep_in_train)]
+    order = rng.permutation(len(candidates))
+    n_val = max(1, round(val_fraction * len(video_indices)))
+    if n_val >= len(candidates):
+        raise ValueError(
+            f"{len(video_indices)} videos cannot be split {1 - val_fraction:.0%}/{val_fraction:.0%} "
+            f"with {len(keep_in_train)} kept in training; give more videos"
+        )
+    val = sorted(candidates[i] for i in order[:n_val])
+    train = sorted(set(video_indices) - set(val))
+    return train, val
+
+
+def clips_by_subtask(clips: Sequence[Clip], n_subtasks: int) -> list[list[Clip]]:
+    grouped: list[list[Clip]] = [[] for _ in range(n_subtasks)]
+    for clip in clips:
+        grouped[clip.subtask].append(clip)
+    return grouped
+
+
+def check_enough_clips(grouped: Sequence[Sequence[Clip]], min_clips: int, where: str) -> None:
+    """Clear error before training when some subtask has fewer usable clips than needed."""
+    counts = [len(c) for c in grouped]
+    short = [k for k, n in enumerate(counts) if n < min_clips]
+    if short:
+        raise ValueError(
+            f"{where}: subtask(s) {short} have {[counts[k] for k in short]} usable clips "
+            f"(longer than {DEFAULT_MIN_CLIP_LENGTH - 1} frames unless data.min_clip_length says otherwise); "
+            f"expected at least data.min_clips={min_clips} per subtask"
+        )
+
+
+def spearman(values: torch.Tensor) -> torch.Tensor:
+    """Spearman rank correlation between a 1-d series and its time index 0..T-1 (ties broken by order)."""
+    t = values.shape[0]
+    if t < 2:
+        raise ValueError("spearman needs a series of at least 2 values")
+    ranks = values.argsort().argsort().to(torch.float64)
+    time = torch.arange(t, dtype=torch.float64, device=values.device)
+    ranks, time = ranks - ranks.mean(), time - time.mean()
+    return (ranks * time).sum() / (ranks.norm() * time.norm())
+
+
+class FramePairDataset(Dataset):
+    """Item i: for every subtask, one frame pair from one of its clips, drawn with a generator
+    seeded by ``(seed, i)``; so an index is a reproducible random draw. Train with a sampler that
+    draws fresh indices each epoch (see the DataModule), validate on the fixed indices 0..n-1.
+
+    Returns ``{"frames": (K, 2, H, W, 3) uint8, "label": (K,) float32}``, label = 1(t < t').
+    """
+
+    def __init__(self, video_frames: Sequence[np.ndarray], grouped_clips: Sequence[Sequence[Clip]],
+                 length: int, seed: int = 0):
+        if any(len(c) == 0 for c in grouped_clips):
+            raise ValueError("every subtask needs at least one clip to draw pairs from")
+        if any(c.length < 2 for clips in grouped_clips for c in clips):
+            raise ValueError("every clip needs at least 2 frames to draw a pair of distinct frames")
+        self.video_frames = video_frames
+        self.grouped_clips = [list(c) for c in grouped_clips]
+        self.length = int(length)
+        self.seed = int(seed)
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        rng = np.random.default_rng((self.seed, int(index)))
+        pairs, labels = [], []
+        for clips in self.grouped_clips:
+            clip = clips[rng.integers(len(clips))]
+            t, t_other = rng.choice(clip.length, size=2, replace=False)
+            frames = self.video_frames[clip.video]
+            pairs.append(np.stack([frames[clip.start + t], frames[clip.start + t_other]]))
+            labels.append(float(t < t_other))
+        return {"frames": torch.from_numpy(np.stack(pairs)), "label": torch.tensor(labels, dtype=torch.float32)}
+
+
+class SegmentDataset(Dataset):
+    """Whole held-out segments for reward-quality metrics: item = ``{"frames": (T, H, W, 3) uint8,
+    "subtask": int}``; used with ``batch_size=None`` (one variable-length segment per step)."""
+
+    def __init__(self, video_frames: Sequence[np.ndarray], clips: Sequence[Clip]):
+        self.video_frames = video_frames
+        self.clips = list(clips)
+
+    def __len__(self) -> int:
+        return len(self.clips)
+
+    def __getitem__(self, index: int) -> dict:
+        clip = self.clips[index]
+        frames = self.video_frames[clip.video][clip.start : clip.end]
+        return {"frames": torch.from_numpy(np.ascontiguousarray(frames)), "subtask": clip.subtask}

@@ -1,0 +1,350 @@
+"""Snippets, one-shot localization episodes and their collation, for every localization DataModule.
+
+A *sequence* is one video seen as a time-ordered list of items with a global label each: a
+reacher video cut into 16-frame snippets (:class:`SnippetVideo`) or a video of precomputed
+feature vectors (:class:`ItemSequence`, ActivityNet). Anything with ``labels`` (N,) int64,
+``task_id`` and ``items(index=None) -> (N, *item)`` tensor serves.
+
+An *episode* pairs two sequences of one task: the demo (support) and the target (query). Labels
+become episode-local by a permutation of the task's classes (``class_order[k]`` is the global
+class of local label ``k``); a global label outside the task becomes ``-1`` ("none").
+
+Randomness: training episode ``i`` is drawn from ``np.random.default_rng((seed, 0, i))`` and
+evaluation repeat ``r`` from ``(seed, 1, r)``. Nothing depends on process state, so results are
+identical with any number of DataLoader workers (nothing to reseed per worker) and across runs.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import Iterator, Mapping, Protocol, Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset, Sampler
+
+SNIPPET_LENGTH = 16
+SNIPPET_STRIDE = 8
+NONE_LABEL = -1
+_TRAIN_STREAM, _EVAL_STREAM = 0, 1
+
+
+# ----------------------------------------------------------------------------------------------
+# Snippets
+
+
+def snippet_windows(
+    frame_labels: np.ndarray, length: int = SNIPPET_LENGTH, stride: int = SNIPPET_STRIDE, drop_mixed: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """Start frames and labels of the ``length``-frame windows at ``stride``.
+
+    A window whose frames carry more than one label is dropped when ``drop_mixed`` (the original),
+    else labelled by its middle frame (``start + length // 2``: the majority label when the window
+    holds one label change).
+    """
+    if length < 1 or stride < 1:
+        raise ValueError(f"snippet length and stride must be >= 1, got length={length}, stride={stride}")
+    frame_labels = np.asarray(frame_labels, dtype=np.int64)
+    if frame_labels.shape[0] < length:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    windows = np.lib.stride_tricks.sliding_window_view(frame_labels, length)[::stride]
+    starts = np.arange(windows.shape[0], dtype=np.int64) * stride
+    if drop_mixed:
+        pure = (windows == windows[:, :1]).all(axis=1)
+        return starts[pure], windows[pure, 0].copy()
+    return starts, windows[:, length // 2].copy()
+
+
+def extract_snippets(frames: np.ndarray | torch.Tensor, starts: np.ndarray, length: int) -> torch.Tensor:
+    """``(T, H, W, C)`` frames -> ``(N, C, length, H, W)`` snippets starting at ``starts`` (same dtype)."""
+    frames = torch.as_tensor(frames)
+    offsets = torch.as_tensor(np.asarray(starts, dtype=np.int64))[:, None] + torch.arange(length)
+    return frames[offsets].permute(0, 4, 1, 2, 3)
+
+
+def to_unit_float(x: torch.Tensor) -> torch.Tensor:
+    """uint8 pixels -> float32 in [0, 1]; other dtypes -> float32 unchanged."""
+    if x.dtype == torch.uint8:
+        return x.float().div_(255.0)
+    return x.float()
+
+
+class LabelledSequence(Protocol):
+    """What episodes are built from: a time-ordered sequence of items with a global label each."""
+
+    labels: np.ndarray
+    task_id: int
+
+    def items(self, index=None) -> torch.Tensor: ...
+
+
+@dataclass
+class SnippetVideo:
+    """A video kept as uint8 frames; its snippets are cut (vectorised) when asked for."""
+
+    frames: np.ndarray  # (T, H, W, C) uint8
+    starts: np.ndarray  # (N,) first frame of each snippet
+    labels: np.ndarray  # (N,) global label of each snippet
+    task_id: int
+    length: int = SNIPPET_LENGTH
+
+    @classmethod
+    def from_frames(
+        cls,
+        frames: np.ndarray,
+        frame_labels: np.ndarray,
+        task_id: int,
+        length: int = SNIPPET_LENGTH,
+        stride: int = SNIPPET_STRIDE,
+        drop_mixed: bool = True,
+    ) -> "SnippetVideo":
+        if frames.ndim != 4 or frames.shape[0] != len(frame_labels):
+            raise ValueError(
+                f"expected frames (T, H, W, C) with one label per frame, got {frames.shape} and {len(frame_labels)} labels"
+            )
+        starts, labels = snippet_windows(frame_labels, length, stride, drop_mixed)
+        return cls(frames, starts, labels, int(task_id), length)
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+    def items(self, index=None) -> torch.Tensor:
+        """``(N, C, length, H, W)`` uint8 snippets (all, or those at ``index``)."""
+        starts = self.starts if index is None else self.starts[index]
+        return extract_snippets(self.frames, np.atleast_1d(starts), self.length)
+
+
+@dataclass
+class ItemSequence:
+    """A sequence of precomputed items, e.g. one C3D feature vector per snippet."""
+
+    values: torch.Tensor  # (N, *item)
+    labels: np.ndarray  # (N,)
+    task_id: int
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+    def items(self, index=None) -> torch.Tensor:
+        values = torch.as_tensor(self.values)
+        return values if index is None else values[torch.as_tensor(np.atleast_1d(index))]
+
+
+# ----------------------------------------------------------------------------------------------
+# Episodes
+
+
+def local_labels(global_labels: np.ndarray, class_order: Sequence[int]) -> np.ndarray:
+    """Global labels -> episode-local ``0..K-1`` by position in ``class_order``; others -> -1."""
+    global_labels = np.asarray(global_labels, dtype=np.int64)
+    local = np.full(global_labels.shape, NONE_LABEL, dtype=np.int64)
+    for k, cls in enumerate(class_order):
+        local[global_labels == cls] = k
+    return local
+
+
+def make_episode(
+    demo: LabelledSequence,
+    target: LabelledSequence,
+    class_order: Sequence[int],
+    repeat: int = 0,
+    demo_index: int = -1,
+    target_index: int = -1,
+) -> dict:
+    """One episode as a dict of unbatched tensors (see :func:`collate_episodes`). The indices
+    name the two videos within their dataset (-1: unknown), so that a module can cache work
+    done per video (the classifier's features) across the episodes of an evaluation."""
+    return {
+        "support_x": demo.items(),
+        "support_y": torch.from_numpy(local_labels(demo.labels, class_order)),
+        "query_x": target.items(),
+        "query_y": torch.from_numpy(local_labels(target.labels, class_order)),
+        "n_way": len(class_order),
+        "task_id": int(demo.task_id),
+        "repeat": int(repeat),
+        "support_video": int(demo_index),
+        "query_video": int(target_index),
+    }
+
+
+def task_classes_of(sequences: Sequence[LabelledSequence]) -> dict[int, tuple[int, ...]]:
+    """Each task's classes: the sorted union of its sequences' labels ("none" excluded)."""
+    classes: dict[int, set[int]] = {}
+    for seq in sequences:
+        classes.setdefault(int(seq.task_id), set()).update(int(v) for v in np.unique(seq.labels))
+    return {task: tuple(sorted(c - {NONE_LABEL})) for task, c in classes.items()}
+
+
+def _videos_by_task(sequences: Sequence[LabelledSequence]) -> dict[int, list[int]]:
+    by_task: dict[int, list[int]] = {}
+    for i, seq in enumerate(sequences):
+        by_task.setdefault(int(seq.task_id), []).append(i)
+    return by_task
+
+
+class EpisodeDataset(Dataset):
+    """Training episodes: a task uniformly at random, two distinct videos of it (demo, target),
+    a random order of the task's classes. Episode ``i`` depends only on ``(seed, i)``; pair it
+    with :class:`EpochSampler` so that every epoch draws new episodes."""
+
+    def __init__(
+        self,
+        sequences: Sequence[LabelledSequence],
+        episodes_per_epoch: int,
+        seed: int = 0,
+        task_classes: Mapping[int, Sequence[int]] | None = None,
+    ):
+        if episodes_per_epoch < 1:
+            raise ValueError(f"episodes_per_epoch must be >= 1, got {episodes_per_epoch}")
+        self.sequences = list(sequences)
+        self.task_classes = dict(task_classes) if task_classes is not None else task_classes_of(self.sequences)
+        self.videos_of_task = {t: v for t, v in sorted(_videos_by_task(self.sequences).items()) if len(v) >= 2}
+        if not self.videos_of_task:
+            raise ValueError("episodic sampling needs a task with at least 2 videos; no task has")
+        self.tasks = list(self.videos_of_task)
+        self.episodes_per_epoch = int(episodes_per_epoch)
+        self.seed = int(seed)
+
+    def __len__(self) -> int:
+        return self.episodes_per_epoch
+
+    def __getitem__(self, index: int) -> dict:
+        rng = np.random.default_rng((self.seed, _TRAIN_STREAM, int(index)))
+        task = self.tasks[rng.integers(len(self.tasks))]
+        demo, target = rng.choice(self.videos_of_task[task], size=2, replace=False)
+        class_order = rng.permutation(np.asarray(self.task_classes[task]))
+        return make_episode(self.sequences[demo], self.sequences[target], class_order.tolist(), 0, demo, target)
+
+
+class EpochSampler(Sampler[int]):
+    """Indices ``epoch * n .. (epoch + 1) * n - 1``: fresh episodes each epoch, no shared RNG state.
+    Lightning calls ``set_epoch`` at the start of every epoch."""
+
+    def __init__(self, n: int):
+        self.n, self.epoch = int(n), 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(range(self.epoch * self.n, (self.epoch + 1) * self.n))
+
+
+@dataclass(frozen=True)
+class EvaluationPair:
+    repeat: int
+    task_id: int
+    demo: int  # index into the evaluated sequences
+    target: int
+    class_order: tuple[int, ...]
+
+
+def evaluation_pairs(
+    sequences: Sequence[LabelledSequence],
+    repeats: int = 3,
+    max_pairs_per_task: int = 100,
+    seed: int = 0,
+    task_classes: Mapping[int, Sequence[int]] | None = None,
+) -> list[EvaluationPair]:
+    """The evaluation protocol's episodes: per repeat and task, the ordered pairs of distinct
+    videos (a random ``max_pairs_per_task`` of them when there are more), each with a random
+    class order. Repeat ``r`` is drawn from ``(seed, 1, r)``; tasks with < 2 videos give none."""
+    if repeats < 1 or max_pairs_per_task < 1:
+        raise ValueError(f"repeats and max_pairs_per_task must be >= 1, got {repeats} and {max_pairs_per_task}")
+    sequences = list(sequences)
+    task_classes = dict(task_classes) if task_classes is not None else task_classes_of(sequences)
+    by_task = sorted(_videos_by_task(sequences).items())
+    pairs = []
+    for repeat in range(repeats):
+        rng = np.random.default_rng((int(seed), _EVAL_STREAM, repeat))
+        for task, videos in by_task:
+            ordered = list(itertools.permutations(videos, 2))
+            if len(ordered) > max_pairs_per_task:
+                chosen = np.sort(rng.choice(len(ordered), size=max_pairs_per_task, replace=False))
+                ordered = [ordered[i] for i in chosen]
+            for demo, target in ordered:
+                order = tuple(int(c) for c in rng.permutation(np.asarray(task_classes[task])))
+                pairs.append(EvaluationPair(repeat, task, demo, target, order))
+    return pairs
+
+
+class EvaluationDataset(Dataset):
+    """The episodes of :func:`evaluation_pairs`, in order; each carries its ``repeat``."""
+
+    def __init__(self, sequences: Sequence[LabelledSequence], pairs: Sequence[EvaluationPair]):
+        self.sequences, self.pairs = list(sequences), list(pairs)
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def __getitem__(self, index: int) -> dict:
+        p = self.pairs[index]
+        return make_episode(self.sequences[p.demo], self.sequences[p.target], p.class_order, p.repeat, p.demo, p.target)
+
+
+def _pad(tensors: list[torch.Tensor], fill) -> tuple[torch.Tensor, torch.Tensor]:
+    longest = max(t.shape[0] for t in tensors)
+    out = tensors[0].new_full((len(tensors), longest, *tensors[0].shape[1:]), fill)
+    mask = torch.zeros(len(tensors), longest, dtype=torch.bool)
+    for b, t in enumerate(tensors):
+        out[b, : t.shape[0]] = t
+        mask[b, : t.shape[0]] = True
+    return out, mask
+
+
+def collate_episodes(episodes: list[dict], as_float: bool = True) -> dict:
+    """Episodes -> the batch of docs/architecture.md: items padded to the longest video and
+    masked (padding labels are -1 but masked out); uint8 pixels become float [0, 1]."""
+    n_ways = {e["n_way"] for e in episodes}
+    if len(n_ways) != 1:
+        raise ValueError(f"episodes of one batch must share n_way, got {sorted(n_ways)}")
+    batch = {}
+    for side in ("support", "query"):
+        x, mask = _pad([e[f"{side}_x"] for e in episodes], 0)
+        y, _ = _pad([e[f"{side}_y"] for e in episodes], NONE_LABEL)
+        batch[f"{side}_x"] = to_unit_float(x) if as_float else x
+        batch[f"{side}_y"], batch[f"{side}_mask"] = y, mask
+    batch["n_way"] = n_ways.pop()
+    batch["task_id"] = torch.tensor([e["task_id"] for e in episodes], dtype=torch.long)
+    batch["repeat"] = torch.tensor([e.get("repeat", 0) for e in episodes], dtype=torch.long)
+    for key in ("support_video", "query_video"):  # optional: -1 where unknown
+        batch[key] = torch.tensor([e.get(key, -1) for e in episodes], dtype=torch.long)
+    return batch
+
+
+# ----------------------------------------------------------------------------------------------
+# Plain classification over global classes (the classifier baseline)
+
+
+class SnippetDataset(Dataset):
+    """Every item of the given sequences, labelled by its global class re-indexed ``0..C-1`` in
+    the order of ``classes``."""
+
+    def __init__(self, sequences: Sequence[LabelledSequence], classes: Sequence[int]):
+        self.sequences = list(sequences)
+        self.classes = [int(c) for c in classes]
+        lengths = [len(s.labels) for s in self.sequences]
+        self.owner = np.repeat(np.arange(len(self.sequences)), lengths)
+        self.position = np.concatenate([np.arange(n) for n in lengths]) if lengths else np.zeros(0, dtype=np.int64)
+        labels = np.concatenate([s.labels for s in self.sequences]) if lengths else np.zeros(0, dtype=np.int64)
+        self.targets = local_labels(labels, self.classes)
+        if (self.targets == NONE_LABEL).any():
+            unknown = sorted(set(labels[self.targets == NONE_LABEL].tolist()))
+            raise ValueError(f"labels {unknown} are not among the classes {self.classes}")
+
+    def __len__(self) -> int:
+        return len(self.targets)
+
+    def __getitem__(self, index: int) -> tuple[torch.Tensor, int]:
+        seq = self.sequences[self.owner[index]]
+        return seq.items(self.position[index])[0], int(self.targets[index])
+
+
+def collate_snippets(items: list[tuple[torch.Tensor, int]], as_float: bool = True) -> dict:
+    """``{"x": (B, *item) float, "y": (B,) long}``."""
+    x = torch.stack([x for x, _ in items])
+    return {"x": to_unit_float(x) if as_float else x, "y": torch.tensor([y for _, y in items], dtype=torch.long)}

@@ -1,0 +1,334 @@
+"""LightningDataModule of the reacher localization experiments (Table I, panels A-C).
+
+- ``prepare_data``: generates the preset's videos once (``ensure_dataset``; reused afterwards).
+- ``setup``: loads each needed split into memory once (uint8 frames; snippets are cut and turned
+  into float [0, 1] when a batch is built) and splits every meta-train task's videos into train
+  and held-out (80/20, at least 2 held out per task so that evaluation has pairs).
+- train: ``train_sampling: episodes`` -> meta-batches of ``meta_batch_size`` episodes (demo =
+  support, target = query); ``snippets`` -> batches of ``snippet_batch_size`` single snippets
+  with global colour labels re-indexed over the training colours (the classifier baseline).
+- val: ``val_videos_per_task`` further videos of each meta-train task, taken from its training
+  part (so that checkpoint selection by ``val/miou`` never sees a test video; tasks that would
+  keep fewer than 2 training videos give none; ``0``, or no task qualifying: the held-out
+  videos, as the original did), ``val_repeats`` repeats of at most ``val_max_pairs_per_task``
+  pairs per task (a cheaper version of the protocol).
+- test, in this order (``test_set_names``): ``same_task`` (the held-out videos again, full
+  protocol), ``unseen_task`` (split ``test_unseen``), then ``bad_policy_arm`` and
+  ``three_joint_arm`` when the preset has them; full protocol = ``eval_repeats`` repeats of all
+  ordered pairs, at most ``max_pairs_per_task`` per task.
+
+Held-out split: a task with ``n >= min_heldout_per_task + 2`` videos holds out
+``max(min_heldout_per_task, round(heldout_fraction * n))`` of them (keeping >= 2 for training
+episodes). Tasks with fewer videos (preset C: 3 per task) cannot keep both, so a random subset of
+them, sized to hold out ``heldout_fraction`` of their videos, holds out ``min_heldout_per_task``
+videos each (keeping 1 training video: snippets for the classifier, no training episode) and
+the others keep all theirs for training. The split does not depend on
+``train_sampling``, so the classifier and meta-learning columns test on the same pairs.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any, Sequence
+
+import lightning as L
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torch.utils.data import DataLoader
+
+from lfo.data import reacher_videos
+from lfo.data.episodes import (
+    EpisodeDataset,
+    EpochSampler,
+    EvaluationDataset,
+    SnippetDataset,
+    SnippetVideo,
+    collate_episodes,
+    collate_snippets,
+    evaluation_pairs,
+)
+
+log = logging.getLogger(__name__)
+
+TRAIN_SAMPLINGS = ("episodes", "snippets")
+TRAIN_SPLIT = "train"
+# test set name -> store split; "same_task" is the held-out part of the train split
+TEST_SPLITS = {
+    "same_task": TRAIN_SPLIT,
+    "unseen_task": "test_unseen",
+    "bad_policy_arm": "test_bad_policy",
+    "three_joint_arm": "test_three_joint",
+}
+MIN_TRAIN_PER_TASK = 2  # an episode needs two distinct videos of a task
+
+
+def split_heldout(
+    task_ids: Sequence[int], heldout_fraction: float, min_heldout: int, rng: np.random.Generator
+) -> tuple[list[int], list[int]]:
+    """Indices of the training and the held-out videos (see the module docstring)."""
+    by_task: dict[int, list[int]] = {}
+    for i, task in enumerate(task_ids):
+        by_task.setdefault(int(task), []).append(i)
+    train, heldout = [], []
+    small = []
+    for task, videos in sorted(by_task.items()):
+        videos = list(rng.permutation(videos))
+        if len(videos) >= min_heldout + MIN_TRAIN_PER_TASK:
+            n_held = min(max(min_heldout, round(heldout_fraction * len(videos))), len(videos) - MIN_TRAIN_PER_TASK)
+            heldout += videos[:n_held]
+            train += videos[n_held:]
+        elif len(videos) >= min_heldout:
+            small.append(videos)
+        else:
+            train += videos
+    if small:
+        n_videos = sum(len(v) for v in small)
+        n_tasks = min(len(small), max(1, round(heldout_fraction * n_videos / min_heldout)))
+        chosen = set(rng.choice(len(small), size=n_tasks, replace=False).tolist())
+        for k, videos in enumerate(small):
+            n_held = min_heldout if k in chosen else 0
+            heldout += videos[:n_held]
+            train += videos[n_held:]
+    return sorted(int(i) for i in train), sorted(int(i) for i in heldout)
+
+
+def split_validation(task_ids: Sequence[int], per_task: int, rng: np.random.Generator) -> tuple[list[int], list[int]]:
+    """Move ``per_task`` videos of every task that keeps >= 2 for training into a validation set."""
+    by_task: dict[int, list[int]] = {}
+    for i, task in enumerate(task_ids):
+        by_task.setdefault(int(task), []).append(i)
+    train, val = [], []
+    for task, videos in sorted(by_task.items()):
+        videos = list(rng.permutation(videos))
+        n_val = per_task if len(videos) >= per_task + MIN_TRAIN_PER_TASK else 0
+        val += videos[:n_val]
+        train += videos[n_val:]
+    return sorted(int(i) for i in train), sorted(int(i) for i in val)
+
+
+class ReacherDataModule(L.LightningDataModule):
+    def __init__(
+        self,
+        data_dir: str = "data",
+        preset: str = "a",
+        videos_per_task: int | None = None,
+        seed: int = 0,
+        train_sampling: str = "episodes",
+        meta_batch_size: int = 4,
+        episodes_per_epoch: int = 1000,
+        snippet_batch_size: int = 32,
+        eval_batch_size: int = 4,
+        snippet_length: int = 16,
+        snippet_stride: int = 8,
+        drop_mixed_windows: bool = True,
+        heldout_fraction: float = 0.2,
+        min_heldout_per_task: int = 2,
+        eval_repeats: int = 3,
+        max_pairs_per_task: int = 100,
+        val_repeats: int = 1,
+        val_max_pairs_per_task: int = 20,
+        val_videos_per_task: int = 4,
+        num_workers: int = 0,
+        dataset_overrides: dict | None = None,
+    ):
+        super().__init__()
+        # plain containers: datamodule hparams go into checkpoints, loaded with weights_only=True
+        if isinstance(dataset_overrides, DictConfig):
+            dataset_overrides = OmegaConf.to_container(dataset_overrides, resolve=True)
+        self.save_hyperparameters()
+        self._check_arguments()
+        self.preset_cfg = self._preset_cfg()
+        self._store = None
+        self._videos: dict[str, list[SnippetVideo]] = {}
+        self._tasks: dict[str, dict[int, tuple[int, ...]]] = {}
+        self.train_videos: list[SnippetVideo] = []
+        self.heldout_videos: list[SnippetVideo] = []
+        self.val_videos: list[SnippetVideo] = []
+        # known from the config alone: the module may ask before setup
+        self.test_set_names = [name for name, split in TEST_SPLITS.items() if split in self._split_names]
+
+    # ------------------------------------------------------------------------------------------
+    # arguments, checked before any work
+
+    def _check_arguments(self) -> None:
+        hp = self.hparams
+        if hp.train_sampling not in TRAIN_SAMPLINGS:
+            raise ValueError(f"data.train_sampling: expected one of {TRAIN_SAMPLINGS}, got {hp.train_sampling!r}")
+        at_least = {
+            "meta_batch_size": 1, "episodes_per_epoch": 1, "snippet_batch_size": 1, "eval_batch_size": 1,
+            "snippet_length": 1, "snippet_stride": 1, "eval_repeats": 1, "max_pairs_per_task": 1,
+            "val_repeats": 1, "val_max_pairs_per_task": 1, "num_workers": 0, "min_heldout_per_task": 2,
+            "val_videos_per_task": 0,
+        }
+        for key, minimum in at_least.items():
+            value = hp[key]
+            if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+                raise ValueError(f"data.{key}: expected an integer >= {minimum}, got {value!r}")
+        if hp.videos_per_task is not None and (not isinstance(hp.videos_per_task, int) or hp.videos_per_task < 2):
+            raise ValueError(f"data.videos_per_task: expected null or an integer >= 2, got {hp.videos_per_task!r}")
+        if not 0.0 <= hp.heldout_fraction < 1.0:
+            raise ValueError(f"data.heldout_fraction: expected a number in [0, 1), got {hp.heldout_fraction!r}")
+
+    def _preset_cfg(self) -> dict[str, Any]:
+        """The generating config (validated by ``reacher_videos.resolve_config``: colours vs
+        goals, counts), with the snippet sizes checked against the shortest possible videos."""
+        hp = self.hparams
+        preset = str(hp.preset).upper()
+        if preset not in reacher_videos.PRESETS:
+            known = sorted(p.lower() for p in reacher_videos.PRESETS)
+            raise ValueError(f"data.preset: expected one of {known}, got {hp.preset!r}")
+        preset_cfg = {"preset": preset}
+        if hp.videos_per_task is not None:  # both splits; dataset_overrides can still tell them apart
+            preset_cfg.update(videos_per_task=hp.videos_per_task, unseen_videos_per_task=hp.videos_per_task)
+        preset_cfg.update(hp.dataset_overrides or {})
+        try:
+            config = reacher_videos.resolve_config(preset_cfg)
+        except ValueError as error:
+            raise ValueError(f"data (preset {hp.preset!r}, dataset_overrides): {error}") from error
+        # a demo is rejected when a subtask lasts short_subtask_frames or fewer
+        shortest_subtask = config["short_subtask_frames"] + 1
+        shortest_video = config["task_length"] * shortest_subtask
+        if hp.snippet_length > shortest_video:
+            raise ValueError(
+                f"data.snippet_length={hp.snippet_length} is longer than the shortest video of preset "
+                f"{hp.preset!r} ({shortest_video} frames)"
+            )
+        if hp.drop_mixed_windows and hp.snippet_length + hp.snippet_stride - 1 > shortest_subtask:
+            raise ValueError(
+                f"data.snippet_length + data.snippet_stride - 1 = {hp.snippet_length + hp.snippet_stride - 1} exceeds "
+                f"the shortest subtask ({shortest_subtask} frames): with drop_mixed_windows it could get no snippet"
+            )
+        self._split_names = [plan["split"] for plan in reacher_videos.split_plans(config)]
+        return preset_cfg
+
+    # ------------------------------------------------------------------------------------------
+    # data
+
+    def prepare_data(self) -> None:
+        reacher_videos.ensure_dataset(self.preset_cfg, self.hparams.data_dir)
+
+    def _open_store(self):
+        if self._store is None:
+            path = reacher_videos.ensure_dataset(self.preset_cfg, self.hparams.data_dir)
+            self._store = reacher_videos.VideoStore(path)
+        return self._store
+
+    def _load(self, split: str) -> list[SnippetVideo]:
+        """A split's videos as snippet sequences, loaded once."""
+        if split not in self._videos:
+            store = self._open_store()
+            hp = self.hparams
+            videos = []
+            for i, video in enumerate(store.load(split)):
+                if len(video.labels) < hp.snippet_length:
+                    raise ValueError(
+                        f"{store.path}: video {i} of split {split!r} has {len(video.labels)} frames, fewer than "
+                        f"data.snippet_length={hp.snippet_length}"
+                    )
+                seq = SnippetVideo.from_frames(
+                    video.frames, video.labels, video.task_id, hp.snippet_length, hp.snippet_stride, hp.drop_mixed_windows
+                )
+                if len(seq) == 0:
+                    raise ValueError(
+                        f"{store.path}: video {i} of split {split!r} gives no snippet of {hp.snippet_length} frames "
+                        "with a single label; lower data.snippet_length or set data.drop_mixed_windows=false"
+                    )
+                videos.append(seq)
+            self._videos[split] = videos
+            self._tasks[split] = {int(t): tuple(sorted(c)) for t, c in store.tasks(split).items()}
+            log.info("loaded split %r: %d videos, %d snippets", split, len(videos), sum(len(v) for v in videos))
+        return self._videos[split]
+
+    def setup(self, stage: str | None = None) -> None:
+        videos = self._load(TRAIN_SPLIT)
+        if not self.train_videos:
+            rng = np.random.default_rng((self.hparams.seed, 2))
+            train, heldout = split_heldout(
+                [v.task_id for v in videos], self.hparams.heldout_fraction, self.hparams.min_heldout_per_task, rng
+            )
+            if not heldout:
+                raise ValueError(
+                    "no meta-train task has enough videos to hold out "
+                    f"{self.hparams.min_heldout_per_task} for evaluation: raise data.videos_per_task"
+                )
+            self.heldout_videos = [videos[i] for i in heldout]
+            self.train_videos, self.val_videos = self._validation_split([videos[i] for i in train], rng)
+
+    def _validation_split(self, train: list[SnippetVideo], rng) -> tuple[list[SnippetVideo], list[SnippetVideo]]:
+        """Validation videos taken from the training part, so that choosing a checkpoint by
+        val/miou never looks at the same_task test videos (0: validate on those, as the original)."""
+        per_task = self.hparams.val_videos_per_task
+        if per_task > 0:
+            kept, val = split_validation([v.task_id for v in train], per_task, rng)
+            if val:
+                return [train[i] for i in kept], [train[i] for i in val]
+            log.warning(
+                "no meta-train task keeps %d training videos after holding out %d for validation: "
+                "validating on the held-out (same_task) videos, as the original did", MIN_TRAIN_PER_TASK, per_task,
+            )
+        return train, self.heldout_videos
+
+    @property
+    def train_task_classes(self) -> dict[int, tuple[int, ...]]:
+        return self._tasks[TRAIN_SPLIT]
+
+    @property
+    def train_classes(self) -> list[int]:
+        """The colour ids of the meta-train tasks; the classifier's class c is ``train_classes[c]``."""
+        return sorted({c for classes in self.train_task_classes.values() for c in classes})
+
+    @property
+    def n_train_classes(self) -> int:
+        return len(self.train_classes)
+
+    @property
+    def n_way(self) -> int:
+        """Classes per episode (the number of goals of a task)."""
+        sizes = {len(c) for c in self.train_task_classes.values()}
+        if len(sizes) != 1:
+            raise ValueError(f"meta-train tasks of different sizes {sorted(sizes)}; episodes need one n_way")
+        return sizes.pop()
+
+    # ------------------------------------------------------------------------------------------
+    # loaders
+
+    def _loader(self, dataset, **kwargs) -> DataLoader:
+        workers = self.hparams.num_workers
+        return DataLoader(dataset, num_workers=workers, persistent_workers=workers > 0, **kwargs)
+
+    def train_dataloader(self) -> DataLoader:
+        hp = self.hparams
+        if hp.train_sampling == "snippets":
+            dataset = SnippetDataset(self.train_videos, self.train_classes)
+            generator = torch.Generator().manual_seed(hp.seed)
+            return self._loader(
+                dataset, batch_size=hp.snippet_batch_size, shuffle=True, drop_last=len(dataset) >= hp.snippet_batch_size,
+                generator=generator, collate_fn=collate_snippets,
+            )
+        dataset = EpisodeDataset(self.train_videos, hp.episodes_per_epoch, hp.seed, self.train_task_classes)
+        return self._loader(
+            dataset, batch_size=hp.meta_batch_size, sampler=EpochSampler(len(dataset)), collate_fn=collate_episodes
+        )
+
+    def _evaluation_loader(self, videos, task_classes, repeats: int, max_pairs: int) -> DataLoader:
+        pairs = evaluation_pairs(videos, repeats, max_pairs, self.hparams.seed, task_classes)
+        return self._loader(
+            EvaluationDataset(videos, pairs), batch_size=self.hparams.eval_batch_size, collate_fn=collate_episodes
+        )
+
+    def val_dataloader(self) -> DataLoader:
+        hp = self.hparams
+        return self._evaluation_loader(self.val_videos, self.train_task_classes, hp.val_repeats, hp.val_max_pairs_per_task)
+
+    def test_dataloader(self) -> list[DataLoader]:
+        hp = self.hparams
+        loaders = []
+        for name in self.test_set_names:
+            if name == "same_task":
+                videos, classes = self.heldout_videos, self.train_task_classes
+            else:
+                split = TEST_SPLITS[name]
+                videos, classes = self._load(split), self._tasks[split]
+            loaders.append(self._evaluation_loader(videos, classes, hp.eval_repeats, hp.max_pairs_per_task))
+        return loaders

@@ -1,0 +1,269 @@
+"""LightningDataModule of reward learning (``data=reward_clips``): frame pairs from one task's clips.
+
+Videos: every video of one task (``data.task``: its colour ids; null = the split's first task) in
+split ``data.split`` of the video store generated from ``data.dataset`` (a
+``lfo.data.reacher_videos`` preset dict such as ``{preset: A, seed: 1}``: new videos of preset A's
+tasks, none of which the localizer was trained on), or a list handed over directly (``videos=``,
+for tests and notebooks). Video ``data.demo_index`` of them is the one-shot
+demo: its goal order defines the subtasks (subtask k = reaching its k-th goal colour).
+
+Split: 80/20 by video (``data.val_fraction``), the demo always in training. Clips come from the
+training videos according to ``data.clip_source`` (:mod:`lfo.data.clips`); clips shorter than
+``data.min_clip_length`` frames are dropped, and every subtask must keep ``data.min_clips``.
+
+Loaders:
+- train: ``train_pairs_per_epoch`` fresh random pairs per epoch, batches of ``batch_size``;
+- val: (0) ``val_pairs`` fixed pairs from the held-out videos' clips of the same source (none for
+  ``single_demo``, which has only the demo), (1) the held-out videos' ground-truth segments, one
+  at a time, for the reward-quality metrics (Spearman); test: the same as val.
+
+``task_info`` (read by the reward module and kept in its checkpoints): ``task_colors``,
+``subtask_colors``, ``n_joints``, ``clip_source`` and the demo's ``demo_states``,
+``demo_actions``, ``demo_labels`` (behavioural cloning).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, RandomSampler
+
+from lfo.data import clips as C
+from lfo.data.episodes import SNIPPET_LENGTH, SNIPPET_STRIDE, SnippetVideo, extract_snippets, to_unit_float
+
+log = logging.getLogger(__name__)
+
+# pair indices are seeds (FramePairDataset); training draws them from this range
+_INDEX_RANGE = 2**31 - 1
+
+
+def _plain(value):
+    if value is None or isinstance(value, (str, int, float, bool)):
+        return value
+    if hasattr(value, "items"):
+        return {str(k): _plain(v) for k, v in value.items()}
+    return [_plain(v) for v in value]
+
+
+class _IndexRange(torch.utils.data.Dataset):
+    """Only its length matters: lets a RandomSampler draw pair indices from a huge range."""
+
+    def __init__(self, n: int):
+        self.n = n
+
+    def __len__(self) -> int:
+        return self.n
+
+
+def load_localizer(ckpt_path: str | Path, n_subtasks: int, device: torch.device):
+    """The MetaLocalizer of ``ckpt_path`` on ``device``; clear errors for a missing file, a checkpoint
+    of another kind, or one trained for another number of steps than the task has."""
+    from lfo.localize import load_localizer as load_video_localizer
+
+    try:
+        localizer, _, _ = load_video_localizer(ckpt_path, device)
+    except (FileNotFoundError, ValueError) as error:
+        raise ValueError(f"data.localizer_ckpt: {error}") from error
+    if localizer.n_way != n_subtasks:
+        raise ValueError(
+            f"data.localizer_ckpt={ckpt_path}: a localizer for {localizer.n_way}-step tasks, but the task has "
+            f"{n_subtasks} subtasks (data.n_subtasks); train one with model.net.n_way={n_subtasks}"
+        )
+    return localizer
+
+
+def localize_videos(ckpt_path: str | Path, demo, targets: Sequence, subtask_colors: Sequence[int],
+                    smoothed: bool = False) -> list[np.ndarray]:
+    """One-shot localization: adapt the checkpoint's localizer on the demo (labels = subtask index),
+    then label every 16-frame snippet (stride 8) of each target video: ``(n_snippets,)`` subtask
+    ids per target, -1 = none of the above. ``smoothed``: the localizer's temporal decoding."""
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    localizer = load_localizer(ckpt_path, len(subtask_colors), device)
+    local = np.full(len(demo.labels), -1, dtype=np.int64)
+    for k, color in enumerate(subtask_colors):
+        local[np.asarray(demo.labels) == color] = k
+    support = SnippetVideo.from_frames(np.asarray(demo.frames), local, task_id=0)
+    keep = support.labels >= 0
+    support_x = to_unit_float(support.items()[keep]).to(device)
+    support_y = torch.as_tensor(support.labels[keep], device=device)
+    adapted = localizer.adapt(support_x, support_y)
+    predictions = []
+    for video in targets:
+        starts = np.arange(0, len(video.frames) - SNIPPET_LENGTH + 1, SNIPPET_STRIDE)
+        query_x = to_unit_float(extract_snippets(np.asarray(video.frames), starts, SNIPPET_LENGTH)).to(device)
+        probs = localizer.class_probabilities(adapted, query_x)
+        predictions.append(localizer.label(probs, smoothed=smoothed).cpu().numpy())
+    return predictions
+
+
+class RewardClipDataModule(L.LightningDataModule):
+    def __init__(
+        self,
+        dataset: dict | None = None,
+        data_dir: str = "data",
+        split: str = "train",
+        task: Sequence[int] | None = None,
+        videos: Sequence | None = None,
+        n_subtasks: int = 2,
+        demo_index: int = 0,
+        max_videos: int | None = None,
+        clip_source: str = "gt",
+        localizer_ckpt: str | None = None,
+        localizer_decoding: bool = False,
+        min_clip_length: int = C.DEFAULT_MIN_CLIP_LENGTH,
+        min_clips: int = 1,
+        val_fraction: float = 0.2,
+        train_pairs_per_epoch: int = 3200,
+        val_pairs: int = 640,
+        batch_size: int = 32,
+        num_workers: int = 0,
+        seed: int = 0,
+    ):
+        super().__init__()
+        if clip_source not in C.CLIP_SOURCES:
+            raise ValueError(f"data.clip_source: expected one of {C.CLIP_SOURCES}, got {clip_source!r}")
+        if clip_source == "localizer" and not localizer_ckpt:
+            raise ValueError("data.clip_source=localizer needs data.localizer_ckpt=<a MetaLocalizer checkpoint>")
+        for key, value, minimum in [("n_subtasks", n_subtasks, 1), ("min_clip_length", min_clip_length, 2),
+                                    ("min_clips", min_clips, 1), ("batch_size", batch_size, 1),
+                                    ("train_pairs_per_epoch", train_pairs_per_epoch, 1), ("val_pairs", val_pairs, 0)]:
+            if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+                raise ValueError(f"data.{key}: expected an integer >= {minimum}, got {value!r}")
+        # plain containers (not Hydra's DictConfig/ListConfig): checkpoints load with weights_only
+        dataset = _plain(dataset)
+        task = _plain(task)
+        self.save_hyperparameters(ignore=["videos"])
+        self._given_videos = list(videos) if videos is not None else None
+        self.videos: list = []
+        self.task_info: dict = {}
+        self.train_clips: list[list[C.Clip]] = []
+        self.val_clips: list[list[C.Clip]] = []
+        self.quality_segments: list[C.Clip] = []
+        self.train_videos: list[int] = []
+        self.val_videos: list[int] = []
+
+    # ---- videos ---------------------------------------------------------------------------------
+    def _store_videos(self) -> list:
+        from lfo.data import reacher_videos
+
+        hp = self.hparams
+        dataset = dict(hp.dataset) if hp.dataset else {"preset": "A"}
+        path = reacher_videos.ensure_dataset(dataset, hp.data_dir)
+        store = reacher_videos.VideoStore(path)
+        if hp.split not in store.splits:
+            raise ValueError(f"{path}: data.split={hp.split!r} not in the store (it has {sorted(store.splits)})")
+        tasks = {int(t): tuple(sorted(int(c) for c in colors)) for t, colors in store.tasks(hp.split).items()}
+        wanted = tuple(sorted(int(c) for c in hp.task)) if hp.task is not None else None
+        matches = [t for t, colors in sorted(tasks.items()) if wanted is None or colors == wanted]
+        if not matches:
+            raise ValueError(
+                f"{path}: data.task={list(wanted)} is not a task of split {hp.split!r} (its tasks: {sorted(tasks.values())})"
+            )
+        task_id = matches[0]
+        return [v for v in store.load(hp.split) if int(v.task_id) == task_id]
+
+    def prepare_data(self) -> None:
+        if self._given_videos is None:
+            self._store_videos()  # generates the dataset once if needed
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.task_info:
+            return
+        hp = self.hparams
+        videos = self._given_videos if self._given_videos is not None else self._store_videos()
+        if hp.max_videos is not None:
+            videos = videos[: hp.max_videos]
+        if not 0 <= hp.demo_index < len(videos):
+            raise ValueError(f"data.demo_index={hp.demo_index} but the task has {len(videos)} videos")
+        self.videos = videos
+        demo = videos[hp.demo_index]
+        subtask_colors = [int(c) for c in demo.goal_sequence]
+        if len(subtask_colors) != hp.n_subtasks:
+            raise ValueError(
+                f"data.n_subtasks={hp.n_subtasks} but the demo (video {hp.demo_index}) has "
+                f"{len(subtask_colors)} subtasks (goal colours {subtask_colors})"
+            )
+        self.task_info = {
+            "task_colors": [int(c) for c in demo.colors],
+            "subtask_colors": subtask_colors,
+            "n_joints": int(np.asarray(demo.actions).shape[1]),
+            "clip_source": hp.clip_source,
+            "demo_states": torch.as_tensor(np.asarray(demo.states, dtype=np.float32)),
+            "demo_actions": torch.as_tensor(np.asarray(demo.actions, dtype=np.float32)),
+            "demo_labels": torch.as_tensor(np.asarray(demo.labels, dtype=np.int64)),
+        }
+
+        rng = np.random.default_rng((hp.seed, 5))
+        self.train_videos, self.val_videos = C.split_videos(
+            range(len(videos)), hp.val_fraction, rng, keep_in_train=[hp.demo_index]
+        )
+        train_clips = self._clips(self.train_videos)
+        self.train_clips = C.clips_by_subtask(C.drop_short(train_clips, hp.min_clip_length), hp.n_subtasks)
+        C.check_enough_clips(self.train_clips, hp.min_clips,
+                             f"data.clip_source={hp.clip_source} on {len(self.train_videos)} training videos")
+        val_clips = [] if hp.clip_source == "single_demo" else self._clips(self.val_videos)
+        self.val_clips = C.clips_by_subtask(C.drop_short(val_clips, hp.min_clip_length), hp.n_subtasks)
+        self.quality_segments = C.drop_short(C.gt_clips(videos, self.val_videos, subtask_colors), hp.min_clip_length)
+        log.info("reward clips (%s): train %s, val %s per subtask; %d held-out segments",
+                 hp.clip_source, [len(c) for c in self.train_clips], [len(c) for c in self.val_clips],
+                 len(self.quality_segments))
+
+    def _clips(self, video_indices: list[int]) -> list[C.Clip]:
+        hp = self.hparams
+        colors = self.task_info["subtask_colors"]
+        if hp.clip_source == "gt":
+            return C.gt_clips(self.videos, video_indices, colors)
+        if hp.clip_source == "single_demo":
+            return C.gt_clips(self.videos, [hp.demo_index], colors)
+        if hp.clip_source == "unsegmented":
+            return C.unsegmented_clips(self.videos, video_indices, hp.n_subtasks)
+        # localizer: the demo's own segments plus what the localizer finds in the other videos
+        targets = [v for v in video_indices if v != hp.demo_index]
+        clips = C.gt_clips(self.videos, [hp.demo_index], colors) if hp.demo_index in video_indices else []
+        return clips + self._localized_clips(targets)
+
+    def _localized_clips(self, targets: list[int]) -> list[C.Clip]:
+        hp = self.hparams
+        predictions = localize_videos(
+            hp.localizer_ckpt, self.videos[hp.demo_index], [self.videos[v] for v in targets],
+            self.task_info["subtask_colors"], smoothed=hp.localizer_decoding,
+        )
+        clips = []
+        for v, snippet_labels in zip(targets, predictions):
+            clips += C.snippet_clips(v, snippet_labels, len(self.videos[v].frames), hp.n_subtasks,
+                                     SNIPPET_LENGTH, SNIPPET_STRIDE)
+        return clips
+
+    # ---- loaders --------------------------------------------------------------------------------
+    @property
+    def _frames(self) -> list[np.ndarray]:
+        return [v.frames for v in self.videos]
+
+    def train_dataloader(self) -> DataLoader:
+        hp = self.hparams
+        dataset = C.FramePairDataset(self._frames, self.train_clips, _INDEX_RANGE, seed=hp.seed)
+        # fresh pair indices every epoch, drawn from the torch generator seeded by seed_everything
+        sampler = RandomSampler(_IndexRange(_INDEX_RANGE), replacement=True, num_samples=hp.train_pairs_per_epoch)
+        return DataLoader(dataset, batch_size=hp.batch_size, sampler=sampler, num_workers=hp.num_workers,
+                          persistent_workers=hp.num_workers > 0)
+
+    def _eval_loaders(self) -> list[DataLoader]:
+        hp = self.hparams
+        loaders = []
+        if hp.val_pairs > 0 and all(self.val_clips):
+            pairs = C.FramePairDataset(self._frames, self.val_clips, hp.val_pairs, seed=hp.seed + 1)
+            loaders.append(DataLoader(pairs, batch_size=hp.batch_size, num_workers=hp.num_workers))
+        if self.quality_segments:
+            loaders.append(DataLoader(C.SegmentDataset(self._frames, self.quality_segments), batch_size=None))
+        return loaders
+
+    def val_dataloader(self) -> list[DataLoader]:
+        return self._eval_loaders()
+
+    def test_dataloader(self) -> list[DataLoader]:
+        return self._eval_loaders()
