@@ -49,7 +49,7 @@ from omegaconf import MISSING, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from lfo import plots, runs
-from lfo.data.episodes import NONE_LABEL, SNIPPET_LENGTH, SNIPPET_STRIDE, extract_snippets, snippet_windows, to_unit_float
+from lfo.data.episodes import NONE_LABEL, SNIPPET_STRIDE, extract_snippets, snippet_windows, to_unit_float
 from lfo.metrics import segments_from_labels, snippet_accuracy, snippet_miou
 
 

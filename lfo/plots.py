@@ -5,6 +5,7 @@
 - `cumulative_reward_figure`: the running sum of one or more per-step reward series along one
   execution, with the ground-truth subtask of each step shaded behind, as in the paper's Fig. 4.
 - `save_figure`: PNG written to a temporary name then renamed (no half-written images).
+- `log_images`: the saved PNGs to every WandbLogger among a trainer's loggers (none: nothing).
 
 Figures are plain ``matplotlib.figure.Figure`` objects drawn by the Agg canvas, never through
 pyplot: no display is needed (training callbacks, command-line tools, clusters), no global backend
@@ -192,3 +193,14 @@ def save_figure(fig: Figure, path: str | Path, dpi: int = 100) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def log_images(loggers, key: str, paths: Sequence[str | Path], step: int | None = None) -> int:
+    """Log PNG files as images to each ``WandbLogger`` in ``loggers``; returns how many loggers took them.
+    The CSV logger (the default in tests) has no images: the PNG files beside the run are the record."""
+    from lightning.pytorch.loggers import WandbLogger
+
+    wandb_loggers = [logger for logger in loggers if isinstance(logger, WandbLogger)]
+    for logger in wandb_loggers:
+        logger.log_image(key=key, images=[str(p) for p in paths], step=step, caption=[Path(p).stem for p in paths])
+    return len(wandb_loggers)

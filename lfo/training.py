@@ -7,11 +7,14 @@ Kept as functions so the demo and the paper's table experiments run the very sam
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import hydra
 import lightning as L
 from omegaconf import DictConfig, OmegaConf
 
 from lfo import runs
+from lfo.callbacks.results_table import ResultsTable
 
 
 def _finish_wandb(loggers) -> None:
@@ -29,7 +32,9 @@ def train(cfg: DictConfig) -> dict[str, float]:
 
     datamodule: L.LightningDataModule = hydra.utils.instantiate(cfg.data)
     model: L.LightningModule = hydra.utils.instantiate(cfg.model)
-    callbacks = runs.instantiate_group(cfg.get("callbacks")) + [runs.RecordModuleClass()]
+    # always on: the module class in every checkpoint; test tables as CSV (and wandb.Table)
+    results_table = ResultsTable(Path(cfg.paths.output_dir) / "results")
+    callbacks = runs.instantiate_group(cfg.get("callbacks")) + [runs.RecordModuleClass(), results_table]
     loggers = runs.instantiate_group(cfg.get("logger"))
     trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
     for logger in loggers:

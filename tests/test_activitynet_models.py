@@ -141,6 +141,17 @@ def test_episode_batches_follow_the_contract(fixture_pair):
     assert batch["repeat"].tolist() == [0, 0, 0]
 
 
+def test_workers_read_with_their_own_handle_and_give_the_same_episodes(fixture_pair):
+    loaders = []
+    for workers in (0, 2):
+        datamodule = ActivityNetDataModule(*fixture_pair, train_episodes_per_epoch=8, num_workers=workers)
+        datamodule.setup("fit")
+        datamodule.features.read(datamodule.features.segments[0])  # a handle open before the fork
+        loaders.append([batch["support_x"] for batch in datamodule.train_dataloader()])
+    assert len(loaders[0]) == len(loaders[1]) == 2
+    assert all(torch.equal(a, b) for a, b in zip(*loaders))
+
+
 def test_a_missing_file_is_a_clear_data_error(tmp_path, monkeypatch):
     monkeypatch.delenv(FEATURES_ENV, raising=False)
     monkeypatch.delenv(ANNOTATIONS_ENV, raising=False)

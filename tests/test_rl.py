@@ -22,8 +22,8 @@ from lfo.envs.reacher import MultiReacherEnv
 from lfo.models.components.reward_net import LearnedReward, TimeOrderNet
 from lfo.models.reward_module import RewardPairwiseModule
 from lfo.rl.chain import SubtaskPolicy, run_chained
-from lfo.rl.ppo import (PPOSettings, observations_from_states, subtask_env_factory, subtask_target,
-                        train_ppo)
+from lfo.rl.ppo import (PPOSettings, load_policy, observations_from_states, subtask_env_factory,
+                        subtask_target, train_ppo)
 from lfo.rl.wrappers import LearnedRewardVecEnv, LearnedRewardWrapper, RenderFrame
 
 COLORS = (10, 11)
@@ -165,6 +165,10 @@ def test_tiny_ppo_learned_and_true_reward_leave_no_sb3_temp_folders(tmp_path):
     progress = (tmp_path / "learned" / "progress.csv").read_text()
     assert "rollout/ep_rew_mean" in progress and "rollout/ep_true_rew_mean" in progress
     assert "eval_success_rate" in learned.curve[-1]
+    model, obs_rms = load_policy(tmp_path / "learned")
+    assert np.allclose(obs_rms.mean, learned.obs_rms.mean)
+    obs = np.zeros((1, 9), np.float32)
+    assert np.allclose(model.predict(obs, deterministic=True)[0], learned.model.predict(obs, deterministic=True)[0])
     after = {p for p in os.listdir(tempfile.gettempdir()) if p.startswith("SB3-")}
     assert after == before
 

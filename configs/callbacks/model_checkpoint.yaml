@@ -3,8 +3,9 @@ model_checkpoint:
   dirpath: ${paths.output_dir}/checkpoints
   filename: "step_{step:06d}"
   auto_insert_metric_name: false
-  # val/miou is logged by every localizer; the reward model overrides this key
-  monitor: val/miou
+  # val/miou is logged by every localizer; a model config logging another key sets the top-level
+  # checkpoint_monitor (the reward model logs val/pair_acc, val/spearman_own, val/loss)
+  monitor: ${oc.select:checkpoint_monitor,val/miou}
   mode: max
   save_last: true
   save_top_k: 1

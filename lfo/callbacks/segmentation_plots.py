@@ -22,7 +22,6 @@ from pathlib import Path
 
 import lightning as L
 import torch
-from lightning.pytorch.loggers import WandbLogger
 from lightning.pytorch.utilities import rank_zero_warn
 
 from lfo import plots
@@ -87,10 +86,7 @@ class SegmentationPlots(L.Callback):
         if not self._active or not self._episodes:
             return
         paths = self.write_barcodes(self._episodes, trainer.global_step)
-        for logger in trainer.loggers:
-            if isinstance(logger, WandbLogger):
-                logger.log_image(key=self.image_key, images=[str(p) for p in paths],
-                                 step=trainer.global_step, caption=[p.stem for p in paths])
+        plots.log_images(trainer.loggers, self.image_key, paths, step=trainer.global_step)
         self._episodes = []
 
     def write_barcodes(self, episodes: list[dict], step: int) -> list[Path]:

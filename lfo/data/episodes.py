@@ -219,10 +219,15 @@ class EpisodeDataset(Dataset):
 
 class EpochSampler(Sampler[int]):
     """Indices ``epoch * n .. (epoch + 1) * n - 1``: fresh episodes each epoch, no shared RNG state.
-    Lightning calls ``set_epoch`` at the start of every epoch."""
+    Lightning calls ``set_epoch`` at the start of every epoch.
 
-    def __init__(self, n: int):
-        self.n, self.epoch = int(n), 0
+    ``start``: the first epoch iterated begins ``start`` indices later (a run resumed mid-epoch
+    continues the stream where it stopped). It still yields ``n`` indices, so that a
+    ``DistributedSampler`` wrapping it finds its length; Lightning stops the resumed epoch at
+    the epoch's batch count, before the extra indices."""
+
+    def __init__(self, n: int, start: int = 0):
+        self.n, self.epoch, self.start = int(n), 0, int(start)
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -231,7 +236,9 @@ class EpochSampler(Sampler[int]):
         return self.n
 
     def __iter__(self) -> Iterator[int]:
-        return iter(range(self.epoch * self.n, (self.epoch + 1) * self.n))
+        first = self.epoch * self.n + self.start
+        self.start = 0  # only the resumed epoch skips
+        return iter(range(first, first + self.n))
 
 
 @dataclass(frozen=True)

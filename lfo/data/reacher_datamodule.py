@@ -307,9 +307,20 @@ class ReacherDataModule(L.LightningDataModule):
                 generator=generator, collate_fn=collate_snippets,
             )
         dataset = EpisodeDataset(self.train_videos, hp.episodes_per_epoch, hp.seed, self.train_task_classes)
-        return self._loader(
-            dataset, batch_size=hp.meta_batch_size, sampler=EpochSampler(len(dataset)), collate_fn=collate_episodes
-        )
+        sampler = EpochSampler(len(dataset), start=self._episodes_done_this_epoch())
+        return self._loader(dataset, batch_size=hp.meta_batch_size, sampler=sampler, collate_fn=collate_episodes)
+
+    def _episodes_done_this_epoch(self) -> int:
+        """Episodes the run already consumed in its current epoch, over all processes: non-zero only
+        when resuming mid-epoch (``ckpt_path=``), where Lightning restores its loop counters before
+        asking for this loader. Skipping them makes the stream a function of (seed, step)."""
+        trainer = self.trainer
+        if trainer is None:
+            return 0
+        batches = trainer.fit_loop.epoch_loop.batch_progress.current.completed
+        done = batches * self.hparams.meta_batch_size * trainer.world_size
+        # a checkpoint of an epoch's last batch resumes at the start of the next epoch
+        return done if done < self.hparams.episodes_per_epoch else 0
 
     def _evaluation_loader(self, videos, task_classes, repeats: int, max_pairs: int) -> DataLoader:
         pairs = evaluation_pairs(videos, repeats, max_pairs, self.hparams.seed, task_classes)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import pickle
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields
@@ -375,7 +376,28 @@ def _train_ppo(settings, make_env, reward, output_dir, bc_pairs, evaluate) -> PP
                                           seed=settings.seed + 1_000_000)
     if output_dir is not None:
         write_curve(run.curve, Path(output_dir) / "curve.csv")
+        save_policy(run, Path(output_dir))
     return run
+
+
+def save_policy(run: PPORun, directory: Path) -> None:
+    """``policy.zip`` (SB3) and ``obs_rms.pkl`` (the observation statistics the policy expects)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    run.model.save(directory / "policy.zip")
+    tmp = directory / ".obs_rms.pkl.tmp"
+    with open(tmp, "wb") as f:
+        pickle.dump(run.obs_rms, f)
+    tmp.replace(directory / "obs_rms.pkl")
+
+
+def load_policy(directory: str | Path, device: str = "cpu") -> tuple[PPO, RunningMeanStd | None]:
+    """What :func:`save_policy` wrote: the PPO model and its observation statistics."""
+    directory = Path(directory)
+    if not (directory / "policy.zip").is_file():
+        raise FileNotFoundError(f"{directory}: no policy.zip (written by lfo.rl.ppo.train_ppo with an output_dir)")
+    with open(directory / "obs_rms.pkl", "rb") as f:
+        obs_rms = pickle.load(f)
+    return PPO.load(directory / "policy.zip", device=device), obs_rms
 
 
 def write_curve(curve: list[dict], path: Path) -> None:

@@ -1,0 +1,100 @@
+"""Tables of test results: one row per test set, and one per (test set, task) where the module
+keeps its test predictions (``MetaLocalizer.test_predictions``).
+
+Written at the end of every test to ``dirpath`` as ``test_sets.csv`` and ``test_per_task.csv``;
+when a WandbLogger is attached, also logged as ``wandb.Table`` under ``test/sets`` and
+``test/per_task``. Per-task mIoU is the mean over the task's pairs (all repeats pooled), with
+the labels ``module.label(probs)`` that the test metrics score.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import torch
+from lightning.pytorch.loggers import WandbLogger
+
+from lfo.metrics import pair_metrics
+
+SET_COLUMNS = ["test_set", "miou", "miou_std", "acc", "acc_std"]
+TASK_COLUMNS = ["test_set", "task_id", "pairs", "miou", "acc"]
+
+
+def _write_csv(path: Path, columns: list[str], rows: list[list]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(columns)
+        writer.writerows(rows)
+
+
+class ResultsTable(L.Callback):
+    def __init__(self, dirpath: str | Path = "results"):
+        self.dirpath = Path(dirpath)
+        self._task_ids: dict[str, list[int]] = {}
+
+    def _set_names(self, trainer) -> list[str]:
+        names = getattr(trainer.datamodule, "test_set_names", None) if trainer.datamodule else None
+        return list(names) if names else [""]
+
+    def on_test_epoch_start(self, trainer, pl_module) -> None:
+        self._task_ids = {}
+
+    def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
+        # the task of each episode, in the order test_step appends to test_predictions
+        names = self._set_names(trainer)
+        name = names[dataloader_idx] if dataloader_idx < len(names) else str(dataloader_idx)
+        self._task_ids.setdefault(name, []).extend(int(t) for t in batch["task_id"])
+
+    def _set_rows(self, trainer) -> list[list]:
+        metrics = trainer.callback_metrics
+        rows = []
+        for name in self._set_names(trainer):
+            suffix = f"_{name}" if name else ""
+            keys = [f"test/miou{suffix}", f"test/miou{suffix}_std", f"test/acc{suffix}", f"test/acc{suffix}_std"]
+            values = [metrics.get(key) for key in keys]
+            if values[0] is not None:
+                rows.append([name] + [float(v) if v is not None else None for v in values])
+        return rows
+
+    def _task_rows(self, pl_module) -> list[list]:
+        predictions = getattr(pl_module, "test_predictions", None) or {}
+        rows = []
+        for name, pairs in predictions.items():
+            tasks = self._task_ids.get(name, [])
+            if len(tasks) != len(pairs):
+                continue  # predictions of another run; nothing reliable to attribute
+            per_task: dict[int, list[dict]] = {}
+            for task, (probs, target) in zip(tasks, pairs):
+                pred = pl_module.label(torch.from_numpy(probs)).cpu().numpy()
+                per_task.setdefault(task, []).append(pair_metrics(pred, target))
+            for task, records in sorted(per_task.items()):
+                miou = float(np.mean([r["miou"] for r in records]))
+                acc = float(np.mean([r["acc"] for r in records]))
+                rows.append([name, task, len(records), miou, acc])
+        return rows
+
+    def _from_every_process(self, trainer, rows: list[list]) -> list[list]:
+        if trainer.world_size <= 1 or not torch.distributed.is_initialized():
+            return rows
+        gathered = [None] * trainer.world_size
+        torch.distributed.all_gather_object(gathered, rows)
+        return [row for part in gathered for row in part]
+
+    def on_test_end(self, trainer, pl_module) -> None:
+        # on_test_end: after the module's on_test_epoch_end has logged the protocol metrics
+        set_rows = self._set_rows(trainer)
+        task_rows = self._from_every_process(trainer, self._task_rows(pl_module))
+        if not trainer.is_global_zero:
+            return
+        _write_csv(self.dirpath / "test_sets.csv", SET_COLUMNS, set_rows)
+        if task_rows:
+            _write_csv(self.dirpath / "test_per_task.csv", TASK_COLUMNS, task_rows)
+        for logger in trainer.loggers:
+            if isinstance(logger, WandbLogger):
+                logger.log_table("test/sets", columns=SET_COLUMNS, data=set_rows)
+                if task_rows:
+                    logger.log_table("test/per_task", columns=TASK_COLUMNS, data=task_rows)
