@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import hydra
 import lightning
@@ -14,6 +15,8 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from lfo import runs
+from lfo.data.episodes import EpochSampler
+from lfo.data.reacher_datamodule import ReacherDataModule
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [
@@ -172,3 +175,32 @@ def test_checkpoint_monitor_follows_the_model(overrides, monitor):
         cfg = compose(config_name="train", overrides=overrides + ["paths.output_dir=/out"])
     checkpoint = hydra.utils.instantiate(cfg.callbacks.model_checkpoint)
     assert checkpoint.monitor == monitor and checkpoint.mode == "max" and checkpoint.save_last
+
+
+def test_resumed_epoch_sampler_continues_the_stream():
+    sampler = EpochSampler(6, start=2)
+    assert list(sampler) == [2, 3, 4, 5, 6, 7]  # n indices still: a DistributedSampler needs its length
+    sampler.set_epoch(1)
+    assert list(sampler) == list(range(6, 12))  # only the resumed epoch skips
+
+
+@pytest.mark.parametrize(("completed", "world_size", "expected"), [(0, 1, 0), (1, 1, 2), (1, 2, 4), (3, 1, 0)])
+def test_datamodule_skips_the_episodes_of_the_interrupted_epoch(completed, world_size, expected):
+    datamodule = ReacherDataModule(meta_batch_size=2, episodes_per_epoch=6)
+    assert datamodule._episodes_done_this_epoch() == 0  # no trainer attached
+    progress = SimpleNamespace(current=SimpleNamespace(completed=completed))
+    datamodule.trainer = SimpleNamespace(
+        fit_loop=SimpleNamespace(epoch_loop=SimpleNamespace(batch_progress=progress)), world_size=world_size
+    )
+    # 3 batches of 2 make the epoch: a checkpoint after the last one resumes at the next epoch's start
+    assert datamodule._episodes_done_this_epoch() == expected
+
+
+def test_epoch_sampler_splits_each_step_across_processes():
+    # 2 processes with 2 episodes a step use the 4 episodes one process with 4 would use
+    ranks = [list(EpochSampler(8, rank=r, world_size=2)) for r in (0, 1)]
+    assert ranks == [[0, 2, 4, 6], [1, 3, 5, 7]]
+    assert sorted(ranks[0][:2] + ranks[1][:2]) == [0, 1, 2, 3]
+    # resumed after one such step: the second step's episodes
+    resumed = [list(EpochSampler(8, start=4, rank=r, world_size=2))[:2] for r in (0, 1)]
+    assert sorted(resumed[0] + resumed[1]) == [4, 5, 6, 7]

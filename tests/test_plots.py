@@ -247,3 +247,10 @@ def test_callback_config_composes_with_the_default_callbacks(tmp_path):
     assert {"model_checkpoint", "segmentation_plots"} <= set(cfg.callbacks)
     callback = hydra.utils.instantiate(cfg.callbacks.segmentation_plots)
     assert isinstance(callback, SegmentationPlots) and callback.dirpath == tmp_path / "plots"
+
+
+def test_log_images_skips_loggers_without_images(tmp_path):
+    from lightning.pytorch.loggers import CSVLogger
+
+    path = plots.save_figure(plots.barcode_figure([0], [0], [0]), tmp_path / "b.png")
+    assert plots.log_images([CSVLogger(tmp_path)], "val/barcodes", [path]) == 0

@@ -17,12 +17,13 @@ identical with any number of DataLoader workers (nothing to reseed per worker) a
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 from typing import Iterator, Mapping, Protocol, Sequence
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset, Sampler
+from torch.utils.data import Dataset, DistributedSampler
 
 SNIPPET_LENGTH = 16
 SNIPPET_STRIDE = 8
@@ -217,28 +218,35 @@ class EpisodeDataset(Dataset):
         return make_episode(self.sequences[demo], self.sequences[target], class_order.tolist(), 0, demo, target)
 
 
-class EpochSampler(Sampler[int]):
+class EpochSampler(DistributedSampler):
     """Indices ``epoch * n .. (epoch + 1) * n - 1``: fresh episodes each epoch, no shared RNG state.
     Lightning calls ``set_epoch`` at the start of every epoch.
 
-    ``start``: the first epoch iterated begins ``start`` indices later (a run resumed mid-epoch
-    continues the stream where it stopped). It still yields ``n`` indices, so that a
-    ``DistributedSampler`` wrapping it finds its length; Lightning stops the resumed epoch at
-    the epoch's batch count, before the extra indices."""
+    - ``rank`` / ``world_size`` (DDP; null: from the initialised process group, else 0 / 1):
+      process ``rank`` takes every ``world_size``-th index of the epoch from its ``rank``-th, so a
+      step of W processes with B episodes each uses the same W*B episodes as one process with
+      W*B. A ``DistributedSampler``, so that Lightning does not wrap it in its own, shuffling one.
+    - ``start``: the first epoch iterated begins ``start`` indices later (a run resumed mid-epoch
+      continues the stream where it stopped). The length stays the epoch's: Lightning stops the
+      resumed epoch at the epoch's batch count, before the extra indices.
+    """
 
-    def __init__(self, n: int, start: int = 0):
-        self.n, self.epoch, self.start = int(n), 0, int(start)
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = int(epoch)
+    def __init__(self, n: int, start: int = 0, rank: int | None = None, world_size: int | None = None):
+        distributed = torch.distributed.is_available() and torch.distributed.is_initialized()
+        if world_size is None:
+            world_size = torch.distributed.get_world_size() if distributed else 1
+        if rank is None:
+            rank = torch.distributed.get_rank() if distributed else 0
+        super().__init__(range(int(n)), num_replicas=world_size, rank=rank, shuffle=False)
+        self.n, self.start = int(n), int(start)
 
     def __len__(self) -> int:
-        return self.n
+        return math.ceil(self.n / self.num_replicas)
 
     def __iter__(self) -> Iterator[int]:
-        first = self.epoch * self.n + self.start
+        first = self.epoch * self.n + self.start + self.rank
         self.start = 0  # only the resumed epoch skips
-        return iter(range(first, first + self.n))
+        return iter(range(first, first + len(self) * self.num_replicas, self.num_replicas))
 
 
 @dataclass(frozen=True)
