@@ -66,7 +66,8 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
     datamodule: L.LightningDataModule = hydra.utils.instantiate(cfg.data)
     model = runs.load_module(cfg.ckpt_path)
     loggers = runs.instantiate_group(cfg.get("logger"))
-    trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, logger=loggers or False)
+    results_table = ResultsTable(Path(cfg.paths.output_dir) / "results")
+    trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=[results_table], logger=loggers or False)
     try:
         trainer.test(model, datamodule=datamodule)
     finally:

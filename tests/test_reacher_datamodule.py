@@ -33,9 +33,10 @@ def one_torch_thread():
 
 
 @pytest.fixture(scope="module")
-def data_dir(request):
+def data_dir(request, tmp_path_factory):
     # pytest's cache survives between runs; ensure_dataset regenerates only if the config changed
-    return str(request.config.cache.mkdir("lfo_reacher_tiny"))
+    cache = getattr(request.config, "cache", None)  # None under -p no:cacheprovider
+    return str(cache.mkdir("lfo_reacher_tiny") if cache is not None else tmp_path_factory.mktemp("lfo_reacher_tiny"))
 
 
 def tiny(data_dir, **kwargs) -> ReacherDataModule:

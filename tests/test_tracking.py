@@ -103,13 +103,18 @@ def test_multirun_over_seeds_finishes_one_offline_wandb_run_per_job(tmp_path):
         assert 0.0 <= metrics["test/miou_same_task"] <= 1.0
         assert (out / "results/test_per_task.csv").is_file()
         (run_dir,) = (out / "wandb").glob("offline-run-*")
-        run_ids.add(run_dir.name.rsplit("-", 1)[-1])
-        # a finished run has its summary: the last metrics and the tables
-        summary = json.loads((run_dir / "files/wandb-summary.json").read_text())
-        assert "val/miou" in summary and "train/loss" in summary
-        assert summary["test/per_task"]["_type"] == "table-file"
-        assert summary["test/sets"]["_type"] == "table-file"
-        config = (run_dir / "files/config.yaml").read_text()
-        assert "seed" in config and "reptile" in config
+        run_id = run_dir.name.rsplit("-", 1)[-1]
+        run_ids.add(run_id)
+        # wandb's own log of this run: it was finished (by lfo.training, not left to exit)
+        log = (run_dir / "logs/debug.log").read_text()
+        assert f"finishing run lfo/{run_id}" in log
+        assert f"'seed': {seed}," in log  # the resolved config went in as the run's config
+        # offline records (protobuf) name the logged metrics
+        records = (run_dir / f"run-{run_id}.wandb").read_bytes()
+        assert b"val/miou" in records and b"train/loss" in records
+        (per_task,) = (run_dir / "files/media/table/test").glob("per_task_*.table.json")
+        table = json.loads(per_task.read_text())
+        assert table["columns"] == TASK_COLUMNS and {row[0] for row in table["data"]} == {"same_task", "unseen_task"}
+        assert list((run_dir / "files/media/table/test").glob("sets_*.table.json"))
     assert len(run_ids) == 2
     assert proc.stdout.count("task_name: train") >= 2
