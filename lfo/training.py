@@ -45,6 +45,9 @@ def train(cfg: DictConfig) -> dict[str, float]:
         if cfg.get("train"):
             trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
             metrics.update(trainer.callback_metrics)
+            # ModelCheckpoint's last.ckpt is only refreshed at validation; make it the final state,
+            # which later runs start from (model.init_from=.../last.ckpt)
+            trainer.save_checkpoint(Path(cfg.paths.output_dir) / "checkpoints" / "last.ckpt")
         if cfg.get("test"):
             checkpoint = trainer.checkpoint_callback
             best = checkpoint.best_model_path if checkpoint is not None else ""

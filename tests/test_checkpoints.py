@@ -41,7 +41,8 @@ REPTILE = [
 
 def _train(overrides, tmp, out):
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "train.py"), *TINY, f"paths.data_dir={tmp}/data", f"paths.output_dir={out}", *overrides],
+        [sys.executable, str(ROOT / "train.py"), *TINY, f"paths.data_dir={tmp}/data", f"paths.output_dir={out}",
+         *overrides],
         cwd=tmp, capture_output=True, text=True, timeout=900,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
