@@ -10,9 +10,13 @@ time 16 -> 16 -> 16 -> 16 (stride 1), space 64 -> 16 -> 4 -> 2 (strides 4, 4, 2)
 block has 16 x 16 x 2 x 2 = 1024 features for the FC layer. (TF pads asymmetrically where the
 padding is odd; the one-pixel offset is immaterial.)
 
-BatchNorm uses the statistics of the current batch in training *and* evaluation
-(``track_running_stats=False``), as the original did: a demo or target video is normalised by
-its own snippets. Running statistics would be meaningless across MAML's adapted copies.
+Normalisation (``norm``): ``"batch"`` (the default, the original's) is BatchNorm with the
+statistics of the current batch in training *and* evaluation (``track_running_stats=False``):
+a demo or target video is then normalised by its own snippets, which removes what all its
+snippets share, while training batches mix many videos (docs/diagnosis_localization.md).
+``"running"`` is BatchNorm with running statistics in eval mode; ``"group"`` (4 groups) and
+``"instance"`` (one group per channel) are GroupNorm, which normalises each snippet alone, so
+features no longer depend on what else is in the batch.
 """
 
 from __future__ import annotations
@@ -21,12 +25,25 @@ import torch
 from torch import nn
 
 SNIPPET_SHAPE = (3, 16, 64, 64)
+NORMS = ("batch", "running", "group", "instance")
 
 
-def _conv_block(c_in: int, c_out: int, kernel: int, spatial_stride: int) -> list[nn.Module]:
+def _norm_layer(norm: str, channels: int) -> nn.Module:
+    if norm == "batch":
+        return nn.BatchNorm3d(channels, track_running_stats=False)
+    if norm == "running":
+        return nn.BatchNorm3d(channels)
+    if norm == "group":
+        return nn.GroupNorm(4, channels)
+    if norm == "instance":
+        return nn.GroupNorm(channels, channels)
+    raise ValueError(f"model.net.norm: expected one of {NORMS}, got {norm!r}")
+
+
+def _conv_block(c_in: int, c_out: int, kernel: int, spatial_stride: int, norm: str) -> list[nn.Module]:
     return [
         nn.Conv3d(c_in, c_out, kernel, stride=(1, spatial_stride, spatial_stride), padding=kernel // 2),
-        nn.BatchNorm3d(c_out, track_running_stats=False),
+        _norm_layer(norm, c_out),
         nn.ReLU(),
     ]
 
@@ -34,11 +51,11 @@ def _conv_block(c_in: int, c_out: int, kernel: int, spatial_stride: int) -> list
 class Cnn3dBackbone(nn.Sequential):
     """Snippets ``(N, 3, 16, 64, 64)`` -> features ``(N, feature_dim)``."""
 
-    def __init__(self, in_channels: int = 3, feature_dim: int = 256):
+    def __init__(self, in_channels: int = 3, feature_dim: int = 256, norm: str = "batch"):
         super().__init__(
-            *_conv_block(in_channels, 8, 7, 4),
-            *_conv_block(8, 16, 7, 4),
-            *_conv_block(16, 16, 3, 2),
+            *_conv_block(in_channels, 8, 7, 4, norm),
+            *_conv_block(8, 16, 7, 4, norm),
+            *_conv_block(16, 16, 3, 2, norm),
             nn.Flatten(),
             nn.Linear(16 * 16 * 2 * 2, feature_dim),
             nn.ReLU(),
@@ -56,11 +73,13 @@ class Cnn3dBackbone(nn.Sequential):
 class Cnn3d(nn.Module):
     """``backbone`` (-> 256-d features) and ``head`` (``nn.Linear`` -> ``n_way`` logits)."""
 
-    def __init__(self, n_way: int, in_channels: int = 3, feature_dim: int = 256, init_std: float = 0.02):
+    def __init__(
+        self, n_way: int, in_channels: int = 3, feature_dim: int = 256, init_std: float = 0.02, norm: str = "batch"
+    ):
         super().__init__()
         if n_way < 1:
             raise ValueError(f"cnn3d: n_way must be >= 1, got {n_way}")
-        self.backbone = Cnn3dBackbone(in_channels, feature_dim)
+        self.backbone = Cnn3dBackbone(in_channels, feature_dim, norm)
         self.head = nn.Linear(feature_dim, n_way)
         for module in self.modules():
             if isinstance(module, (nn.Conv3d, nn.Linear)):
