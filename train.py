@@ -3,20 +3,26 @@
 See configs/train.yaml for the groups and lfo/training.py for the run itself.
 """
 
+import sys
+
 import hydra
 from omegaconf import DictConfig
 
+from lfo.errors import LfoInputError
 from lfo.suites import run_suite
 from lfo.training import train
 
 
 @hydra.main(version_base="1.3", config_path="configs", config_name="train")
 def main(cfg: DictConfig) -> float | None:
-    if cfg.get("suite"):
-        # an experiment of several runs (the paper's tables, the demo): see lfo/suites.py
-        run_suite(cfg)
-        return None
-    metrics = train(cfg)
+    try:
+        if cfg.get("suite"):
+            # an experiment of several runs (the paper's tables, the demo): see lfo/suites.py
+            run_suite(cfg)
+            return None
+        metrics = train(cfg)
+    except LfoInputError as err:
+        sys.exit(f"error: {err}")
     # for Hydra sweepers: the value to optimise, when the config names one
     return metrics.get(cfg.get("optimized_metric")) if cfg.get("optimized_metric") else None
 

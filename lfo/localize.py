@@ -51,9 +51,10 @@ from omegaconf.errors import OmegaConfBaseException
 from lfo import plots, runs
 from lfo.data.episodes import NONE_LABEL, SNIPPET_STRIDE, extract_snippets, snippet_windows, to_unit_float
 from lfo.metrics import segments_from_labels, snippet_accuracy, snippet_miou
+from lfo.errors import LfoInputError
 
 
-class LocalizeError(ValueError):
+class LocalizeError(LfoInputError):
     """Bad input to the localize command; the message names the file, the key and what was expected."""
 
 

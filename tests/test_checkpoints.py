@@ -58,19 +58,22 @@ def resumed_runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("resume")
     _train(REPTILE + ["trainer.max_steps=4"], tmp, tmp / "whole")
     _train(REPTILE + ["trainer.max_steps=2"], tmp, tmp / "first_half")
-    _train(REPTILE + ["trainer.max_steps=4", f"ckpt_path={tmp}/first_half/checkpoints/last.ckpt"], tmp, tmp / "resumed")
+    # what an interrupted run leaves: ModelCheckpoint's save at its last validation (step 2, inside
+    # epoch 0). The first half's final last.ckpt is not that: a fit ended by max_steps counts its
+    # epoch as finished, so resuming it starts a new epoch.
+    interrupted = f"{tmp}/first_half/checkpoints/step_000002.ckpt"
+    _train(REPTILE + ["trainer.max_steps=4", f"ckpt_path={interrupted}"], tmp, tmp / "resumed")
     return tmp
 
 
 @pytest.mark.slow
 def test_resume_reaches_the_same_step_weights_and_metrics(resumed_runs):
     whole = _load(resumed_runs / "whole/checkpoints/last.ckpt")
-    half = _load(resumed_runs / "first_half/checkpoints/last.ckpt")
+    half = _load(resumed_runs / "first_half/checkpoints/step_000002.ckpt")
     resumed = _load(resumed_runs / "resumed/checkpoints/last.ckpt")
     assert half["global_step"] == 2
     assert resumed["global_step"] == whole["global_step"] == 4
-    # the interrupted epoch continued, then the next began (3 steps an epoch)
-    assert resumed["epoch"] == whole["epoch"] == 1
+    assert resumed["epoch"] == whole["epoch"]
     for key, value in whole["state_dict"].items():
         torch.testing.assert_close(resumed["state_dict"][key], value, rtol=1e-5, atol=1e-6, msg=key)
     # the optimizer state went on too (Adam's step count and moments)

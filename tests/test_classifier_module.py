@@ -220,3 +220,12 @@ def test_classifier_refuses_episode_batches():
     model = ClassifierLocalizer({"name": "cnn3d", "n_way": 2})
     with pytest.raises(ValueError, match="train_sampling=snippets"):
         model.training_step({"support_x": torch.zeros(1)}, 0)
+
+
+def test_cnn3d_scales_uint8_frames_like_unit_floats():
+    from lfo.models.components.cnn3d import Cnn3d
+
+    torch.manual_seed(0)
+    net = Cnn3d(n_way=2)
+    frames = torch.randint(0, 256, (3, 3, 16, 64, 64), dtype=torch.uint8)
+    assert torch.allclose(net(frames), net(frames.float() / 255.0), atol=1e-6)

@@ -128,8 +128,8 @@ def test_episode_batches(data_dir):
     batch = next(iter(dm.train_dataloader()))
     b, ns = batch["support_mask"].shape
     assert b == 3 and batch["support_x"].shape == (3, ns, 3, 16, 64, 64)
-    assert batch["support_x"].dtype == torch.float32 and 0.0 <= float(batch["support_x"].min())
-    assert float(batch["support_x"].max()) <= 1.0 and float(batch["support_x"].max()) > 0.5
+    # frames stay uint8 until the network scales them
+    assert batch["support_x"].dtype == torch.uint8 and int(batch["support_x"].max()) > 128
     assert batch["n_way"] == 2 and batch["repeat"].tolist() == [0, 0, 0]
     for side in ("support", "query"):
         real = batch[f"{side}_y"][batch[f"{side}_mask"]]
@@ -143,7 +143,7 @@ def test_snippet_batches_have_global_labels(data_dir):
     dm = tiny(data_dir, train_sampling="snippets", snippet_batch_size=8)
     loader = dm.train_dataloader()
     batch = next(iter(loader))
-    assert batch["x"].shape == (8, 3, 16, 64, 64) and batch["x"].dtype == torch.float32
+    assert batch["x"].shape == (8, 3, 16, 64, 64) and batch["x"].dtype == torch.uint8
     assert batch["y"].min() >= 0 and batch["y"].max() < dm.n_train_classes
     total = sum(len(v) for v in dm.train_videos)
     assert len(loader) == total // 8

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from lfo.data.episodes import ItemSequence, make_episode
+from lfo.errors import LfoInputError
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +60,7 @@ _CONFIG_KEY = {"features": "data.features_path", "annotations": "data.annotation
 _ENV_VAR = {"features": FEATURES_ENV, "annotations": ANNOTATIONS_ENV}
 
 
-class ActivityNetDataError(Exception):
+class ActivityNetDataError(LfoInputError):
     """A missing or malformed ActivityNet file. The message is written for the user: scripts
     print it without a traceback."""
 

@@ -28,6 +28,8 @@ the others keep all theirs for training. The split does not depend on
 
 from __future__ import annotations
 
+from functools import partial
+
 import logging
 from typing import Any, Sequence
 
@@ -304,11 +306,11 @@ class ReacherDataModule(L.LightningDataModule):
             generator = torch.Generator().manual_seed(hp.seed)
             return self._loader(
                 dataset, batch_size=hp.snippet_batch_size, shuffle=True, drop_last=len(dataset) >= hp.snippet_batch_size,
-                generator=generator, collate_fn=collate_snippets,
+                generator=generator, collate_fn=partial(collate_snippets, as_float=False),
             )
         dataset = EpisodeDataset(self.train_videos, hp.episodes_per_epoch, hp.seed, self.train_task_classes)
         sampler = EpochSampler(len(dataset), start=self._episodes_done_this_epoch())
-        return self._loader(dataset, batch_size=hp.meta_batch_size, sampler=sampler, collate_fn=collate_episodes)
+        return self._loader(dataset, batch_size=hp.meta_batch_size, sampler=sampler, collate_fn=partial(collate_episodes, as_float=False))
 
     def _episodes_done_this_epoch(self) -> int:
         """Episodes the run already consumed in its current epoch, over all processes: non-zero only
@@ -325,7 +327,7 @@ class ReacherDataModule(L.LightningDataModule):
     def _evaluation_loader(self, videos, task_classes, repeats: int, max_pairs: int) -> DataLoader:
         pairs = evaluation_pairs(videos, repeats, max_pairs, self.hparams.seed, task_classes)
         return self._loader(
-            EvaluationDataset(videos, pairs), batch_size=self.hparams.eval_batch_size, collate_fn=collate_episodes
+            EvaluationDataset(videos, pairs), batch_size=self.hparams.eval_batch_size, collate_fn=partial(collate_episodes, as_float=False)
         )
 
     def val_dataloader(self) -> DataLoader:

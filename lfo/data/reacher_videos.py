@@ -50,6 +50,7 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+from lfo.errors import LfoInputError
 
 GENERATOR_VERSION = 1
 MAX_ATTEMPTS = 100  # per video, before generation gives up
@@ -135,7 +136,7 @@ class Video:
         return len(self.frames)
 
 
-class DatasetFileError(ValueError):
+class DatasetFileError(LfoInputError):
     """A video store file that is missing, corrupt, truncated, foreign or incomplete."""
 
 

@@ -1,6 +1,6 @@
 """The paper's 3D CNN snippet classifier (REFERENCE §3).
 
-Input ``(N, 3, 16, 64, 64)`` snippets in [0, 1]; three Conv3d + BatchNorm + ReLU blocks, an FC
+Input ``(N, 3, 16, 64, 64)`` snippets, float in [0, 1] or uint8 frames (scaled here); three Conv3d + BatchNorm + ReLU blocks, an FC
 layer to the 256-d feature space, and a linear head to ``n_way`` logits. The N snippets are
 independent (only BatchNorm's batch statistics couple them).
 
@@ -67,6 +67,9 @@ class Cnn3dBackbone(nn.Sequential):
         expected = (self.in_channels, *SNIPPET_SHAPE[1:])
         if x.dim() != 5 or tuple(x.shape[1:]) != expected:
             raise ValueError(f"cnn3d: expected snippets (N, {', '.join(map(str, expected))}), got {tuple(x.shape)}")
+        if x.dtype == torch.uint8:
+            # batches stay uint8 frames until here: 4x less to copy, collate and move to a GPU
+            x = x.float().div_(255.0)
         return super().forward(x)
 
 
