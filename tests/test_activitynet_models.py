@@ -27,13 +27,6 @@ ROOT = Path(__file__).resolve().parents[1]
 SMALL_SPEC = {"n_classes": 25, "train_videos_per_class": 3, "val_videos_per_class": 2, "max_duration_s": 16.0}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # tiny GRUs: with 2 threads on a busy 2-core machine a step gets ~25x slower (measured)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 # -- the network ---------------------------------------------------------------------------------

@@ -21,14 +21,6 @@ from lfo.models.components.cnn3d import Cnn3d
 from lfo.models.components.registry import build_net
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    # the 2 build cores are shared: two OpenMP threads spinning against other processes run
-    # the 3D CNN ~5x slower than one thread
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 def test_nearest_snippet_labels_hand_case():

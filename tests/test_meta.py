@@ -9,13 +9,6 @@ from torch.func import functional_call
 from lfo.meta import maml_adapt, masked_cross_entropy, reptile_adapt, reptile_meta_loss
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    # tiny nets on 2 shared cores: extra OpenMP threads only spin
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 class TinySnippetNet(nn.Module):

@@ -114,13 +114,6 @@ def _batch(sequences, n=2):
     return collate_episodes([dataset[i] for i in range(n)])
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    # the 2 build cores are shared: two OpenMP threads spinning against other processes are slower
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -15,13 +15,6 @@ from lfo.models.components.reward_net import LearnedReward, TimeOrderNet, frames
 from lfo.models.reward_module import RewardPairwiseModule
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    # tiny convnets on a shared 2-core machine: one thread is several times faster than two
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @dataclass

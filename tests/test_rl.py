@@ -30,13 +30,6 @@ COLORS = (10, 11)
 TASK = {"task_colors": list(COLORS), "subtask_colors": [11, 10], "n_joints": 2}
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    # tiny networks on a shared 2-core machine: one thread is several times faster than two
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @dataclass
