@@ -1,7 +1,7 @@
 # @package _global_
 # `make demo`: Table I panel A on a reduced preset A, end to end on a 2-core CPU.
 # Generates the videos (cached in ${paths.data_dir}), trains the classifier baseline, meta-trains
-# MAML from the classifier's weights, evaluates both on same-task and unseen-task pairs and prints
+# MAML (head-only inner loop) from the classifier's weights, evaluates both on same-task and unseen-task pairs and prints
 # the table beside the paper's numbers. Results stay in the run folder (not docs/).
 defaults:
   - override /data: reacher
@@ -23,6 +23,8 @@ suite:
     meta_learning:
       - model=maml_cnn3d
       - "model.init_from={classifier}/checkpoints/last.ckpt"
-      - model.first_order=true
-      - trainer.max_steps=300
-      - trainer.val_check_interval=100
+      # adapt only the head on the demo (second order, ~1/6 of full MAML's cost), so that the
+      # whole demo fits in minutes on 2 cores; the full MAML is experiment=table1_a
+      - model.inner_params=head
+      - trainer.max_steps=150
+      - trainer.val_check_interval=50

@@ -2,6 +2,9 @@
 # Time-ordering reward networks g, one per subtask (REFERENCE §4, paper eq. 3-4):
 # `python train.py model=reward_pairwise data=reward_clips "callbacks=[default,ppo_evaluation]"`.
 # R_t = g(o_0, o_{t+1}) - g(o_0, o_t); metrics val/pair_acc, val/spearman_own, val/spearman_other.
+# the reward model logs no val/miou: keep its best checkpoint by pair accuracy
+checkpoint_monitor: val/pair_acc
+
 model:
   _target_: lfo.models.reward_module.RewardPairwiseModule
   n_subtasks: ${data.n_subtasks}

@@ -44,6 +44,8 @@ class ResultsTable(L.Callback):
         self._task_ids = {}
 
     def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
+        if not isinstance(batch, dict) or "task_id" not in batch:
+            return  # not localization episodes (e.g. the reward model's frame pairs)
         # the task of each episode, in the order test_step appends to test_predictions
         names = self._set_names(trainer)
         name = names[dataloader_idx] if dataloader_idx < len(names) else str(dataloader_idx)
