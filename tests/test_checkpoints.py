@@ -171,7 +171,8 @@ def test_every_localizer_checkpoint_loads_with_weights_only(model, tmp_path):
     [
         (["model=maml_cnn3d"], "val/miou"),
         (["model=classifier"], "val/miou"),
-        (["model=reward_pairwise", "data=reward_clips", "+checkpoint_monitor=val/pair_acc"], "val/pair_acc"),
+        # the reward model logs no val/miou: its config sets checkpoint_monitor
+        (["model=reward_pairwise", "data=reward_clips"], "val/pair_acc"),
     ],
 )
 def test_checkpoint_monitor_follows_the_model(overrides, monitor):
