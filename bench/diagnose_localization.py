@@ -24,6 +24,7 @@ videos in training; the script says so.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 
 import numpy as np
@@ -96,6 +97,10 @@ def main() -> None:
         "--videos", choices=("val", "train"), default="val",
         help="val: the validation videos; train: as many training videos (seeded draw), for the generalization gap",
     )
+    parser.add_argument(
+        "--hflip", action="store_true",
+        help="mirror every frame left-right: the reached colour (the label) is unchanged, the layout is new",
+    )
     parser.add_argument("--json", default=None, help="also write the numbers here")
     args = parser.parse_args()
 
@@ -115,6 +120,8 @@ def main() -> None:
         rng = np.random.default_rng((args.seed, 1))
         chosen = np.sort(rng.choice(len(datamodule.train_videos), size=len(videos), replace=False))
         videos = [datamodule.train_videos[i] for i in chosen]
+    if args.hflip:
+        videos = [dataclasses.replace(v, frames=np.ascontiguousarray(v.frames[:, :, ::-1])) for v in videos]
     class_of_colour = {colour: c for c, colour in enumerate(datamodule.train_classes)}
     pairs = evaluation_pairs(
         videos, 1, datamodule.hparams.val_max_pairs_per_task, datamodule.hparams.seed, datamodule.train_task_classes
@@ -128,6 +135,7 @@ def main() -> None:
         "global_step": int(checkpoint["global_step"]),
         "norm": module.hparams.net.get("norm", "batch"),
         "on": args.videos,
+        "hflip": args.hflip,
         "videos": len(videos),
         "snippets": int(sum(len(v) for v in videos)),
         "pairs": len(pairs),

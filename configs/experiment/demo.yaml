@@ -1,8 +1,8 @@
 # @package _global_
 # `make demo`: Table I panel A on a reduced preset A, end to end on a 2-core CPU.
 # Generates the videos (cached in ${paths.data_dir}), trains the classifier baseline, meta-trains
-# MAML (head-only inner loop) from the classifier's weights, evaluates both on same-task and unseen-task pairs and prints
-# the table beside the paper's numbers. Results stay in the run folder (not docs/).
+# MAML (head-only inner loop) from the classifier's weights, evaluates both on same-task and
+# unseen-task pairs and prints the table beside the paper's numbers. Results stay in the run folder (not docs/).
 defaults:
   - override /data: reacher
 
@@ -12,6 +12,8 @@ data:
   videos_per_task: 20
   dataset_overrides:
     unseen_videos_per_task: 10
+  # the protocol's 3 repeats, on at most 20 ordered pairs per task (the paper: 100)
+  max_pairs_per_task: 20
 
 suite:
   name: demo

@@ -27,7 +27,7 @@ from omegaconf import DictConfig, OmegaConf
 from lfo import decoding as temporal
 from lfo.metrics import ProtocolAggregator, pair_metrics
 from lfo.models.checkpoints import init_from_checkpoint
-from lfo.models.components.registry import build_net
+from lfo.models.components.registry import build_net, with_n_way_from
 
 
 def nearest_snippet_labels(
@@ -97,11 +97,8 @@ class ClassifierLocalizer(L.LightningModule):
     def setup(self, stage: str) -> None:
         if self.net is not None:
             return
-        n_classes = getattr(self.trainer.datamodule, "n_train_classes", None) if self.trainer.datamodule else None
-        if n_classes is None:
-            raise ValueError("model.net.n_way is null and the datamodule has no n_train_classes: set model.net.n_way")
         # stored in hparams so that load_from_checkpoint rebuilds the same head
-        self.hparams.net = {**self.hparams.net, "n_way": int(n_classes)}
+        self.hparams.net = with_n_way_from(self.hparams.net, self.trainer.datamodule, "n_train_classes")
         self._build_net(self.hparams.net)
 
     def configure_optimizers(self):

@@ -40,7 +40,7 @@ from lfo.meta import REPTILE_INNER_OPTIMIZERS, maml_adapt, masked_cross_entropy,
 from lfo.metrics import ProtocolAggregator, pair_metrics
 from lfo.models.checkpoints import init_from_checkpoint
 from lfo.models.classifier_module import to_primitive
-from lfo.models.components.registry import build_net
+from lfo.models.components.registry import build_net, with_n_way_from
 
 ALGORITHMS = ("maml", "reptile")
 INNER_PARAMS = ("all", "head")
@@ -139,11 +139,8 @@ class MetaLocalizer(L.LightningModule):
     def setup(self, stage: str) -> None:
         if self.net is not None:
             return
-        n_way = getattr(self.trainer.datamodule, "n_way", None) if self.trainer.datamodule else None
-        if n_way is None:
-            raise ValueError("model.net.n_way is null and the datamodule has no n_way: set model.net.n_way")
         # stored in hparams so that load_from_checkpoint rebuilds the same head
-        self.hparams.net = {**self.hparams.net, "n_way": int(n_way)}
+        self.hparams.net = with_n_way_from(self.hparams.net, self.trainer.datamodule, "n_way")
         self._build_net(self.hparams.net)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:

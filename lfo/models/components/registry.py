@@ -27,3 +27,15 @@ def build_net(spec: Mapping[str, Any]) -> nn.Module:
         return NETS[name](**spec)
     except TypeError as error:  # an unknown or missing key of the spec
         raise ValueError(f"model.net: bad keys for {name!r} ({error})") from error
+
+
+def with_n_way_from(spec: Mapping[str, Any], datamodule, attribute: str) -> dict:
+    """``spec`` with a null ``n_way`` filled from ``datamodule.<attribute>`` (known after its
+    setup), so a head can be sized by the data. Raises when neither says how many classes."""
+    spec = dict(spec)
+    if spec.get("n_way") is None:
+        n_way = getattr(datamodule, attribute, None) if datamodule is not None else None
+        if n_way is None:
+            raise ValueError(f"model.net.n_way is null and the datamodule has no {attribute}: set model.net.n_way")
+        spec["n_way"] = int(n_way)
+    return spec
