@@ -40,6 +40,8 @@ ppo_evaluation:
     bc_batch_size: 64
     device: cpu
     torch_threads: 1
+    # SB3's rich progress bar over the PPO steps
+    progress_bar: true
     seed: ${seed}
 
 # the reward model trains for a fixed number of steps and logs no val/miou: keep the last weights

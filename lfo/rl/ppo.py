@@ -75,6 +75,8 @@ class PPOSettings:
     # CPU threads for torch while PPO runs (restored after): with tiny nets and batches, more
     # threads mostly wait on each other (1 was ~18x faster than 2 for g on a busy 2-core machine)
     torch_threads: int = 1
+    # SB3's rich progress bar over the PPO steps
+    progress_bar: bool = True
     seed: int = 0
 
     @classmethod
@@ -367,7 +369,7 @@ def _train_ppo(settings, make_env, reward, output_dir, bc_pairs, evaluate) -> PP
                        settings.bc_batch_size, settings.seed)
     progress = TrainingProgress(make_env, settings.curve_every, settings.curve_episodes, settings.seed)
     start = time.perf_counter()
-    model.learn(total_timesteps=settings.total_timesteps, callback=progress)
+    model.learn(total_timesteps=settings.total_timesteps, callback=progress, progress_bar=settings.progress_bar)
     wall_s = time.perf_counter() - start
     run = PPORun(model, observation_normalizer(venv), progress.curve, wall_s, model.num_timesteps / wall_s)
     venv.close()
