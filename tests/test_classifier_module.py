@@ -221,3 +221,16 @@ def test_cnn3d_scales_uint8_frames_like_unit_floats():
     net = Cnn3d(n_way=2)
     frames = torch.randint(0, 256, (3, 3, 16, 64, 64), dtype=torch.uint8)
     assert torch.allclose(net(frames), net(frames.float() / 255.0), atol=1e-6)
+
+
+def test_group_norm_makes_a_snippets_features_independent_of_its_batch():
+    from lfo.models.components.cnn3d import Cnn3d
+
+    torch.manual_seed(0)
+    x = torch.rand(4, 3, 16, 64, 64)
+    group, batch = Cnn3d(n_way=2, norm="group"), Cnn3d(n_way=2, norm="batch")
+    assert torch.allclose(group.features(x)[:1], group.features(x[:1]), atol=1e-5)
+    # the original's batch statistics couple the snippets of a batch
+    assert not torch.allclose(batch.features(x[:2])[:1], batch.features(x[:1]), atol=1e-5)
+    with pytest.raises(ValueError, match="model.net.norm"):
+        Cnn3d(n_way=2, norm="layer")

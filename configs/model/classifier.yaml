@@ -6,6 +6,8 @@ model:
   _target_: lfo.models.classifier_module.ClassifierLocalizer
   net:
     name: cnn3d
+    # batch (the original: each video normalised by its own snippets) | running | group | instance
+    norm: batch
     # null: the number of meta-train classes, read from the datamodule (n_train_classes)
     n_way: null
   lr: 1.0e-4

@@ -7,6 +7,8 @@
 _target_: lfo.models.meta_localizer_module.MetaLocalizer
 net:
   name: cnn3d
+  # batch (the original: each video normalised by its own snippets) | running | group | instance
+  norm: batch
   # null: goals per task, read from the datamodule (n_way) at setup and stored in the checkpoint
   n_way: null
 algorithm: maml
