@@ -205,3 +205,33 @@ def test_snippet_dataset_global_labels():
     assert batch["x"].shape == (5, 3, 16, 8, 8) and batch["y"].dtype == torch.long
     with pytest.raises(ValueError, match="not among the classes"):
         SnippetDataset(videos, classes=[0, 1])
+
+
+def test_dihedral_gives_the_eight_symmetries_and_keeps_labels():
+    from lfo.data.episodes import dihedral
+
+    image = torch.arange(9).reshape(1, 3, 3)
+    variants = {tuple(dihedral(image, k).flatten().tolist()) for k in range(8)}
+    assert len(variants) == 8  # all distinct
+    assert torch.equal(dihedral(image, 0), image)
+    assert torch.equal(dihedral(dihedral(image, 1), 3), image)
+
+
+def test_augmented_episodes_change_pixels_not_labels():
+    from lfo.data.episodes import EpisodeDataset, SnippetVideo
+
+    rng = np.random.default_rng(0)
+    videos = [
+        SnippetVideo.from_frames(rng.integers(0, 255, (40, 8, 8, 3), dtype=np.uint8), np.repeat([3, 5], 20), task_id=0)
+        for _ in range(3)
+    ]
+    plain = EpisodeDataset(videos, episodes_per_epoch=8, seed=1)
+    augmented = EpisodeDataset(videos, episodes_per_epoch=8, seed=1, augment=True)
+    changed = 0
+    for i in range(8):
+        a, b = plain[i], augmented[i]
+        assert torch.equal(a["support_y"], b["support_y"]) and torch.equal(a["query_y"], b["query_y"])
+        assert sorted(a["query_x"].flatten().tolist()) == sorted(b["query_x"].flatten().tolist())
+        changed += not torch.equal(a["query_x"], b["query_x"])
+    assert changed >= 5
+    assert torch.equal(augmented[2]["support_x"], augmented[2]["support_x"])  # deterministic

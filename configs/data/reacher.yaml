@@ -31,3 +31,6 @@ val_max_pairs_per_task: 20
 num_workers: 0
 # any key of a reacher_videos preset (e.g. {n_tasks: 10, extra_test_videos_per_task: 4})
 dataset_overrides: {}
+# training only: random rotations/mirrors of the top-down view (labels unchanged), against
+# memorising target layouts (docs/diagnosis_localization.md)
+augment: false

@@ -71,6 +71,15 @@ def to_unit_float(x: torch.Tensor) -> torch.Tensor:
     return x.float()
 
 
+def dihedral(x: torch.Tensor, k: int) -> torch.Tensor:
+    """One of the 8 symmetries of the square image plane (the last two dims): ``k % 4`` quarter
+    turns, mirrored when ``k >= 4``. For the top-down reacher view they keep every label (which
+    target is being reached) while changing the layout, against memorising layouts
+    (docs/diagnosis_localization.md)."""
+    x = torch.rot90(x, k % 4, dims=(-2, -1))
+    return x.flip(-1) if k >= 4 else x
+
+
 class LabelledSequence(Protocol):
     """What episodes are built from: a time-ordered sequence of items with a global label each."""
 
@@ -195,6 +204,7 @@ class EpisodeDataset(Dataset):
         episodes_per_epoch: int,
         seed: int = 0,
         task_classes: Mapping[int, Sequence[int]] | None = None,
+        augment: bool = False,
     ):
         if episodes_per_epoch < 1:
             raise ValueError(f"episodes_per_epoch must be >= 1, got {episodes_per_epoch}")
@@ -206,6 +216,8 @@ class EpisodeDataset(Dataset):
         self.tasks = list(self.videos_of_task)
         self.episodes_per_epoch = int(episodes_per_epoch)
         self.seed = int(seed)
+        # image sequences only: a random symmetry of the image plane per video
+        self.augment = bool(augment)
 
     def __len__(self) -> int:
         return self.episodes_per_epoch
@@ -215,7 +227,11 @@ class EpisodeDataset(Dataset):
         task = self.tasks[rng.integers(len(self.tasks))]
         demo, target = rng.choice(self.videos_of_task[task], size=2, replace=False)
         class_order = rng.permutation(np.asarray(self.task_classes[task]))
-        return make_episode(self.sequences[demo], self.sequences[target], class_order.tolist(), 0, demo, target)
+        episode = make_episode(self.sequences[demo], self.sequences[target], class_order.tolist(), 0, demo, target)
+        if self.augment:
+            for side in ("support_x", "query_x"):
+                episode[side] = dihedral(episode[side], int(rng.integers(8)))
+        return episode
 
 
 class EpochSampler(DistributedSampler):
@@ -339,8 +355,11 @@ class SnippetDataset(Dataset):
     """Every item of the given sequences, labelled by its global class re-indexed ``0..C-1`` in
     the order of ``classes``."""
 
-    def __init__(self, sequences: Sequence[LabelledSequence], classes: Sequence[int]):
+    def __init__(self, sequences: Sequence[LabelledSequence], classes: Sequence[int], augment: bool = False):
         self.sequences = list(sequences)
+        # image snippets only: a random symmetry of the image plane per snippet (torch's RNG,
+        # seeded per DataLoader worker)
+        self.augment = bool(augment)
         self.classes = [int(c) for c in classes]
         lengths = [len(s.labels) for s in self.sequences]
         self.owner = np.repeat(np.arange(len(self.sequences)), lengths)
@@ -356,7 +375,10 @@ class SnippetDataset(Dataset):
 
     def __getitem__(self, index: int) -> tuple[torch.Tensor, int]:
         seq = self.sequences[self.owner[index]]
-        return seq.items(self.position[index])[0], int(self.targets[index])
+        item = seq.items(self.position[index])[0]
+        if self.augment:
+            item = dihedral(item, int(torch.randint(8, ())))
+        return item, int(self.targets[index])
 
 
 def collate_snippets(items: list[tuple[torch.Tensor, int]], as_float: bool = True) -> dict:

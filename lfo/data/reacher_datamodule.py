@@ -133,6 +133,7 @@ class ReacherDataModule(L.LightningDataModule):
         val_videos_per_task: int = 4,
         num_workers: int = 0,
         dataset_overrides: dict | None = None,
+        augment: bool = False,
     ):
         super().__init__()
         # plain containers: datamodule hparams go into checkpoints, loaded with weights_only=True
@@ -302,13 +303,15 @@ class ReacherDataModule(L.LightningDataModule):
     def train_dataloader(self) -> DataLoader:
         hp = self.hparams
         if hp.train_sampling == "snippets":
-            dataset = SnippetDataset(self.train_videos, self.train_classes)
+            dataset = SnippetDataset(self.train_videos, self.train_classes, augment=hp.augment)
             generator = torch.Generator().manual_seed(hp.seed)
             return self._loader(
                 dataset, batch_size=hp.snippet_batch_size, shuffle=True, drop_last=len(dataset) >= hp.snippet_batch_size,
                 generator=generator, collate_fn=partial(collate_snippets, as_float=False),
             )
-        dataset = EpisodeDataset(self.train_videos, hp.episodes_per_epoch, hp.seed, self.train_task_classes)
+        dataset = EpisodeDataset(
+            self.train_videos, hp.episodes_per_epoch, hp.seed, self.train_task_classes, augment=hp.augment
+        )
         sampler = EpochSampler(len(dataset), start=self._episodes_done_this_epoch())
         return self._loader(dataset, batch_size=hp.meta_batch_size, sampler=sampler, collate_fn=partial(collate_episodes, as_float=False))
 
