@@ -24,11 +24,16 @@ def _finish_wandb(loggers) -> None:
             logger.experiment.finish()
 
 
-def train(cfg: DictConfig) -> dict[str, float]:
+def _start_run(cfg: DictConfig) -> None:
+    """Print and save the resolved config, then seed everything (workers included)."""
     if cfg.get("print_config", True):
         print(OmegaConf.to_yaml(cfg, resolve=True))
     runs.save_resolved_config(cfg, cfg.paths.output_dir)
     L.seed_everything(cfg.seed, workers=True)
+
+
+def train(cfg: DictConfig) -> dict[str, float]:
+    _start_run(cfg)
 
     datamodule: L.LightningDataModule = hydra.utils.instantiate(cfg.data)
     model: L.LightningModule = hydra.utils.instantiate(cfg.model)
@@ -61,10 +66,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
 
 
 def evaluate(cfg: DictConfig) -> dict[str, float]:
-    if cfg.get("print_config", True):
-        print(OmegaConf.to_yaml(cfg, resolve=True))
-    runs.save_resolved_config(cfg, cfg.paths.output_dir)
-    L.seed_everything(cfg.seed, workers=True)
+    _start_run(cfg)
 
     datamodule: L.LightningDataModule = hydra.utils.instantiate(cfg.data)
     model = runs.load_module(cfg.ckpt_path)
