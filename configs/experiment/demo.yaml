@@ -8,6 +8,8 @@ defaults:
 
 task_name: demo
 data:
+  # beyond the paper: random rotations/mirrors of the training videos (docs/results.md)
+  augment: true
   preset: a
   videos_per_task: 20
   dataset_overrides:

@@ -8,6 +8,8 @@ defaults:
 
 task_name: table1_a
 data:
+  # beyond the paper: random rotations/mirrors of the training videos (docs/results.md)
+  augment: true
   preset: a
 
 suite:

@@ -8,6 +8,8 @@ defaults:
 
 task_name: table1_b
 data:
+  # beyond the paper: random rotations/mirrors of the training videos (docs/results.md)
+  augment: true
   preset: b
 
 suite:

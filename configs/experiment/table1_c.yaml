@@ -1,13 +1,16 @@
 # @package _global_
-# Table I, panel C (REFERENCE §1): reacher, 2-step tasks over 36 colours; 36 unseen colours, a bad
-# (under-damped) reaching policy and a three-joint arm. Runs the classifier column, then the meta-learning column initialised from the
-# classifier's weights (head excluded), as the original did.
+# Table I, panel C (REFERENCE §1): reacher, 2-step tasks over 36 colours; 36 unseen colours, a
+# bad (under-damped) reaching policy and a three-joint arm. Runs the classifier column, then the
+# meta-learning column initialised from the classifier's weights (head excluded), as the
+# original did.
 #   python train.py experiment=table1_c
 defaults:
   - override /data: reacher
 
 task_name: table1_c
 data:
+  # beyond the paper: random rotations/mirrors of the training videos (docs/results.md)
+  augment: true
   preset: c
 
 suite:
