@@ -55,3 +55,28 @@ def init_from_checkpoint(net: nn.Module, path: str | Path, exclude: Sequence[str
         path, len(report.loaded), report.missing or "none", report.unexpected or "none",
     )
     return report
+
+
+class NetFromSpec:
+    """For LightningModules whose ``hparams.net`` is a primitive net spec: builds ``self.net``
+    (then ``init_from`` weights, head excluded), at construction when ``n_way`` is given, else at
+    ``setup`` from the datamodule attribute named by ``n_way_attribute``."""
+
+    n_way_attribute: str = "n_way"
+
+    def _build_net(self, spec: dict) -> None:
+        from lfo.models.components.registry import build_net
+
+        self.net = build_net(spec)
+        if self.hparams.init_from:
+            # weights only, head excluded: the shared loader reports missing/unexpected keys
+            init_from_checkpoint(self.net, self.hparams.init_from)
+
+    def setup(self, stage: str) -> None:
+        if self.net is not None:
+            return
+        from lfo.models.components.registry import with_n_way_from
+
+        # stored in hparams so that load_from_checkpoint rebuilds the same head
+        self.hparams.net = with_n_way_from(self.hparams.net, self.trainer.datamodule, self.n_way_attribute)
+        self._build_net(self.hparams.net)

@@ -26,8 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from lfo import decoding as temporal
 from lfo.metrics import ProtocolAggregator, pair_metrics
-from lfo.models.checkpoints import init_from_checkpoint
-from lfo.models.components.registry import build_net, with_n_way_from
+from lfo.models.checkpoints import NetFromSpec
 
 
 def nearest_snippet_labels(
@@ -56,7 +55,7 @@ def to_primitive(value: Any) -> Any:
     return value
 
 
-class ClassifierLocalizer(L.LightningModule):
+class ClassifierLocalizer(NetFromSpec, L.LightningModule):
     """Args:
         net: ``build_net`` spec; ``n_way: null`` = the datamodule's ``n_train_classes``.
         lr: Adam learning rate (the original: 1e-4).
@@ -65,6 +64,9 @@ class ClassifierLocalizer(L.LightningModule):
         init_from: a checkpoint to take the weights from (head excluded), not the training state.
         decoding, switch_penalty, median_window: the temporal decoding of the smoothed metrics.
     """
+
+    # the datamodule's count that sizes the head when model.net.n_way is null
+    n_way_attribute = "n_train_classes"
 
     def __init__(
         self,
@@ -88,18 +90,6 @@ class ClassifierLocalizer(L.LightningModule):
             self._build_net(net)
         self._aggregators: dict[str, ProtocolAggregator] = {}
         self._feature_cache: dict[tuple[int, int], torch.Tensor] = {}
-
-    def _build_net(self, spec: dict) -> None:
-        self.net = build_net(spec)
-        if self.hparams.init_from:
-            init_from_checkpoint(self.net, self.hparams.init_from)
-
-    def setup(self, stage: str) -> None:
-        if self.net is not None:
-            return
-        # stored in hparams so that load_from_checkpoint rebuilds the same head
-        self.hparams.net = with_n_way_from(self.hparams.net, self.trainer.datamodule, "n_train_classes")
-        self._build_net(self.hparams.net)
 
     def configure_optimizers(self):
         return torch.optim.Adam(self.net.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)

@@ -38,9 +38,8 @@ from torch import nn
 from lfo import decoding as temporal
 from lfo.meta import REPTILE_INNER_OPTIMIZERS, maml_adapt, masked_cross_entropy, reptile_adapt, reptile_meta_loss
 from lfo.metrics import ProtocolAggregator, pair_metrics
-from lfo.models.checkpoints import init_from_checkpoint
+from lfo.models.checkpoints import NetFromSpec
 from lfo.models.classifier_module import to_primitive
-from lfo.models.components.registry import build_net, with_n_way_from
 
 ALGORITHMS = ("maml", "reptile")
 INNER_PARAMS = ("all", "head")
@@ -69,7 +68,7 @@ def _autograd_ready(t: torch.Tensor) -> torch.Tensor:
         return t.clone()
 
 
-class MetaLocalizer(L.LightningModule):
+class MetaLocalizer(NetFromSpec, L.LightningModule):
     """Args:
         net: `build_net` spec; `n_way: null` = the datamodule's `n_way` (goals per task).
         algorithm: "maml" | "reptile".
@@ -85,6 +84,9 @@ class MetaLocalizer(L.LightningModule):
         init_from: a checkpoint whose weights start meta-training (head excluded).
         decoding, switch_penalty, median_window: the temporal decoding of the smoothed metrics.
     """
+
+    # the datamodule's count that sizes the head when model.net.n_way is null
+    n_way_attribute = "n_way"
 
     def __init__(
         self,
@@ -129,19 +131,6 @@ class MetaLocalizer(L.LightningModule):
         self._none_counts: dict[str, np.ndarray] = {}
         # per test set: (query probabilities, query labels) of every pair, for the threshold sweep
         self.test_predictions: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
-
-    def _build_net(self, spec: dict) -> None:
-        self.net = build_net(spec)
-        if self.hparams.init_from:
-            # weights only, head excluded: the shared loader reports missing/unexpected keys
-            init_from_checkpoint(self.net, self.hparams.init_from)
-
-    def setup(self, stage: str) -> None:
-        if self.net is not None:
-            return
-        # stored in hparams so that load_from_checkpoint rebuilds the same head
-        self.hparams.net = with_n_way_from(self.hparams.net, self.trainer.datamodule, "n_way")
-        self._build_net(self.hparams.net)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         # the weights are in this checkpoint: loading it must not need the init_from file again
