@@ -5,6 +5,15 @@ columns as lists of overrides. ``python train.py experiment=table1_a`` then runs
 the very same ``lfo.training.train`` (one sub-folder each, in order, so a later column may start
 from an earlier one's checkpoint: ``{classifier}`` in an override is that column's output folder),
 and writes ``results/<name>.json`` plus a markdown table into ``docs/results.md``.
+
+Kinds: ``table1`` (a localization panel: classifier and meta-learning columns) and ``table2`` (reward
+sources x subtasks: a localizer is trained first, then one reward-learning column per clip source,
+each ending in PPO through the ``PPOEvaluation`` callback).
+
+``suite.resume=true`` skips a column whose folder already holds its ``metrics.json`` (written last,
+so a finished column) and reads its metrics back: an interrupted experiment continues where it stopped.
+``suite.only=[a,b]`` runs just those columns (the others are read back when finished), so that
+independent columns can run in parallel processes on the same output folder.
 """
 
 from __future__ import annotations
@@ -28,21 +37,56 @@ def _command_line() -> str:
     return "python train.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
 
-def run_columns(cfg: DictConfig) -> dict[str, dict[str, float]]:
+def column_configs(cfg: DictConfig, base_overrides: list[str]) -> dict[str, tuple[Path, DictConfig]]:
+    """Each column's output folder and composed config: the command line's overrides, then the
+    column's own (``{column}`` filled with that column's folder), then its ``paths.output_dir``."""
     suite = cfg.suite
     out = Path(cfg.paths.output_dir)
-    base = [o for o in HydraConfig.get().overrides.task if not o.startswith("paths.output_dir=")]
+    base = [o for o in base_overrides if not o.startswith("paths.output_dir=")]
     column_dirs = {name: out / name for name in suite.columns}
-    results = {}
+    configs = {}
     for name, overrides in suite.columns.items():
         filled = [str(o).format(**{k: str(v) for k, v in column_dirs.items()}) for o in overrides]
-        column_cfg = compose(
+        configs[name] = column_dirs[name], compose(
             config_name="train",
             overrides=base + filled + [f"paths.output_dir={column_dirs[name]}", "~suite"],
         )
-        print(f"\n=== {suite.name}: column '{name}' -> {column_dirs[name]} ===")
+    return configs
+
+
+COLUMN_RECORD = "suite_column.json"
+
+
+def _read_column(column_dir: Path) -> tuple[dict[str, float], float | None]:
+    metrics = runs.scalar_metrics(json.loads((column_dir / "metrics.json").read_text()))
+    record = column_dir / COLUMN_RECORD
+    return metrics, json.loads(record.read_text()).get("wall_s") if record.is_file() else None
+
+
+def run_columns(cfg: DictConfig) -> tuple[dict[str, dict[str, float]], dict[str, float | None]]:
+    """Train the columns in order; returns their metrics and wall times (None: unknown/not run)."""
+    suite = cfg.suite
+    only = list(suite.get("only") or suite.columns)
+    unknown = sorted(set(only) - set(suite.columns))
+    if unknown:
+        raise ValueError(f"suite.only: no column(s) {unknown} in experiment {suite.name}; it has {list(suite.columns)}")
+    results, walls = {}, {}
+    for name, (column_dir, column_cfg) in column_configs(cfg, list(HydraConfig.get().overrides.task)).items():
+        finished = column_dir / "metrics.json"
+        if name not in only or (suite.get("resume") and finished.is_file()):
+            # run earlier or elsewhere (another process or machine, same output folder): read it back
+            if finished.is_file():
+                print(f"\n=== {suite.name}: column '{name}' already finished, reading {finished} ===")
+                results[name], walls[name] = _read_column(column_dir)
+            else:
+                results[name], walls[name] = {}, None
+            continue
+        print(f"\n=== {suite.name}: column '{name}' -> {column_dir} ===")
+        started = time.time()
         results[name] = train(column_cfg)
-    return results
+        walls[name] = time.time() - started
+        runs.atomic_write_text(column_dir / COLUMN_RECORD, json.dumps({"wall_s": walls[name]}) + "\n")
+    return results, walls
 
 
 def table1_rows(panel: str, results: dict[str, dict[str, float]]) -> dict[str, dict[str, float | None]]:
@@ -56,6 +100,48 @@ def table1_rows(panel: str, results: dict[str, dict[str, float]]) -> dict[str, d
             "smoothed": meta.get(f"test/miou_smoothed_{row}"),
         }
     return rows
+
+
+def table2_body(suite: DictConfig, results: dict[str, dict[str, float]]) -> dict:
+    """``{source: {"subtask_0": success, "subtask_1": success, "steps": PPO steps}, "whole_task": ...}``.
+
+    Each reward source is read from the column ``suite.sources[source]`` names, under the metric
+    prefix ``ppo/`` (or ``ppo_gt/`` for ``gt_reward``, trained beside a learned reward's PPO)."""
+    body: dict = {}
+    for source, spec in suite.sources.items():
+        metrics = results.get(spec.column, {})
+        row = {f"subtask_{k}": metrics.get(f"{spec.prefix}/success_rate_subtask_{k}") for k in range(suite.n_subtasks)}
+        row["steps"] = int(suite.ppo_steps)
+        body[source] = row
+    whole = results.get(suite.whole_task_column, {})
+    body["whole_task"] = whole.get("ppo/whole_task_success")
+    return body
+
+
+def table2_markdown(name: str, body: dict, record: dict, extra: dict[str, float | None]) -> str:
+    lines = [
+        f"### {name}",
+        "",
+        f"Command: `{record['command']}`; seeds {record['seeds']}; wall time {record['wall_s']:.0f} s; "
+        f"machine: {record['machine']}.",
+        "",
+        "PPO success rate over the evaluation episodes, per subtask (the demo's order; the paper: orange / green).",
+        "",
+        "| reward source | subtask 0 (ours) | subtask 1 (ours) | subtask 0 (paper) | subtask 1 (paper) | PPO steps per policy |",
+        "|---|---|---|---|---|---|",
+    ]
+    for source, (p0, p1) in paper.TABLE2.items():
+        row = body.get(source, {})
+        lines.append(f"| {source} | {_fmt(row.get('subtask_0'))} | {_fmt(row.get('subtask_1'))} | {p0:.4f} | {p1:.4f} | "
+                     f"{row.get('steps', '–')} |")
+    lines += ["", f"Whole two-step task, chained subtask policies: **{_fmt(body.get('whole_task'))}** (not in the paper)."]
+    walls = record.get("column_wall_s") or {}
+    if walls:
+        lines += ["", "Wall time per column: " + ", ".join(
+            f"{name} {'–' if wall is None else f'{wall:.0f} s'}" for name, wall in walls.items()) + "."]
+    if extra:
+        lines += [""] + [f"- {key}: {_fmt(value)}" for key, value in extra.items()]
+    return "\n".join(lines) + "\n"
 
 
 def _fmt(value) -> str:
@@ -94,18 +180,25 @@ def update_results_doc(doc: Path, name: str, markdown: str) -> None:
 def run_suite(cfg: DictConfig) -> dict:
     suite = cfg.suite
     started = time.time()
-    results = run_columns(cfg)
+    results, walls = run_columns(cfg)
     record = {
         "command": _command_line(),
         "seeds": [int(cfg.seed)],
-        "wall_s": time.time() - started,
+        # the columns' own times (read back for resumed ones), so a resumed run reports the whole cost
+        "wall_s": sum(w for w in walls.values() if w is not None) if walls else time.time() - started,
+        "column_wall_s": walls,
         "machine": suite.get("machine", "2-core CPU"),
     }
     if suite.kind == "table1":
         body = table1_rows(suite.panel, results)
         markdown = table1_markdown(suite.name, suite.panel, body, record)
+    elif suite.kind == "table2":
+        body = table2_body(suite, results)
+        extra = {f"{column}: {key}": results.get(column, {}).get(key) for column, keys in (suite.get("report") or {}).items()
+                 for key in keys}
+        markdown = table2_markdown(suite.name, body, record, extra)
     else:
-        raise ValueError(f"suite.kind: unknown kind '{suite.kind}' (expected: table1)")
+        raise ValueError(f"suite.kind: unknown kind '{suite.kind}' (expected: table1 or table2)")
     payload = {**body, **record}
     results_dir = Path(suite.get("results_dir") or Path(cfg.paths.root_dir) / "results")
     runs.atomic_write_text(results_dir / f"{suite.name}.json", json.dumps(payload, indent=2) + "\n")

@@ -20,6 +20,10 @@ data:
 suite:
   name: demo
   kind: table1
+  # true: columns whose folder holds a metrics.json are read back, not retrained
+  resume: false
+  # run only these columns (null: all); the others are read back when finished
+  only: null
   panel: a
   results_dir: ${paths.output_dir}
   columns:

@@ -15,6 +15,10 @@ data:
 suite:
   name: table1_a
   kind: table1
+  # true: columns whose folder holds a metrics.json are read back, not retrained
+  resume: false
+  # run only these columns (null: all); the others are read back when finished
+  only: null
   panel: a
   results_doc: ${paths.root_dir}/docs/results.md
   columns:

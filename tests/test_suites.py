@@ -1,0 +1,93 @@
+"""Experiments made of several runs (lfo/suites.py): column configs, resume, the Table II record."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from lfo import paper
+from lfo.suites import column_configs, table2_body, table2_markdown
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _columns(overrides, output_dir):
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        cfg = compose(config_name="train", overrides=overrides + [f"paths.output_dir={output_dir}"])
+        return cfg, column_configs(cfg, overrides)
+
+
+def test_table2_columns_compose_with_the_suite_budgets(tmp_path):
+    cfg, columns = _columns(["experiment=table2", "suite.ppo_steps=1234", "seed=3"], tmp_path)
+    assert list(columns) == ["localizer_classifier", "localizer", "gt_segmentation", "localizer_clips",
+                             "single_demo", "unsegmented"]
+    for name, (folder, column) in columns.items():
+        assert folder == tmp_path / name and column.paths.output_dir == str(folder)
+        assert "suite" not in column or column.suite is None
+        assert column.seed == 3  # the command line reaches every column
+    assert columns["localizer"][1].model.init_from == str(tmp_path / "localizer_classifier/checkpoints/last.ckpt")
+    assert columns["localizer"][1].model.first_order is True
+    clips = columns["localizer_clips"][1]
+    assert clips.data.clip_source == "localizer"
+    assert clips.data.localizer_ckpt == str(tmp_path / "localizer/checkpoints/last.ckpt")
+    for name in ("gt_segmentation", "localizer_clips", "single_demo", "unsegmented"):
+        column = columns[name][1]
+        assert column.model._target_.endswith("RewardPairwiseModule")
+        assert column.data._target_.endswith("RewardClipDataModule")
+        assert column.callbacks.ppo_evaluation.ppo.total_timesteps == 1234
+        assert column.callbacks.ppo_evaluation.ppo.normalize_reward is cfg.suite.ppo_normalize_reward
+    assert columns["gt_segmentation"][1].callbacks.ppo_evaluation.gt_reward is True
+    assert columns["localizer_clips"][1].callbacks.ppo_evaluation.chain_trials == 300
+    # every reward source of the record names a column that exists
+    assert set(cfg.suite.sources) == set(paper.TABLE2)
+    assert {spec.column for spec in cfg.suite.sources.values()} <= set(columns)
+
+
+def test_table2_body_reads_each_source_from_its_column_and_prefix(tmp_path):
+    cfg, _ = _columns(["experiment=table2", "suite.ppo_steps=500"], tmp_path)
+    results = {
+        "gt_segmentation": {"ppo/success_rate_subtask_0": 0.5, "ppo/success_rate_subtask_1": 0.6,
+                            "ppo_gt/success_rate_subtask_0": 0.9, "ppo_gt/success_rate_subtask_1": 1.0},
+        "localizer_clips": {"ppo/success_rate_subtask_0": 0.7, "ppo/success_rate_subtask_1": 0.8,
+                            "ppo/whole_task_success": 0.55},
+        "single_demo": {"ppo/success_rate_subtask_0": 0.1},
+    }
+    body = table2_body(cfg.suite, results)
+    assert body["gt_reward"] == {"subtask_0": 0.9, "subtask_1": 1.0, "steps": 500}
+    assert body["gt_segmentation"] == {"subtask_0": 0.5, "subtask_1": 0.6, "steps": 500}
+    assert body["localizer"]["subtask_1"] == 0.8 and body["whole_task"] == 0.55
+    assert body["single_demo"] == {"subtask_0": 0.1, "subtask_1": None, "steps": 500}
+    assert body["unsegmented"]["subtask_0"] is None
+    record = {"command": "python train.py experiment=table2", "seeds": [0], "wall_s": 12.0, "machine": "2-core CPU"}
+    markdown = table2_markdown("table2", body, record, {"localizer: test/miou_same_task": 0.4})
+    assert "| localizer | 0.7000 | 0.8000 | 0.8533 | 0.6800 | 500 |" in markdown
+    assert "| unsegmented | – | – |" in markdown
+    assert "**0.5500**" in markdown and "test/miou_same_task: 0.4000" in markdown
+
+
+def test_resume_reads_finished_columns_instead_of_training(tmp_path):
+    """`suite.resume=true`: columns with a metrics.json are read back, not retrained (a finished
+    column would take minutes; this run takes seconds and still writes the table)."""
+    out = tmp_path / "demo"
+    for column, value in (("classifier", 0.25), ("meta_learning", 0.5)):
+        (out / column).mkdir(parents=True)
+        metrics = {"test/miou_same_task": value, "test/miou_unseen_task": value / 2,
+                   "test/miou_same_task_std": 0.01, "test/miou_smoothed_same_task": value + 0.1}
+        (out / column / "metrics.json").write_text(json.dumps(metrics))
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), "experiment=demo", "suite.resume=true",
+         f"paths.output_dir={out}", f"paths.data_dir={tmp_path}/no_data", "hydra.run.dir=" + str(tmp_path / "h")],
+        cwd=tmp_path, capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "already finished" in proc.stdout
+    record = json.loads((out / "demo.json").read_text())
+    assert record["same_task"] == {"classifier": 0.25, "meta_learning": 0.5, "meta_learning_std": 0.01,
+                                   "smoothed": pytest.approx(0.6)}
+    assert record["unseen_task"]["meta_learning"] == 0.25
+    assert not (tmp_path / "no_data").exists()  # nothing was generated or trained
