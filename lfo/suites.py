@@ -130,9 +130,9 @@ def table2_markdown(name: str, body: dict, record: dict, extra: dict[str, float 
         "| reward source | subtask 0 (ours) | subtask 1 (ours) | subtask 0 (paper) | subtask 1 (paper) | PPO steps per policy |",
         "|---|---|---|---|---|---|",
     ]
-    for source, (p0, p1) in paper.TABLE2.items():
-        row = body.get(source, {})
-        lines.append(f"| {source} | {_fmt(row.get('subtask_0'))} | {_fmt(row.get('subtask_1'))} | {p0:.4f} | {p1:.4f} | "
+    for source, row in ((s, r) for s, r in body.items() if s != "whole_task"):
+        p0, p1 = (f"{v:.4f}" for v in paper.TABLE2[source]) if source in paper.TABLE2 else ("–", "–")
+        lines.append(f"| {source} | {_fmt(row.get('subtask_0'))} | {_fmt(row.get('subtask_1'))} | {p0} | {p1} | "
                      f"{row.get('steps', '–')} |")
     lines += ["", f"Whole two-step task, chained subtask policies: **{_fmt(body.get('whole_task'))}** (not in the paper)."]
     walls = record.get("column_wall_s") or {}

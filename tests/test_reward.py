@@ -295,3 +295,22 @@ def test_end_of_training_writes_the_cumulative_reward_figure(tmp_path):
     trainer.fit(RewardPairwiseModule(n_subtasks=2), datamodule=_datamodule(videos))
     png = tmp_path / "plots" / "reward_cumulative.png"
     assert png.is_file() and png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_inference_embedder_matches_the_network_with_batchnorm_statistics():
+    """The folded, functional embedder of LearnedReward gives g's own embeddings (eval mode)."""
+    torch.manual_seed(0)
+    net = TimeOrderNet()
+    for module in net.modules():
+        if isinstance(module, torch.nn.BatchNorm2d):  # non-trivial running statistics and affine
+            module.running_mean.uniform_(-0.5, 0.5)
+            module.running_var.uniform_(0.5, 2.0)
+            module.weight.data.uniform_(0.5, 1.5)
+            module.bias.data.uniform_(-0.2, 0.2)
+    net.eval()
+    frames = torch.randint(0, 256, (5, 64, 64, 3), dtype=torch.uint8)
+    reward = LearnedReward(net)
+    with torch.no_grad():
+        expected = net.embed(frames.movedim(-1, -3).float() / 255.0)
+    assert torch.allclose(reward.embed_frames(frames), expected, atol=1e-5)
+    assert not torch.allclose(reward.embed_frames(frames), reward.embed_frames(frames.flip(1)))

@@ -25,7 +25,7 @@ def _columns(overrides, output_dir):
 def test_table2_columns_compose_with_the_suite_budgets(tmp_path):
     cfg, columns = _columns(["experiment=table2", "suite.ppo_steps=1234", "seed=3"], tmp_path)
     assert list(columns) == ["localizer_classifier", "localizer", "gt_segmentation", "localizer_clips",
-                             "single_demo", "unsegmented"]
+                             "single_demo", "unsegmented", "gt_segmentation_bc"]
     for name, (folder, column) in columns.items():
         assert folder == tmp_path / name and column.paths.output_dir == str(folder)
         assert "suite" not in column or column.suite is None
@@ -35,7 +35,7 @@ def test_table2_columns_compose_with_the_suite_budgets(tmp_path):
     clips = columns["localizer_clips"][1]
     assert clips.data.clip_source == "localizer"
     assert clips.data.localizer_ckpt == str(tmp_path / "localizer/checkpoints/last.ckpt")
-    for name in ("gt_segmentation", "localizer_clips", "single_demo", "unsegmented"):
+    for name in ("gt_segmentation", "localizer_clips", "single_demo", "unsegmented", "gt_segmentation_bc"):
         column = columns[name][1]
         assert column.model._target_.endswith("RewardPairwiseModule")
         assert column.data._target_.endswith("RewardClipDataModule")
@@ -43,8 +43,9 @@ def test_table2_columns_compose_with_the_suite_budgets(tmp_path):
         assert column.callbacks.ppo_evaluation.ppo.normalize_reward is cfg.suite.ppo_normalize_reward
     assert columns["gt_segmentation"][1].callbacks.ppo_evaluation.gt_reward is True
     assert columns["localizer_clips"][1].callbacks.ppo_evaluation.chain_trials == 300
+    assert columns["gt_segmentation_bc"][1].callbacks.ppo_evaluation.behavior_cloning is True
     # every reward source of the record names a column that exists
-    assert set(cfg.suite.sources) == set(paper.TABLE2)
+    assert set(paper.TABLE2) <= set(cfg.suite.sources)
     assert {spec.column for spec in cfg.suite.sources.values()} <= set(columns)
 
 
@@ -67,6 +68,7 @@ def test_table2_body_reads_each_source_from_its_column_and_prefix(tmp_path):
     markdown = table2_markdown("table2", body, record, {"localizer: test/miou_same_task": 0.4})
     assert "| localizer | 0.7000 | 0.8000 | 0.8533 | 0.6800 | 500 |" in markdown
     assert "| unsegmented | – | – |" in markdown
+    assert "| gt_segmentation_bc | – | – | – | – | 500 |" in markdown  # beyond the paper: no paper numbers
     assert "**0.5500**" in markdown and "test/miou_same_task: 0.4000" in markdown
 
 

@@ -27,6 +27,8 @@ suite:
     gt_segmentation: {column: gt_segmentation, prefix: ppo}
     single_demo: {column: single_demo, prefix: ppo}
     unsegmented: {column: unsegmented, prefix: ppo}
+    # beyond the paper: the gt-segmentation reward with a behavioural-cloning warm start
+    gt_segmentation_bc: {column: gt_segmentation_bc, prefix: ppo}
   # the paper's method: rewards from localized clips
   whole_task_column: localizer_clips
   # further metrics printed under the table
@@ -89,6 +91,17 @@ suite:
       - data=reward_clips
       - data.clip_source=unsegmented
       - "callbacks=[default,ppo_evaluation]"
+      - trainer.max_steps=1500
+      - callbacks.ppo_evaluation.ppo.total_timesteps=${suite.ppo_steps}
+      - callbacks.ppo_evaluation.ppo.normalize_reward=${suite.ppo_normalize_reward}
+      - callbacks.ppo_evaluation.ppo.curve_every=${suite.ppo_curve_every}
+    gt_segmentation_bc:
+      - model=reward_pairwise
+      - data=reward_clips
+      - data.clip_source=gt
+      - "callbacks=[default,ppo_evaluation]"
+      - callbacks.ppo_evaluation.behavior_cloning=true
+      - callbacks.ppo_evaluation.ppo.bc_epochs=200
       - trainer.max_steps=1500
       - callbacks.ppo_evaluation.ppo.total_timesteps=${suite.ppo_steps}
       - callbacks.ppo_evaluation.ppo.normalize_reward=${suite.ppo_normalize_reward}

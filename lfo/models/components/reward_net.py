@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 EMBED_DIM = 32
@@ -60,6 +61,32 @@ class FrameEmbedder(nn.Module):
         return self.fc(self.convs(x).flatten(1))
 
 
+class InferenceEmbedder(nn.Module):
+    """A frozen :class:`FrameEmbedder` for inference: each BatchNorm (running statistics) folded into
+    its conv, and a functional forward. Same outputs; on one 64x64 frame per call, where module
+    call overhead dominates, it roughly halves the time of g (docs/benchmarks.md). The folded
+    weights are non-persistent buffers, so ``.to(device)`` moves them."""
+
+    def __init__(self, embedder: FrameEmbedder):
+        super().__init__()
+        self.conv_shapes = []
+        for i, (conv, norm, _) in enumerate(embedder.convs):
+            scale = norm.weight / torch.sqrt(norm.running_var + norm.eps)
+            bias = conv.bias if conv.bias is not None else torch.zeros_like(norm.running_mean)
+            self.register_buffer(f"conv{i}_weight", (conv.weight * scale[:, None, None, None]).detach().clone(), persistent=False)
+            self.register_buffer(f"conv{i}_bias", ((bias - norm.running_mean) * scale + norm.bias).detach().clone(), persistent=False)
+            self.conv_shapes.append((conv.stride, conv.padding))
+        for i, linear in enumerate(m for m in embedder.fc if isinstance(m, nn.Linear)):
+            self.register_buffer(f"fc{i}_weight", linear.weight.detach().clone(), persistent=False)
+            self.register_buffer(f"fc{i}_bias", linear.bias.detach().clone(), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for i, (stride, padding) in enumerate(self.conv_shapes):
+            x = F.relu(F.conv2d(x, getattr(self, f"conv{i}_weight"), getattr(self, f"conv{i}_bias"), stride, padding))
+        x = F.relu(F.linear(x.flatten(1), self.fc0_weight, self.fc0_bias))
+        return F.linear(x, self.fc1_weight, self.fc1_bias)
+
+
 class TimeOrderNet(nn.Module):
     """g: two frame embeddings, concatenated (64) -> FC 64->32 ReLU -> FC 32->1 logit."""
 
@@ -96,7 +123,8 @@ class LearnedReward(nn.Module):
     - step by step for vector envs (what the RL wrapper does): ``embed_frames`` the first frames
       once, then ``progress(anchor_embeddings, frames)`` each step and difference it.
 
-    ``scale`` multiplies every reward (a tunable the paper left at 1).
+    ``scale`` multiplies every reward (a tunable the paper left at 1). The reward is a frozen copy:
+    frames are embedded by an :class:`InferenceEmbedder` folded from ``net`` when it is built.
     """
 
     def __init__(self, net: TimeOrderNet, scale: float = 1.0):
@@ -105,6 +133,7 @@ class LearnedReward(nn.Module):
         self.scale = float(scale)
         self.requires_grad_(False)
         self.train(False)
+        self.embedder = InferenceEmbedder(net.embedder)
 
     def train(self, mode: bool = True) -> "LearnedReward":
         # always inference: BatchNorm must use its running statistics, whatever the batch size
@@ -116,7 +145,8 @@ class LearnedReward(nn.Module):
 
     @torch.no_grad()
     def embed_frames(self, frames: np.ndarray | torch.Tensor) -> torch.Tensor:
-        return self.net.embed(frames_to_input(frames, self.device))
+        x = frames_to_input(frames, self.device)
+        return self.embedder(x.reshape(-1, *x.shape[-3:])).reshape(*x.shape[:-3], -1)
 
     @torch.no_grad()
     def progress(self, anchor_embeddings: torch.Tensor, frames: np.ndarray | torch.Tensor) -> torch.Tensor:
