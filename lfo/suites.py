@@ -63,15 +63,22 @@ def _read_column(column_dir: Path) -> tuple[dict[str, float], float | None]:
     return metrics, json.loads(record.read_text()).get("wall_s") if record.is_file() else None
 
 
-def run_columns(cfg: DictConfig) -> tuple[dict[str, dict[str, float]], dict[str, float | None]]:
-    """Train the columns in order; returns their metrics and wall times (None: unknown/not run)."""
+def _saved_config(column_dir: Path) -> DictConfig | None:
+    path = column_dir / "config.yaml"
+    return OmegaConf.load(path) if (column_dir / "metrics.json").is_file() and path.is_file() else None
+
+
+def run_columns(cfg: DictConfig) -> tuple[dict[str, dict[str, float]], dict[str, float | None], dict[str, DictConfig]]:
+    """Train the columns in order; returns their metrics, wall times (None: unknown/not run) and
+    composed configs."""
     suite = cfg.suite
     only = list(suite.get("only") or suite.columns)
     unknown = sorted(set(only) - set(suite.columns))
     if unknown:
         raise ValueError(f"suite.only: no column(s) {unknown} in experiment {suite.name}; it has {list(suite.columns)}")
     results, walls = {}, {}
-    for name, (column_dir, column_cfg) in column_configs(cfg, list(HydraConfig.get().overrides.task)).items():
+    configs = column_configs(cfg, list(HydraConfig.get().overrides.task))
+    for name, (column_dir, column_cfg) in configs.items():
         finished = column_dir / "metrics.json"
         if name not in only or (suite.get("resume") and finished.is_file()):
             # run earlier or elsewhere (another process or machine, same output folder): read it back
@@ -86,7 +93,7 @@ def run_columns(cfg: DictConfig) -> tuple[dict[str, dict[str, float]], dict[str,
         results[name] = train(column_cfg)
         walls[name] = time.time() - started
         runs.atomic_write_text(column_dir / COLUMN_RECORD, json.dumps({"wall_s": walls[name]}) + "\n")
-    return results, walls
+    return results, walls, {name: column_cfg for name, (_, column_cfg) in configs.items()}
 
 
 def table1_rows(panel: str, results: dict[str, dict[str, float]]) -> dict[str, dict[str, float | None]]:
@@ -102,16 +109,23 @@ def table1_rows(panel: str, results: dict[str, dict[str, float]]) -> dict[str, d
     return rows
 
 
-def table2_body(suite: DictConfig, results: dict[str, dict[str, float]]) -> dict:
+def ppo_steps(column_cfg: DictConfig | None) -> int | None:
+    """PPO steps per policy of a column (its PPOEvaluation callback's budget)."""
+    callback = (column_cfg.get("callbacks") or {}).get("ppo_evaluation") if column_cfg is not None else None
+    return int(callback.ppo.total_timesteps) if callback is not None else None
+
+
+def table2_body(suite: DictConfig, results: dict[str, dict[str, float]], steps: dict[str, int | None]) -> dict:
     """``{source: {"subtask_0": success, "subtask_1": success, "steps": PPO steps}, "whole_task": ...}``.
 
     Each reward source is read from the column ``suite.sources[source]`` names, under the metric
-    prefix ``ppo/`` (or ``ppo_gt/`` for ``gt_reward``, trained beside a learned reward's PPO)."""
+    prefix ``ppo/`` (or ``ppo_gt/`` for ``gt_reward``, trained beside a learned reward's PPO);
+    ``steps`` maps each column to its PPO budget (columns may be run with different budgets)."""
     body: dict = {}
     for source, spec in suite.sources.items():
         metrics = results.get(spec.column, {})
         row = {f"subtask_{k}": metrics.get(f"{spec.prefix}/success_rate_subtask_{k}") for k in range(suite.n_subtasks)}
-        row["steps"] = int(suite.ppo_steps)
+        row["steps"] = steps.get(spec.column)
         body[source] = row
     whole = results.get(suite.whole_task_column, {})
     body["whole_task"] = whole.get("ppo/whole_task_success")
@@ -180,7 +194,7 @@ def update_results_doc(doc: Path, name: str, markdown: str) -> None:
 def run_suite(cfg: DictConfig) -> dict:
     suite = cfg.suite
     started = time.time()
-    results, walls = run_columns(cfg)
+    results, walls, configs = run_columns(cfg)
     record = {
         "command": _command_line(),
         "seeds": [int(cfg.seed)],
@@ -193,7 +207,10 @@ def run_suite(cfg: DictConfig) -> dict:
         body = table1_rows(suite.panel, results)
         markdown = table1_markdown(suite.name, suite.panel, body, record)
     elif suite.kind == "table2":
-        body = table2_body(suite, results)
+        # a column read back reports the budget it was run with (its saved config), not today's
+        steps = {name: ppo_steps(_saved_config(Path(cfg.paths.output_dir) / name) or column_cfg)
+                 for name, column_cfg in configs.items()}
+        body = table2_body(suite, results, steps)
         extra = {f"{column}: {key}": results.get(column, {}).get(key) for column, keys in (suite.get("report") or {}).items()
                  for key in keys}
         markdown = table2_markdown(suite.name, body, record, extra)

@@ -11,7 +11,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from lfo import paper
-from lfo.suites import column_configs, table2_body, table2_markdown
+from lfo.suites import column_configs, ppo_steps, table2_body, table2_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -58,11 +58,15 @@ def test_table2_body_reads_each_source_from_its_column_and_prefix(tmp_path):
                             "ppo/whole_task_success": 0.55},
         "single_demo": {"ppo/success_rate_subtask_0": 0.1},
     }
-    body = table2_body(cfg.suite, results)
+    _, columns = _columns(["experiment=table2", "suite.ppo_steps=500"], tmp_path)
+    steps = {name: ppo_steps(column) for name, (_, column) in columns.items()}
+    assert steps["localizer"] is None and steps["single_demo"] == 500
+    steps["single_demo"] = 100  # a column run (and read back) with another budget
+    body = table2_body(cfg.suite, results, steps)
     assert body["gt_reward"] == {"subtask_0": 0.9, "subtask_1": 1.0, "steps": 500}
     assert body["gt_segmentation"] == {"subtask_0": 0.5, "subtask_1": 0.6, "steps": 500}
     assert body["localizer"]["subtask_1"] == 0.8 and body["whole_task"] == 0.55
-    assert body["single_demo"] == {"subtask_0": 0.1, "subtask_1": None, "steps": 500}
+    assert body["single_demo"] == {"subtask_0": 0.1, "subtask_1": None, "steps": 100}
     assert body["unsegmented"]["subtask_0"] is None
     record = {"command": "python train.py experiment=table2", "seeds": [0], "wall_s": 12.0, "machine": "2-core CPU"}
     markdown = table2_markdown("table2", body, record, {"localizer: test/miou_same_task": 0.4})

@@ -12,6 +12,11 @@ Metrics (into the loggers and ``trainer.callback_metrics``, hence ``metrics.json
 ``gt_reward`` the same under ``ppo_gt/``; with ``chain_trials`` ``ppo/whole_task_success``.
 Files: ``<output_dir>/ppo/<tag>/subtask_<k>/{progress.csv,curve.csv}`` and
 ``<output_dir>/ppo/<tag>/results.json`` (tag = ``epoch_<e>`` or ``final``).
+
+Rollout videos (``rollout_videos`` episodes per policy, 0: none; :mod:`lfo.rl.rollouts`):
+``<output_dir>/ppo/<tag>/<prefix>_subtask_<k>/rollouts/episode_<i>.{mp4,png,gif}`` and, with
+``chain_trials``, one chained whole-task trial in ``<output_dir>/ppo/<tag>/whole_task/rollouts/``;
+a WandbLogger gets them under ``ppo_rollouts/<tag>/<prefix>_subtask_<k>`` (and ``.../whole_task``).
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import torch
 
 from lfo.rl.chain import SubtaskPolicy, run_chained
 from lfo.rl.ppo import PPOSettings, demo_subtask_pairs, settings_dict, subtask_env_factory, subtask_target, train_ppo
+from lfo.rl.rollouts import log_rollouts, record_chained, record_episodes, write_rollouts
 
 
 class PPOEvaluation(L.Callback):
@@ -36,14 +42,15 @@ class PPOEvaluation(L.Callback):
         gt_reward: bool = False,
         behavior_cloning: bool = False,
         chain_trials: int = 0,
+        rollout_videos: int = 2,
         output_dir: str | None = None,
     ):
         super().__init__()
         # bad settings fail here, before any training
         self.settings = PPOSettings.from_dict(dict(ppo) if ppo is not None else None)
-        if every_n_epochs < 0 or chain_trials < 0:
-            raise ValueError(f"callbacks.ppo_evaluation: every_n_epochs and chain_trials must be >= 0, "
-                             f"got {every_n_epochs}, {chain_trials}")
+        if every_n_epochs < 0 or chain_trials < 0 or rollout_videos < 0:
+            raise ValueError(f"callbacks.ppo_evaluation: every_n_epochs, chain_trials and rollout_videos must be "
+                             f">= 0, got {every_n_epochs}, {chain_trials}, {rollout_videos}")
         if behavior_cloning and self.settings.bc_epochs < 1:
             raise ValueError("callbacks.ppo_evaluation.behavior_cloning=true needs ppo.bc_epochs >= 1")
         self.every_n_epochs = int(every_n_epochs)
@@ -52,6 +59,7 @@ class PPOEvaluation(L.Callback):
         self.gt_reward = bool(gt_reward)
         self.behavior_cloning = bool(behavior_cloning)
         self.chain_trials = int(chain_trials)
+        self.rollout_videos = int(rollout_videos)
         self.output_dir = output_dir
         self.results: dict[str, dict] = {}
 
@@ -111,21 +119,28 @@ class PPOEvaluation(L.Callback):
             for prefix, learned in conditions:
                 successes, returns, speeds = [], [], []
                 for k in self._subtasks(task):
+                    name = f"{prefix}_subtask_{k}"
                     make_env = subtask_env_factory(task, k, self.settings.max_episode_steps)
                     reward = pl_module.reward(k) if learned else None
                     bc_pairs = demo_subtask_pairs(task, k) if self.behavior_cloning else None
-                    run = train_ppo(self.settings, make_env, reward, root / f"{prefix}_subtask_{k}", bc_pairs)
+                    run = train_ppo(self.settings, make_env, reward, root / name, bc_pairs)
                     successes.append(run.evaluation["success_rate"])
                     returns.append(run.evaluation["true_return"])
                     speeds.append(run.steps_per_s)
                     metrics[f"{prefix}/success_rate_subtask_{k}"] = run.evaluation["success_rate"]
                     metrics[f"{prefix}/true_return_subtask_{k}"] = run.evaluation["true_return"]
-                    results["subtasks"][f"{prefix}_subtask_{k}"] = {
+                    results["subtasks"][name] = {
                         **run.evaluation, "wall_s": run.wall_s, "steps_per_s": run.steps_per_s,
                         "steps": int(run.model.num_timesteps),
                     }
+                    policy = SubtaskPolicy(run.model, run.obs_rms)
+                    if self.rollout_videos:
+                        rollouts = record_episodes(policy, make_env, self.rollout_videos,
+                                                   seed=self.settings.seed + 3_000_000)
+                        published = self._publish_rollouts(trainer, tag, name, root, rollouts)
+                        results["subtasks"][name]["rollouts"] = published
                     if learned:
-                        policies.append(SubtaskPolicy(run.model, run.obs_rms))
+                        policies.append(policy)
                 metrics[f"{prefix}/success_rate"] = sum(successes) / len(successes)
                 metrics[f"{prefix}/true_return"] = sum(returns) / len(returns)
                 metrics[f"{prefix}/steps_per_s"] = sum(speeds) / len(speeds)
@@ -134,6 +149,10 @@ class PPOEvaluation(L.Callback):
                                       max_steps_per_subtask=self.settings.max_episode_steps)
                 metrics["ppo/whole_task_success"] = chained["success_rate"]
                 results["whole_task"] = chained
+                if self.rollout_videos:  # the first of the measured trials, filmed
+                    rollout = record_chained(policies, task, seed=self.settings.seed + 2_000_000,
+                                             max_steps_per_subtask=self.settings.max_episode_steps)
+                    chained["rollouts"] = self._publish_rollouts(trainer, tag, "whole_task", root, [rollout])
         finally:
             pl_module.train(was_training)
         results["metrics"] = metrics
@@ -143,3 +162,12 @@ class PPOEvaluation(L.Callback):
         tmp.replace(root / "results.json")
         self.results[tag] = results
         return metrics
+
+    @staticmethod
+    def _publish_rollouts(trainer: L.Trainer, tag: str, name: str, root: Path, rollouts) -> list[dict]:
+        """The rollouts' files under ``<root>/<name>/rollouts``, and to every WandbLogger; returns
+        what results.json records of them (paths relative to ``root``)."""
+        rollouts = write_rollouts(rollouts, root / name / "rollouts")
+        log_rollouts(trainer.loggers, f"ppo_rollouts/{tag}/{name}", rollouts, step=trainer.global_step)
+        return [{"video": str(r.paths["mp4"].relative_to(root)), "success": r.success, "steps": r.steps}
+                for r in rollouts]

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 
+from lfo.envs.reacher import MultiReacherEnv
 from lfo.rl.ppo import make_task_env, normalize, subtask_target
 
 
@@ -37,30 +38,15 @@ def run_chained(policies: Sequence[SubtaskPolicy], task: dict, n_trials: int, se
 
     Returns ``success_rate``, ``subtask_reached`` (fraction of trials completing subtask k, for each
     k) and, with ``record``, ``trials``: per trial the list of policy indices used at each step."""
-    n_subtasks = len(task["subtask_colors"])
-    if len(policies) != n_subtasks:
-        raise ValueError(f"run_chained: {len(policies)} policies for a task of {n_subtasks} subtasks")
-    goal_sequence = [subtask_target(task, k) for k in range(n_subtasks)]
-    env = make_task_env(task, goal_sequence, render=False)
-    successes, reached, trials = [], np.zeros(n_subtasks), []
+    env = chained_env(policies, task, render=False)
+    successes, reached, trials = [], np.zeros(len(policies)), []
     try:
         for trial in range(n_trials):
-            obs, info = env.reset(seed=seed + trial)
-            used, steps_on_subtask, success = [], 0, False
-            while steps_on_subtask < max_steps_per_subtask:
-                subtask = info["subtask"]
-                obs, _, terminated, _, info = env.step(policies[subtask].act(obs))
-                used.append(subtask)
-                steps_on_subtask += 1
-                if info["subtask_completed"]:
-                    reached[subtask] += 1
-                    steps_on_subtask = 0
-                if terminated:
-                    success = bool(info["is_success"])
-                    break
-            successes.append(success)
+            result = chained_trial(env, policies, seed + trial, max_steps_per_subtask)
+            successes.append(result["success"])
+            reached[: result["subtasks_completed"]] += 1
             if record:
-                trials.append(used)
+                trials.append(result["policies_used"])
     finally:
         env.close()
     result = {"success_rate": float(np.mean(successes)),
@@ -68,3 +54,36 @@ def run_chained(policies: Sequence[SubtaskPolicy], task: dict, n_trials: int, se
     if record:
         result["trials"] = trials
     return result
+
+
+def chained_env(policies: Sequence[SubtaskPolicy], task: dict, render: bool) -> MultiReacherEnv:
+    """The whole task's env, its goals in the demo's order; one policy per subtask is checked here."""
+    n_subtasks = len(task["subtask_colors"])
+    if len(policies) != n_subtasks:
+        raise ValueError(f"run_chained: {len(policies)} policies for a task of {n_subtasks} subtasks")
+    return make_task_env(task, [subtask_target(task, k) for k in range(n_subtasks)], render=render)
+
+
+def chained_trial(env: MultiReacherEnv, policies: Sequence[SubtaskPolicy], seed: int, max_steps_per_subtask: int,
+                  frames: list[np.ndarray] | None = None) -> dict:
+    """One trial: ``success``, ``subtasks_completed`` (subtasks complete in order, from the first)
+    and ``policies_used`` (the policy index of each step). With ``frames`` (a list; the env renders)
+    the frame after reset and after every step is appended."""
+    obs, info = env.reset(seed=seed)
+    if frames is not None:
+        frames.append(env.render())
+    used, steps_on_subtask, completed, success = [], 0, 0, False
+    while steps_on_subtask < max_steps_per_subtask:
+        subtask = info["subtask"]
+        obs, _, terminated, _, info = env.step(policies[subtask].act(obs))
+        if frames is not None:
+            frames.append(env.render())
+        used.append(subtask)
+        steps_on_subtask += 1
+        if info["subtask_completed"]:
+            completed += 1
+            steps_on_subtask = 0
+        if terminated:
+            success = bool(info["is_success"])
+            break
+    return {"success": success, "subtasks_completed": completed, "policies_used": used}
