@@ -286,15 +286,25 @@ def test_localizer_source_uses_the_demo_segments_and_the_predicted_snippets(monk
     assert others and all((c.start, c.end) == (0, 64) for c in others)
 
 
-def test_end_of_training_writes_the_cumulative_reward_figure(tmp_path):
+def test_end_of_training_writes_the_cumulative_reward_figure_and_logs_it_to_wandb(tmp_path, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    from lightning.pytorch.loggers import WandbLogger
+
     rng = np.random.default_rng(10)
     videos = [moving_square_video(rng) for _ in range(6)]
-    trainer = L.Trainer(max_steps=2, accelerator="cpu", logger=False, enable_checkpointing=False,
+    logger = WandbLogger(project="lfo-test", save_dir=str(tmp_path), offline=True)
+    trainer = L.Trainer(max_steps=2, accelerator="cpu", logger=logger, enable_checkpointing=False,
                         enable_progress_bar=False, enable_model_summary=False, default_root_dir=tmp_path,
                         limit_val_batches=1)
-    trainer.fit(RewardPairwiseModule(n_subtasks=2), datamodule=_datamodule(videos))
+    try:
+        trainer.fit(RewardPairwiseModule(n_subtasks=2), datamodule=_datamodule(videos))
+    finally:
+        logger.experiment.finish()
     png = tmp_path / "plots" / "reward_cumulative.png"
     assert png.is_file() and png.read_bytes()[:4] == b"\x89PNG"
+    (run_dir,) = (tmp_path / "wandb").glob("offline-run-*")
+    assert list((run_dir / "files" / "media" / "images" / "reward").rglob("cumulative*.png"))
 
 
 def test_inference_embedder_matches_the_network_with_batchnorm_statistics():

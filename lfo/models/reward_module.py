@@ -168,6 +168,9 @@ class RewardPairwiseModule(L.LightningModule):
             video = datamodule.videos[datamodule.val_videos[0]]
             path = Path(self.trainer.default_root_dir) / "plots" / "reward_cumulative.png"
             write_reward_figure(self, video.frames, video.labels, path)
+            from lfo import plots  # matplotlib only when a figure is drawn
+
+            plots.log_images(self.trainer.loggers, "reward/cumulative", [path], step=self.trainer.global_step)
 
     def on_validation_epoch_end(self) -> None:
         self._log_epoch("val")
