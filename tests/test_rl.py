@@ -274,6 +274,17 @@ def test_configs_compose_and_run_reward_training_with_ppo_evaluation(expert_vide
     assert "ppo/success_rate_subtask_0" not in trainer.callback_metrics
     assert list((tmp_path / "checkpoints").glob("*.ckpt"))
     assert (tmp_path / "plots" / "reward_cumulative.png").is_file()
+    # the final PPO trained on g's best checkpoint (by val/pair_acc), not on whatever the last step left
+    import json
+
+    best = Path(json.loads((tmp_path / "ppo" / "final" / "results.json").read_text())["reward_weights"])
+    checkpoint = next(c for c in trainer.callbacks if isinstance(c, L.pytorch.callbacks.ModelCheckpoint))
+    assert best == Path(checkpoint.best_model_path) and best.parent == tmp_path / "checkpoints" and best.is_file()
+
+
+def test_reward_weights_option_is_checked():
+    with pytest.raises(ValueError, match="reward_weights"):
+        PPOEvaluation(reward_weights="newest")
 
 
 def test_behavior_cloning_fits_the_demo_actions(expert_videos):

@@ -13,6 +13,8 @@ ppo_evaluation:
   behavior_cloning: false
   # whole-task trials of the chained subtask policies (0: none; the paper's protocol is 300)
   chain_trials: 0
+  # at the end of training, PPO on g's best checkpoint (by the monitored validation metric) or its last weights
+  reward_weights: best
   # episodes filmed per policy (mp4 + filmstrip PNG + GIF in <run>/ppo/<tag>/<condition>_subtask_<k>/rollouts,
   # and to wandb when logger=wandb; with chain_trials also one whole-task trial; 0: none)
   rollout_videos: 2

@@ -6,6 +6,12 @@ of that subtask's learned reward and evaluates ``ppo.eval_episodes`` episodes wi
 completion rule. Optionally also the ground-truth-reward condition (``gt_reward``) and the
 whole task by chaining the subtask policies (``chain_trials``).
 
+Which weights of g: at the end of training, ``reward_weights="best"`` (default) takes the best
+checkpoint of the run's ModelCheckpoint (by its monitored validation metric, ``val/pair_acc`` for
+``model=reward_pairwise``), so PPO is not at the mercy of where the last step of a noisy,
+overfitting training happened to land; ``"last"`` takes the final weights. Every-N-epochs runs
+always use the current weights.
+
 Metrics (into the loggers and ``trainer.callback_metrics``, hence ``metrics.json``):
 ``ppo/success_rate`` and ``ppo/true_return`` (means over subtasks), per subtask
 ``ppo/success_rate_subtask_<k>``, ``ppo/true_return_subtask_<k>``, ``ppo/steps_per_s``; with
@@ -43,6 +49,7 @@ class PPOEvaluation(L.Callback):
         behavior_cloning: bool = False,
         chain_trials: int = 0,
         rollout_videos: int = 2,
+        reward_weights: str = "best",
         output_dir: str | None = None,
     ):
         super().__init__()
@@ -51,6 +58,8 @@ class PPOEvaluation(L.Callback):
         if every_n_epochs < 0 or chain_trials < 0 or rollout_videos < 0:
             raise ValueError(f"callbacks.ppo_evaluation: every_n_epochs, chain_trials and rollout_videos must be "
                              f">= 0, got {every_n_epochs}, {chain_trials}, {rollout_videos}")
+        if reward_weights not in ("best", "last"):
+            raise ValueError(f"callbacks.ppo_evaluation.reward_weights: expected 'best' or 'last', got {reward_weights!r}")
         if behavior_cloning and self.settings.bc_epochs < 1:
             raise ValueError("callbacks.ppo_evaluation.behavior_cloning=true needs ppo.bc_epochs >= 1")
         self.every_n_epochs = int(every_n_epochs)
@@ -60,6 +69,7 @@ class PPOEvaluation(L.Callback):
         self.behavior_cloning = bool(behavior_cloning)
         self.chain_trials = int(chain_trials)
         self.rollout_videos = int(rollout_videos)
+        self.reward_weights = reward_weights
         self.output_dir = output_dir
         self.results: dict[str, dict] = {}
 
@@ -97,22 +107,33 @@ class PPOEvaluation(L.Callback):
     def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if not self.at_train_end or not trainer.is_global_zero:
             return
-        metrics = self.run(trainer, pl_module, tag="final")
+        reward_model, source = self._final_reward_model(trainer, pl_module)
+        metrics = self.run(trainer, reward_model, tag="final", reward_weights=source)
         # self.log is closed in on_train_end: write to the loggers and callback_metrics directly
         for logger in trainer.loggers:
             logger.log_metrics(metrics, step=trainer.global_step)
         trainer.callback_metrics.update({k: torch.tensor(v) for k, v in metrics.items()})
 
+    def _final_reward_model(self, trainer: L.Trainer, pl_module: L.LightningModule) -> tuple[L.LightningModule, str]:
+        """The reward model PPO trains on at the end (the best checkpoint's or the final weights)
+        and where its weights come from."""
+        checkpoint = trainer.checkpoint_callback
+        best = getattr(checkpoint, "best_model_path", "") if checkpoint is not None else ""
+        if self.reward_weights == "last" or not best or not Path(best).is_file():
+            return pl_module, "last"
+        best_model = type(pl_module).load_from_checkpoint(best, map_location=pl_module.device, weights_only=True)
+        return best_model, best
+
     # ---- the work ------------------------------------------------------------------------------
     def _root(self, trainer: L.Trainer, tag: str) -> Path:
         return Path(self.output_dir or trainer.default_root_dir) / "ppo" / tag
 
-    def run(self, trainer: L.Trainer, pl_module, tag: str) -> dict[str, float]:
+    def run(self, trainer: L.Trainer, pl_module, tag: str, reward_weights: str = "current") -> dict[str, float]:
         task = self._task(pl_module)
         root = self._root(trainer, tag)
         was_training = pl_module.training
         metrics: dict[str, float] = {}
-        results: dict = {"settings": settings_dict(self.settings), "subtasks": {}}
+        results: dict = {"settings": settings_dict(self.settings), "subtasks": {}, "reward_weights": reward_weights}
         policies = []
         conditions = [("ppo", True)] + ([("ppo_gt", False)] if self.gt_reward else [])
         try:
