@@ -63,8 +63,8 @@ class FrameEmbedder(nn.Module):
 
 class InferenceEmbedder(nn.Module):
     """A frozen :class:`FrameEmbedder` for inference: each BatchNorm (running statistics) folded into
-    its conv, and a functional forward. Same outputs; on one 64x64 frame per call, where module
-    call overhead dominates, it roughly halves the time of g (docs/benchmarks.md). The folded
+    its conv, and a functional forward. Same outputs, less per-call overhead, which dominates on one
+    64x64 frame per call (1.3x faster there, docs/benchmarks.md). The folded
     weights are non-persistent buffers, so ``.to(device)`` moves them."""
 
     def __init__(self, embedder: FrameEmbedder):
