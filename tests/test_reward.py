@@ -324,3 +324,22 @@ def test_inference_embedder_matches_the_network_with_batchnorm_statistics():
         expected = net.embed(frames.movedim(-1, -3).float() / 255.0)
     assert torch.allclose(reward.embed_frames(frames), expected, atol=1e-5)
     assert not torch.allclose(reward.embed_frames(frames), reward.embed_frames(frames.flip(1)))
+
+
+def test_pair_augmentation_applies_one_symmetry_to_both_frames_and_keeps_the_order():
+    rng = np.random.default_rng(3)
+    frames = [rng.integers(0, 256, size=(40, 8, 8, 3), dtype=np.uint8)]
+    clips = [[C.Clip(video=0, start=0, end=40, subtask=0)]]
+    plain = C.FramePairDataset(frames, clips, length=64, seed=0)
+    augmented = C.FramePairDataset(frames, clips, length=64, seed=0, augment=True)
+    changed = 0
+    for i in range(64):
+        a, b = plain[i], augmented[i]
+        assert torch.equal(a["label"], b["label"])  # the same pair, the same time order
+        pair = a["frames"][0].numpy()
+        candidates = [np.rot90(pair, k % 4, axes=(1, 2)) for k in range(8)]
+        candidates = [c[:, :, ::-1] if k >= 4 else c for k, c in enumerate(candidates)]
+        matches = [k for k, c in enumerate(candidates) if np.array_equal(c, b["frames"][0].numpy())]
+        assert matches, i  # both frames went through one and the same symmetry
+        changed += matches[0] != 0
+    assert changed > 32  # most pairs are transformed

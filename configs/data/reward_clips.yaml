@@ -30,5 +30,8 @@ val_fraction: 0.2
 train_pairs_per_epoch: 3200
 val_pairs: 640
 batch_size: 32
+# beyond the paper: the same random rotation/mirror of the top-down view for both frames of a
+# training pair (validation pairs stay as they are)
+augment: false
 num_workers: 0
 seed: ${seed}

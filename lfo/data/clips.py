@@ -153,10 +153,14 @@ class FramePairDataset(Dataset):
     draws fresh indices each epoch (see the DataModule), validate on the fixed indices 0..n-1.
 
     Returns ``{"frames": (K, 2, H, W, 3) uint8, "label": (K,) float32}``, label = 1(t < t').
+
+    ``augment``: both frames of a pair get the same random one of the 8 symmetries of the top-down
+    view (as for localization, :func:`lfo.data.episodes.dihedral`): the time order is unchanged,
+    the target layout is not, against a g that memorises the layouts of its few training videos.
     """
 
     def __init__(self, video_frames: Sequence[np.ndarray], grouped_clips: Sequence[Sequence[Clip]],
-                 length: int, seed: int = 0):
+                 length: int, seed: int = 0, augment: bool = False):
         if any(len(c) == 0 for c in grouped_clips):
             raise ValueError("every subtask needs at least one clip to draw pairs from")
         if any(c.length < 2 for clips in grouped_clips for c in clips):
@@ -165,6 +169,7 @@ class FramePairDataset(Dataset):
         self.grouped_clips = [list(c) for c in grouped_clips]
         self.length = int(length)
         self.seed = int(seed)
+        self.augment = bool(augment)
 
     def __len__(self) -> int:
         return self.length
@@ -176,7 +181,13 @@ class FramePairDataset(Dataset):
             clip = clips[rng.integers(len(clips))]
             t, t_other = rng.choice(clip.length, size=2, replace=False)
             frames = self.video_frames[clip.video]
-            pairs.append(np.stack([frames[clip.start + t], frames[clip.start + t_other]]))
+            pair = np.stack([frames[clip.start + t], frames[clip.start + t_other]])
+            if self.augment:
+                # (2, H, W, 3): the image plane is axes 1, 2
+                k = int(rng.integers(8))
+                pair = np.rot90(pair, k % 4, axes=(1, 2))
+                pair = np.ascontiguousarray(pair[:, :, ::-1] if k >= 4 else pair)
+            pairs.append(pair)
             labels.append(float(t < t_other))
         return {"frames": torch.from_numpy(np.stack(pairs)), "label": torch.tensor(labels, dtype=torch.float32)}
 

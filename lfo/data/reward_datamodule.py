@@ -123,6 +123,7 @@ class RewardClipDataModule(L.LightningDataModule):
         batch_size: int = 32,
         num_workers: int = 0,
         seed: int = 0,
+        augment: bool = False,
     ):
         super().__init__()
         if clip_source not in C.CLIP_SOURCES:
@@ -246,7 +247,7 @@ class RewardClipDataModule(L.LightningDataModule):
 
     def train_dataloader(self) -> DataLoader:
         hp = self.hparams
-        dataset = C.FramePairDataset(self._frames, self.train_clips, _INDEX_RANGE, seed=hp.seed)
+        dataset = C.FramePairDataset(self._frames, self.train_clips, _INDEX_RANGE, seed=hp.seed, augment=hp.augment)
         # fresh pair indices every epoch, drawn from the torch generator seeded by seed_everything
         sampler = RandomSampler(_IndexRange(_INDEX_RANGE), replacement=True, num_samples=hp.train_pairs_per_epoch)
         return DataLoader(dataset, batch_size=hp.batch_size, sampler=sampler, num_workers=hp.num_workers,
