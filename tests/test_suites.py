@@ -25,8 +25,7 @@ def _columns(overrides, output_dir):
 def test_table2_columns_compose_with_the_suite_budgets(tmp_path):
     cfg, columns = _columns(["experiment=table2", "suite.ppo_steps=1234", "seed=3"], tmp_path)
     assert list(columns) == ["localizer_classifier", "localizer", "gt_segmentation", "localizer_clips",
-                             "single_demo", "unsegmented", "gt_segmentation_bc", "localizer_clips_aug",
-                             "gt_segmentation_aug"]
+                             "single_demo", "unsegmented", "gt_segmentation_bc"]
     for name, (folder, column) in columns.items():
         assert folder == tmp_path / name and column.paths.output_dir == str(folder)
         assert "suite" not in column or column.suite is None
@@ -45,8 +44,6 @@ def test_table2_columns_compose_with_the_suite_budgets(tmp_path):
     assert columns["gt_segmentation"][1].callbacks.ppo_evaluation.gt_reward is True
     assert columns["localizer_clips"][1].callbacks.ppo_evaluation.chain_trials == 300
     assert columns["gt_segmentation_bc"][1].callbacks.ppo_evaluation.behavior_cloning is True
-    assert [columns[n][1].data.augment for n in ("gt_segmentation", "gt_segmentation_aug", "localizer_clips_aug")] == [
-        False, True, True]
     # every reward source of the record names a column that exists
     assert set(paper.TABLE2) <= set(cfg.suite.sources)
     assert {spec.column for spec in cfg.suite.sources.values()} <= set(columns)

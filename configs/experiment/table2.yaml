@@ -29,9 +29,6 @@ suite:
     unsegmented: {column: unsegmented, prefix: ppo}
     # beyond the paper: the gt-segmentation reward with a behavioural-cloning warm start
     gt_segmentation_bc: {column: gt_segmentation_bc, prefix: ppo}
-    # beyond the paper: g trained on pairs augmented with the 8 symmetries of the view (data.augment)
-    localizer_augmented: {column: localizer_clips_aug, prefix: ppo}
-    gt_segmentation_augmented: {column: gt_segmentation_aug, prefix: ppo}
   # the paper's method: rewards from localized clips
   whole_task_column: localizer_clips
   # further metrics printed under the table
@@ -41,8 +38,6 @@ suite:
     gt_segmentation: [val/pair_acc, val/spearman_own, val/spearman_other, ppo/whole_task_success]
     single_demo: [val/spearman_own, val/spearman_other]
     unsegmented: [val/pair_acc, val/spearman_own, val/spearman_other]
-    localizer_clips_aug: [val/pair_acc, val/spearman_own, val/spearman_other, ppo/whole_task_success]
-    gt_segmentation_aug: [val/pair_acc, val/spearman_own, val/spearman_other, ppo/whole_task_success]
   columns:
     localizer_classifier:
       - model=classifier
@@ -107,29 +102,6 @@ suite:
       - "callbacks=[default,ppo_evaluation]"
       - callbacks.ppo_evaluation.behavior_cloning=true
       - callbacks.ppo_evaluation.ppo.bc_epochs=200
-      - trainer.max_steps=1500
-      - callbacks.ppo_evaluation.ppo.total_timesteps=${suite.ppo_steps}
-      - callbacks.ppo_evaluation.ppo.normalize_reward=${suite.ppo_normalize_reward}
-      - callbacks.ppo_evaluation.ppo.curve_every=${suite.ppo_curve_every}
-    localizer_clips_aug:
-      - model=reward_pairwise
-      - data=reward_clips
-      - data.clip_source=localizer
-      - data.augment=true
-      - "data.localizer_ckpt={localizer}/checkpoints/last.ckpt"
-      - "callbacks=[default,ppo_evaluation]"
-      - callbacks.ppo_evaluation.chain_trials=300
-      - trainer.max_steps=1500
-      - callbacks.ppo_evaluation.ppo.total_timesteps=${suite.ppo_steps}
-      - callbacks.ppo_evaluation.ppo.normalize_reward=${suite.ppo_normalize_reward}
-      - callbacks.ppo_evaluation.ppo.curve_every=${suite.ppo_curve_every}
-    gt_segmentation_aug:
-      - model=reward_pairwise
-      - data=reward_clips
-      - data.clip_source=gt
-      - data.augment=true
-      - "callbacks=[default,ppo_evaluation]"
-      - callbacks.ppo_evaluation.chain_trials=300
       - trainer.max_steps=1500
       - callbacks.ppo_evaluation.ppo.total_timesteps=${suite.ppo_steps}
       - callbacks.ppo_evaluation.ppo.normalize_reward=${suite.ppo_normalize_reward}
