@@ -9,6 +9,10 @@ The localizers label every snippet of a target video independently, so their pre
 - `decode`: picks one of them (or plain argmax) from primitive options, with the optional
   "none of the above" rule (`none_threshold`) applied consistently (see `with_none_column`).
 
+"None of the above" evaluation: `none_counts`, `none_threshold_sweep` (pooled precision/recall/F1
+per threshold; `none_sweep_totals` + `sweep_rows` for sums over processes), `best_none_threshold`,
+`best_switch_penalty` (choices made on validation pairs), `HoldOutClassDataset`.
+
 Inputs may be numpy arrays or torch tensors; the labels come back as the same kind (torch: int64 on
 the input's device). The label -1 means "none of the above".
 """
@@ -141,8 +145,53 @@ def precision_recall(tp: int, fp: int, fn: int) -> tuple[float, float]:
     return float(precision), float(recall)
 
 
+def none_f1(precision: float, recall: float) -> float:
+    """F1 of "none" from its precision and recall; 0 where either is undefined or zero."""
+    if not precision > 0 or not recall > 0:  # also False for nan
+        return 0.0
+    return float(2 * precision * recall / (precision + recall))
+
+
+SWEEP_TOTALS = ("tp", "fp", "fn", "miou_sum", "acc_sum")
+
+
+def none_sweep_totals(pairs, thresholds, method: str = "argmax", **decode_options) -> np.ndarray:
+    """`(len(thresholds), 5)` sums over `pairs` per threshold: "none" true/false positives, false
+    negatives, and the sums of the pairs' snippet mIoU and accuracy (columns `SWEEP_TOTALS`).
+    Sums, so that the shares of several processes add up before `sweep_rows`."""
+    totals = np.zeros((len(thresholds), len(SWEEP_TOTALS)), dtype=np.float64)
+    for row, threshold in enumerate(thresholds):
+        for probs, target in pairs:
+            pred = np.asarray(decode(_as_numpy(probs), method, none_threshold=threshold, **decode_options))
+            target = np.asarray(target)
+            totals[row, :3] += none_counts(pred, target)
+            totals[row, 3] += snippet_miou(pred, target)
+            totals[row, 4] += snippet_accuracy(pred, target)
+    return totals
+
+
+def sweep_rows(thresholds, totals: np.ndarray, n_pairs: int) -> list[dict]:
+    """One row per threshold from `none_sweep_totals` (summed over `n_pairs` pairs)."""
+    if n_pairs < 1:
+        raise ValueError("a none-threshold sweep needs at least one (probs, target) pair")
+    rows = []
+    for threshold, (tp, fp, fn, miou_sum, acc_sum) in zip(thresholds, totals):
+        precision, recall = precision_recall(int(tp), int(fp), int(fn))
+        rows.append(
+            {
+                "threshold": float(threshold),
+                "none_precision": precision,
+                "none_recall": recall,
+                "none_f1": none_f1(precision, recall),
+                "miou": float(miou_sum / n_pairs),
+                "acc": float(acc_sum / n_pairs),
+            }
+        )
+    return rows
+
+
 def none_threshold_sweep(pairs, thresholds, method: str = "argmax", **decode_options) -> list[dict]:
-    """One row per threshold: "none" precision/recall pooled over the snippets of all `pairs`,
+    """One row per threshold: "none" precision/recall/F1 pooled over the snippets of all `pairs`,
     and the mean snippet mIoU and accuracy over the pairs.
 
     `pairs`: iterable of `(probs (N, K), target labels (N,))`, target -1 where the snippet shows a
@@ -151,27 +200,32 @@ def none_threshold_sweep(pairs, thresholds, method: str = "argmax", **decode_opt
     pairs = list(pairs)
     if not pairs:
         raise ValueError("none_threshold_sweep needs at least one (probs, target) pair")
+    return sweep_rows(thresholds, none_sweep_totals(pairs, thresholds, method, **decode_options), len(pairs))
+
+
+def best_none_threshold(rows: list[dict]) -> float:
+    """The threshold of highest "none" F1 (ties: the lowest, i.e. the fewest "none" labels)."""
+    if not rows:
+        raise ValueError("best_none_threshold needs the rows of a non-empty sweep")
+    best = max(rows, key=lambda row: (row["none_f1"], -row["threshold"]))
+    return best["threshold"]
+
+
+def best_switch_penalty(pairs, penalties, none_threshold: float | None = None) -> tuple[float, list[dict]]:
+    """The Viterbi switch penalty of highest mean snippet mIoU over `pairs` ((probs, target) of
+    validation episodes; ties: the lowest penalty), and one row per penalty."""
+    pairs = list(pairs)
+    if not pairs:
+        raise ValueError("best_switch_penalty needs at least one (probs, target) pair")
     rows = []
-    for threshold in thresholds:
-        counts = np.zeros(3, dtype=np.int64)
-        mious, accs = [], []
-        for probs, target in pairs:
-            pred = np.asarray(decode(_as_numpy(probs), method, none_threshold=threshold, **decode_options))
-            target = np.asarray(target)
-            counts += none_counts(pred, target)
-            mious.append(snippet_miou(pred, target))
-            accs.append(snippet_accuracy(pred, target))
-        precision, recall = precision_recall(*counts)
-        rows.append(
-            {
-                "threshold": float(threshold),
-                "none_precision": precision,
-                "none_recall": recall,
-                "miou": float(np.mean(mious)),
-                "acc": float(np.mean(accs)),
-            }
-        )
-    return rows
+    for penalty in penalties:
+        mious = [
+            snippet_miou(np.asarray(decode(_as_numpy(probs), "viterbi", float(penalty), none_threshold=none_threshold)), target)
+            for probs, target in pairs
+        ]
+        rows.append({"switch_penalty": float(penalty), "miou_smoothed": float(np.mean(mious))})
+    best = max(rows, key=lambda row: (row["miou_smoothed"], -row["switch_penalty"]))
+    return best["switch_penalty"], rows
 
 
 def hold_out_class(episode: dict, held_out: int) -> dict:

@@ -1,4 +1,5 @@
-"""Checkpoints through the real CLI: resume (``ckpt_path=``) continues the very same run,
+"""Checkpoints through the real CLI: resume (``ckpt_path=``) continues the very same run (meta-learning
+on episodes and the classifier on shuffled, augmented snippets),
 fine-tune (``model.init_from=``) loads weights only, and every localizer's checkpoint loads with
 ``weights_only=True``."""
 
@@ -15,7 +16,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from lfo import runs
-from lfo.data.episodes import EpochSampler
+from lfo.data.episodes import EpochSampler, ShuffledEpochSampler, SnippetDataset
 from lfo.data.reacher_datamodule import ReacherDataModule
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,6 +38,15 @@ REPTILE = [
     "trainer.val_check_interval=2",
     "test=false",
 ]
+# the classifier baseline, 4 snippets a step (an epoch is many more steps), augmented: stopping at
+# step 2 interrupts an epoch of shuffled snippets
+CLASSIFIER = [
+    "model=classifier",
+    "data.snippet_batch_size=4",
+    "data.augment=true",
+    "trainer.val_check_interval=2",
+    "test=false",
+]
 
 
 def _train(overrides, tmp, out):
@@ -53,21 +63,35 @@ def _load(path):
     return torch.load(path, map_location="cpu", weights_only=True)
 
 
-@pytest.fixture(scope="module")
-def resumed_runs(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("resume")
-    _train(REPTILE + ["trainer.max_steps=4"], tmp, tmp / "whole")
-    _train(REPTILE + ["trainer.max_steps=2"], tmp, tmp / "first_half")
+def _interrupted_and_resumed(overrides, tmp):
+    """An uninterrupted run of 4 steps, and one stopped at step 2 then resumed to step 4."""
+    _train(overrides + ["trainer.max_steps=4"], tmp, tmp / "whole")
+    _train(overrides + ["trainer.max_steps=2"], tmp, tmp / "first_half")
     # what an interrupted run leaves: ModelCheckpoint's save at its last validation (step 2, inside
     # epoch 0). The first half's final last.ckpt is not that: a fit ended by max_steps counts its
     # epoch as finished, so resuming it starts a new epoch.
     interrupted = f"{tmp}/first_half/checkpoints/step_000002.ckpt"
-    _train(REPTILE + ["trainer.max_steps=4", f"ckpt_path={interrupted}"], tmp, tmp / "resumed")
+    _train(overrides + ["trainer.max_steps=4", f"ckpt_path={interrupted}"], tmp, tmp / "resumed")
     return tmp
 
 
+@pytest.fixture(scope="module")
+def resumed_runs(tmp_path_factory):
+    return _interrupted_and_resumed(REPTILE, tmp_path_factory.mktemp("resume"))
+
+
+@pytest.fixture(scope="module")
+def resumed_classifier_runs(tmp_path_factory):
+    return _interrupted_and_resumed(CLASSIFIER, tmp_path_factory.mktemp("resume_classifier"))
+
+
 @pytest.mark.slow
-def test_resume_reaches_the_same_step_weights_and_metrics(resumed_runs):
+@pytest.mark.parametrize(("runs_fixture", "metric_keys"), [
+    ("resumed_runs", ["train/loss", "val/miou", "val/query_loss"]),
+    ("resumed_classifier_runs", ["train/loss", "val/miou"]),
+])
+def test_resume_reaches_the_same_step_weights_and_metrics(runs_fixture, metric_keys, request):
+    resumed_runs = request.getfixturevalue(runs_fixture)
     whole = _load(resumed_runs / "whole/checkpoints/last.ckpt")
     half = _load(resumed_runs / "first_half/checkpoints/step_000002.ckpt")
     resumed = _load(resumed_runs / "resumed/checkpoints/last.ckpt")
@@ -80,7 +104,7 @@ def test_resume_reaches_the_same_step_weights_and_metrics(resumed_runs):
     assert resumed["optimizer_states"][0]["state"][0]["step"] == whole["optimizer_states"][0]["state"][0]["step"]
     whole_metrics = json.loads((resumed_runs / "whole/metrics.json").read_text())
     resumed_metrics = json.loads((resumed_runs / "resumed/metrics.json").read_text())
-    for key in ["train/loss", "val/miou", "val/query_loss"]:
+    for key in metric_keys:
         assert resumed_metrics[key] == pytest.approx(whole_metrics[key], rel=1e-5, abs=1e-6), key
     # and the second half moved the weights: the test could fail
     assert any(not torch.equal(half["state_dict"][k], v) for k, v in whole["state_dict"].items())
@@ -199,6 +223,55 @@ def test_datamodule_skips_the_episodes_of_the_interrupted_epoch(completed, world
     )
     # 3 batches of 2 make the epoch: a checkpoint after the last one resumes at the next epoch's start
     assert datamodule._episodes_done_this_epoch() == expected
+
+
+def test_shuffled_sampler_orders_each_epoch_from_the_seed_and_resumes_in_that_order():
+    sampler = ShuffledEpochSampler(10, seed=3)
+    epoch0 = list(sampler)
+    assert sorted(epoch0) == list(range(10)) and epoch0 != list(range(10))
+    assert list(ShuffledEpochSampler(10, seed=3)) == epoch0  # a function of the seed only
+    assert list(ShuffledEpochSampler(10, seed=4)) != epoch0
+    sampler.set_epoch(1)
+    epoch1 = list(sampler)
+    # stream positions of epoch 1 (the dataset takes index % n), in another order
+    assert sorted(epoch1) == list(range(10, 20)) and [i - 10 for i in epoch1] != epoch0
+    # resumed after 2 steps of 2 snippets: the rest of the same order (a fresh sampler, as after a restart)
+    resumed = ShuffledEpochSampler(10, seed=3).skip_batches(2, batch_size=2, drop_last=True)
+    assert list(resumed)[:6] == epoch0[4:]
+    resumed.set_epoch(1)
+    assert list(resumed) == epoch1  # only the resumed epoch skips
+    # a checkpoint of the epoch's last step (5 steps of 2) resumes at the next epoch's start
+    assert ShuffledEpochSampler(10, seed=3).skip_batches(5, batch_size=2, drop_last=True).start == 0
+    assert ShuffledEpochSampler(10, seed=3).skip_batches(3, batch_size=3, drop_last=True).start == 0
+    assert ShuffledEpochSampler(10, seed=3).skip_batches(3, batch_size=3, drop_last=False).start == 9
+    # 2 processes share each epoch's order as EpochSampler shares the stream
+    ranks = [list(ShuffledEpochSampler(8, seed=0, rank=r, world_size=2)) for r in (0, 1)]
+    single = list(ShuffledEpochSampler(8, seed=0))
+    assert ranks == [single[0::2], single[1::2]]
+
+
+@pytest.fixture
+def tiny_snippet_videos():
+    from lfo.data.episodes import SnippetVideo
+
+    rng = torch.Generator().manual_seed(0)
+    frames = torch.randint(0, 255, (40, 8, 8, 3), dtype=torch.uint8, generator=rng).numpy()
+    labels = torch.tensor([5] * 20 + [7] * 20).numpy()
+    return [SnippetVideo.from_frames(frames, labels, task_id=0, length=4, stride=4)], [5, 7]
+
+
+def test_snippet_augmentation_follows_the_stream_position(tiny_snippet_videos):
+    videos, classes = tiny_snippet_videos
+    dataset = SnippetDataset(videos, classes, augment=True, seed=0)
+    n = len(dataset)
+    for index in (0, n + 0, 3 * n + 1):
+        x, y = dataset[index]
+        again, y_again = SnippetDataset(videos, classes, augment=True, seed=0)[index]
+        assert torch.equal(x, again) and y == y_again == dataset.targets[index % n]
+    # the same snippet in other epochs: the same label, other symmetries (8 possible)
+    views = {tuple(dataset[epoch * n][0].flatten().tolist()) for epoch in range(8)}
+    assert len(views) > 1
+    assert {dataset[epoch * n][1] for epoch in range(8)} == {dataset.targets[0]}
 
 
 def test_epoch_sampler_splits_each_step_across_processes():

@@ -10,8 +10,10 @@ from lfo.decoding import (
     hold_out_class,
     median_filter_probs,
     none_counts,
+    none_sweep_totals,
     none_threshold_sweep,
     precision_recall,
+    sweep_rows,
     viterbi_decode,
 )
 
@@ -119,6 +121,18 @@ def test_threshold_sweep_finds_more_none_as_the_threshold_rises():
     assert np.isnan(rows[0]["none_precision"]) and rows[0]["none_recall"] == 0.0
     assert rows[1]["none_precision"] == 1.0 and rows[1]["none_recall"] == 1.0 and rows[1]["miou"] == 1.0
     assert rows[2]["none_recall"] == 1.0 and rows[2]["none_precision"] == pytest.approx(4 / 16)
+
+
+def test_sweep_totals_of_parts_add_up_to_the_sweep_of_the_whole():
+    # what several processes do: sum their totals, then make the rows
+    rng = np.random.default_rng(3)
+    pairs = [(rng.dirichlet(np.ones(2), size=9), rng.integers(-1, 2, size=9)) for _ in range(5)]
+    thresholds = [0.55, 0.7, 0.9]
+    parts = none_sweep_totals(pairs[:2], thresholds) + none_sweep_totals(pairs[2:], thresholds)
+    whole = none_threshold_sweep(pairs, thresholds)
+    for from_parts, row in zip(sweep_rows(thresholds, parts, len(pairs)), whole):
+        assert from_parts == pytest.approx(row, nan_ok=True)
+        assert 0.0 <= row["none_f1"] <= 1.0
 
 
 def test_hold_out_class_removes_it_from_the_demo_and_marks_it_none_in_the_target():

@@ -34,3 +34,10 @@ dataset_overrides: {}
 # training only: random rotations/mirrors of the top-down view (labels unchanged), against
 # memorising target layouts (docs/diagnosis_localization.md)
 augment: false
+# "none of the above" test set (last test set, none_of_the_above): each held-out demo paired with a
+# video of another task that reaches one colour the demo shows but never reaches (its distractor);
+# those target snippets are labelled -1. null: on for preset b only. At most this many pairs per
+# demo task and repeat (eval_repeats); the validation videos give the same kind of episodes for
+# choosing model.none_threshold=auto
+none_test: null
+none_max_pairs_per_task: 25

@@ -23,10 +23,17 @@ eval_inner_steps: null
 reptile_inner_optimizer: sgd  # unused by MAML
 lr: 1.0e-4
 weight_decay: 0.0
-# null: off; else a target snippet whose max class probability is below it is labelled -1
+# null: off; else a target snippet whose max class probability is below it is labelled -1;
+# auto: the grid threshold of best "none" F1 on the validation none-of-the-above episodes
+# (data.none_test), chosen at test start. Test sets with -1 ground truth also get a sweep over the
+# grid (test/none_f1@50_<set>, results/none_threshold_sweep.csv)
 none_threshold: null
+none_threshold_grid: [0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99]
 init_from: null
 # temporal decoding behind the *_smoothed metrics: viterbi | median | argmax
 decoding: viterbi
-switch_penalty: 2.0
+# Viterbi switch penalty (log units); auto: the grid value of best smoothed mIoU on the validation
+# episodes, chosen at test start (test/viterbi_penalty; 2.0 until then, e.g. for val/miou_smoothed)
+switch_penalty: auto
+switch_penalty_grid: [0.0, 0.5, 1.0, 2.0, 4.0, 8.0]
 median_window: 5

@@ -5,6 +5,12 @@ Written at the end of every test to ``dirpath`` as ``test_sets.csv`` and ``test_
 when a WandbLogger is attached, also logged as ``wandb.Table`` under ``test/sets`` and
 ``test/per_task``. Per-task mIoU is the mean over the task's pairs (all repeats pooled), with
 the labels ``module.label(probs)`` that the test metrics score.
+
+Where the module made choices on validation or swept the "none" threshold (``MetaLocalizer``),
+also ``none_threshold_sweep.csv`` (one row per episode set and threshold: ``validation`` = the
+episodes ``model.none_threshold=auto`` chose from, then each test set with -1 ground truth;
+``chosen`` marks the threshold in use) and ``viterbi_penalty.csv`` (validation smoothed mIoU per
+switch penalty, ``chosen`` marking the one in use).
 """
 
 from __future__ import annotations
@@ -21,6 +27,8 @@ from lfo.metrics import pair_metrics
 
 SET_COLUMNS = ["test_set", "miou", "miou_std", "acc", "acc_std"]
 TASK_COLUMNS = ["test_set", "task_id", "pairs", "miou", "acc"]
+SWEEP_COLUMNS = ["episodes", "threshold", "none_precision", "none_recall", "none_f1", "miou", "acc", "chosen"]
+PENALTY_COLUMNS = ["switch_penalty", "val_miou_smoothed", "chosen"]
 
 
 def _write_csv(path: Path, columns: list[str], rows: list[list]) -> None:
@@ -79,6 +87,20 @@ class ResultsTable(L.Callback):
                 rows.append([name, task, len(records), miou, acc])
         return rows
 
+    def _sweep_rows(self, pl_module) -> list[list]:
+        chosen = getattr(pl_module, "none_threshold", None)
+        rows = []
+        for episodes, sweep in (getattr(pl_module, "none_sweeps", None) or {}).items():
+            for r in sweep:
+                values = [r[k] for k in SWEEP_COLUMNS[1:-1]]
+                rows.append([episodes, *values, chosen is not None and r["threshold"] == chosen])
+        return rows
+
+    def _penalty_rows(self, pl_module) -> list[list]:
+        chosen = getattr(pl_module, "chosen_switch_penalty", None)
+        scores = getattr(pl_module, "penalty_scores", None) or []
+        return [[r["switch_penalty"], r["miou_smoothed"], r["switch_penalty"] == chosen] for r in scores]
+
     def _from_every_process(self, trainer, rows: list[list]) -> list[list]:
         if trainer.world_size <= 1 or not torch.distributed.is_initialized():
             return rows
@@ -95,6 +117,12 @@ class ResultsTable(L.Callback):
         _write_csv(self.dirpath / "test_sets.csv", SET_COLUMNS, set_rows)
         if task_rows:
             _write_csv(self.dirpath / "test_per_task.csv", TASK_COLUMNS, task_rows)
+        # already pooled over the processes by the module
+        sweep_rows, penalty_rows = self._sweep_rows(pl_module), self._penalty_rows(pl_module)
+        if sweep_rows:
+            _write_csv(self.dirpath / "none_threshold_sweep.csv", SWEEP_COLUMNS, sweep_rows)
+        if penalty_rows:
+            _write_csv(self.dirpath / "viterbi_penalty.csv", PENALTY_COLUMNS, penalty_rows)
         for logger in trainer.loggers:
             if isinstance(logger, WandbLogger):
                 logger.log_table("test/sets", columns=SET_COLUMNS, data=set_rows)

@@ -10,8 +10,10 @@ become episode-local by a permutation of the task's classes (``class_order[k]`` 
 class of local label ``k``); a global label outside the task becomes ``-1`` ("none").
 
 Randomness: training episode ``i`` is drawn from ``np.random.default_rng((seed, 0, i))`` and
-evaluation repeat ``r`` from ``(seed, 1, r)``. Nothing depends on process state, so results are
-identical with any number of DataLoader workers (nothing to reseed per worker) and across runs.
+evaluation repeat ``r`` from ``(seed, 1, r)``; classifier snippets come in epoch ``e``'s order
+from ``(seed, 4, e)`` (:class:`ShuffledEpochSampler`), and stream position ``i`` is augmented
+from ``(seed, 5, i)``. Nothing depends on process state, so results are identical with any
+number of DataLoader workers (nothing to reseed per worker), across runs and across a resume.
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ SNIPPET_LENGTH = 16
 SNIPPET_STRIDE = 8
 NONE_LABEL = -1
 _TRAIN_STREAM, _EVAL_STREAM = 0, 1
+# 2 and 3 are taken by the reacher DataModule's held-out split and none-of-the-above episodes
+_SHUFFLE_STREAM, _AUGMENT_STREAM = 4, 5
 
 
 # ----------------------------------------------------------------------------------------------
@@ -265,6 +269,33 @@ class EpochSampler(DistributedSampler):
         return iter(range(first, first + len(self) * self.num_replicas, self.num_replicas))
 
 
+class ShuffledEpochSampler(EpochSampler):
+    """:class:`EpochSampler` over a finite dataset, in a fresh order each epoch: stream position
+    ``epoch * n + j`` becomes ``epoch * n + order[j % n]``, with ``order`` the permutation of
+    ``0..n-1`` drawn from ``(seed, epoch)`` alone. Datasets take the item ``index % n`` (the
+    epoch stays in the index for per-epoch augmentation, :class:`SnippetDataset`).
+
+    Everything else is EpochSampler's: ``start`` resumes mid-epoch in the same order, and under
+    DDP the processes share each step as one process would take it (positions past ``n`` wrap,
+    as DistributedSampler pads)."""
+
+    def __init__(self, n: int, seed: int, start: int = 0, rank: int | None = None, world_size: int | None = None):
+        super().__init__(n, start=start, rank=rank, world_size=world_size)
+        self.seed = int(seed)
+
+    def __iter__(self) -> Iterator[int]:
+        offset = self.epoch * self.n
+        order = np.random.default_rng((self.seed, _SHUFFLE_STREAM, self.epoch)).permutation(self.n)
+        return iter([offset + int(order[(position - offset) % self.n]) for position in super().__iter__()])
+
+    def skip_batches(self, batches: int, batch_size: int, drop_last: bool) -> "ShuffledEpochSampler":
+        """Resume after ``batches`` steps of ``batch_size`` items per process into the epoch (a
+        checkpoint of the epoch's last step resumes at the next epoch's start: nothing skipped)."""
+        per_epoch = len(self) // batch_size if drop_last else math.ceil(len(self) / batch_size)
+        self.start = int(batches) * batch_size * self.num_replicas if batches < per_epoch else 0
+        return self
+
+
 @dataclass(frozen=True)
 class EvaluationPair:
     repeat: int
@@ -288,12 +319,18 @@ def evaluation_pairs(
         raise ValueError(f"repeats and max_pairs_per_task must be >= 1, got {repeats} and {max_pairs_per_task}")
     sequences = list(sequences)
     task_classes = dict(task_classes) if task_classes is not None else task_classes_of(sequences)
-    by_task = sorted(_videos_by_task(sequences).items())
+    candidates = {task: list(itertools.permutations(videos, 2)) for task, videos in _videos_by_task(sequences).items()}
+    return sample_pairs(candidates, task_classes, repeats, max_pairs_per_task, seed, _EVAL_STREAM)
+
+
+def sample_pairs(candidates: dict[int, list[tuple[int, int]]], task_classes: dict[int, tuple[int, ...]],
+                 repeats: int, max_pairs_per_task: int, seed: int, stream: int) -> list[EvaluationPair]:
+    """Per repeat (its own generator from ``(seed, stream, repeat)``) and task (sorted): at most
+    ``max_pairs_per_task`` of the task's candidate (demo, target) pairs, each with a random class order."""
     pairs = []
     for repeat in range(repeats):
-        rng = np.random.default_rng((int(seed), _EVAL_STREAM, repeat))
-        for task, videos in by_task:
-            ordered = list(itertools.permutations(videos, 2))
+        rng = np.random.default_rng((int(seed), stream, repeat))
+        for task, ordered in sorted(candidates.items()):
             if len(ordered) > max_pairs_per_task:
                 chosen = np.sort(rng.choice(len(ordered), size=max_pairs_per_task, replace=False))
                 ordered = [ordered[i] for i in chosen]
@@ -353,13 +390,16 @@ def collate_episodes(episodes: list[dict], as_float: bool = True) -> dict:
 
 class SnippetDataset(Dataset):
     """Every item of the given sequences, labelled by its global class re-indexed ``0..C-1`` in
-    the order of ``classes``."""
+    the order of ``classes``. Index ``i`` is item ``i % len(self)``, so that a
+    :class:`ShuffledEpochSampler`'s stream positions (``epoch * n + item``) can be fed directly."""
 
-    def __init__(self, sequences: Sequence[LabelledSequence], classes: Sequence[int], augment: bool = False):
+    def __init__(self, sequences: Sequence[LabelledSequence], classes: Sequence[int], augment: bool = False,
+                 seed: int = 0):
         self.sequences = list(sequences)
-        # image snippets only: a random symmetry of the image plane per snippet (torch's RNG,
-        # seeded per DataLoader worker)
+        # image snippets only: a random symmetry of the image plane per snippet and epoch, drawn
+        # from (seed, stream position): the same with any number of workers and after a resume
         self.augment = bool(augment)
+        self.seed = int(seed)
         self.classes = [int(c) for c in classes]
         lengths = [len(s.labels) for s in self.sequences]
         self.owner = np.repeat(np.arange(len(self.sequences)), lengths)
@@ -374,10 +414,11 @@ class SnippetDataset(Dataset):
         return len(self.targets)
 
     def __getitem__(self, index: int) -> tuple[torch.Tensor, int]:
+        position, index = int(index), int(index) % len(self)
         seq = self.sequences[self.owner[index]]
         item = seq.items(self.position[index])[0]
         if self.augment:
-            item = dihedral(item, int(torch.randint(8, ())))
+            item = dihedral(item, int(np.random.default_rng((self.seed, _AUGMENT_STREAM, position)).integers(8)))
         return item, int(self.targets[index])
 
 

@@ -16,6 +16,14 @@
   protocol), ``unseen_task`` (split ``test_unseen``), then ``bad_policy_arm`` and
   ``three_joint_arm`` when the preset has them; full protocol = ``eval_repeats`` repeats of all
   ordered pairs, at most ``max_pairs_per_task`` per task.
+- ``none_of_the_above`` (last; ``none_test``, default on for preset B): the held-out videos
+  again, but each target is a video of ANOTHER task: the demo's task with one goal replaced by a
+  colour that the demo shows and never reaches (its distractor, see ``unseen_goal_pairs``). The
+  target snippets of that goal get label -1 (it is outside the demo's classes), the others keep
+  the demo's local labels. ``eval_repeats`` repeats, at most ``none_max_pairs_per_task`` pairs
+  per demo task. ``none_val_dataloader()`` gives the same kind of episodes on the validation
+  videos (``val_repeats``, ``val_max_pairs_per_task``), so that a model can choose its "none"
+  threshold without looking at a test video.
 
 Held-out split: a task with ``n >= min_heldout_per_task + 2`` videos holds out
 ``max(min_heldout_per_task, round(heldout_fraction * n))`` of them (keeping >= 2 for training
@@ -35,7 +43,6 @@ from typing import Any, Sequence
 
 import lightning as L
 import numpy as np
-import torch
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader
 
@@ -44,11 +51,14 @@ from lfo.data.episodes import (
     EpisodeDataset,
     EpochSampler,
     EvaluationDataset,
+    EvaluationPair,
+    ShuffledEpochSampler,
     SnippetDataset,
     SnippetVideo,
     collate_episodes,
     collate_snippets,
     evaluation_pairs,
+    sample_pairs,
 )
 
 log = logging.getLogger(__name__)
@@ -63,6 +73,9 @@ TEST_SPLITS = {
     "three_joint_arm": "test_three_joint",
 }
 MIN_TRAIN_PER_TASK = 2  # an episode needs two distinct videos of a task
+NONE_TEST_SET = "none_of_the_above"
+# random stream of the none-of-the-above pairs (episodes.py uses 0: training, 1: evaluation)
+_NONE_STREAM = 3
 
 
 def split_heldout(
@@ -109,6 +122,41 @@ def split_validation(task_ids: Sequence[int], per_task: int, rng: np.random.Gene
     return sorted(int(i) for i in train), sorted(int(i) for i in val)
 
 
+def unseen_goal_pairs(
+    task_ids: Sequence[int],
+    shown_colors: Sequence[Sequence[int]],
+    task_classes: dict[int, tuple[int, ...]],
+    repeats: int,
+    max_pairs_per_task: int,
+    seed: int,
+) -> list[EvaluationPair]:
+    """Evaluation pairs whose target reaches a goal the demo never reaches.
+
+    Videos ``i`` are described by their task and the colours they show (goals and distractors).
+    The target of demo ``d`` is a video of a task that shares all but one goal with ``d``'s task
+    and whose remaining goal is one of the colours ``d`` shows without reaching (a distractor:
+    preset B shows 1, A and C 2). The class order is a random permutation of the DEMO's task, so
+    ``make_episode`` labels the target's extra goal -1. Per repeat ``r`` (random stream
+    ``(seed, 3, r)``) and demo task: all such ordered pairs, at most ``max_pairs_per_task``.
+    """
+    task_ids = [int(t) for t in task_ids]
+    goals_of = {task: set(classes) for task, classes in task_classes.items()}
+    videos_of_task: dict[int, list[int]] = {}
+    for i, task in enumerate(task_ids):
+        videos_of_task.setdefault(task, []).append(i)
+    candidates: dict[int, list[tuple[int, int]]] = {}
+    for task, demos in sorted(videos_of_task.items()):
+        goals = goals_of[task]
+        for demo in demos:
+            distractors = set(int(c) for c in shown_colors[demo]) - goals
+            for other, targets in sorted(videos_of_task.items()):
+                extra = goals_of[other] - goals
+                # tasks have n_way goals each: one extra goal means all the others are shared
+                if other != task and len(extra) == 1 and extra <= distractors:
+                    candidates.setdefault(task, []).extend((demo, target) for target in targets)
+    return sample_pairs(candidates, task_classes, repeats, max_pairs_per_task, seed, _NONE_STREAM)
+
+
 class ReacherDataModule(L.LightningDataModule):
     def __init__(
         self,
@@ -134,6 +182,8 @@ class ReacherDataModule(L.LightningDataModule):
         num_workers: int = 0,
         dataset_overrides: dict | None = None,
         augment: bool = False,
+        none_test: bool | None = None,
+        none_max_pairs_per_task: int = 25,
     ):
         super().__init__()
         # plain containers: datamodule hparams go into checkpoints, loaded with weights_only=True
@@ -148,8 +198,13 @@ class ReacherDataModule(L.LightningDataModule):
         self.train_videos: list[SnippetVideo] = []
         self.heldout_videos: list[SnippetVideo] = []
         self.val_videos: list[SnippetVideo] = []
+        self._shown_colors: dict[str, list[tuple[int, ...]]] = {}  # per split, per video
+        # a None default switches the none_of_the_above test set on for preset B (its distractor)
+        self.none_test = bool(none_test) if none_test is not None else str(preset).upper() == "B"
         # known from the config alone: the module may ask before setup
         self.test_set_names = [name for name, split in TEST_SPLITS.items() if split in self._split_names]
+        if self.none_test:
+            self.test_set_names.append(NONE_TEST_SET)
 
     # ------------------------------------------------------------------------------------------
     # arguments, checked before any work
@@ -162,7 +217,7 @@ class ReacherDataModule(L.LightningDataModule):
             "meta_batch_size": 1, "episodes_per_epoch": 1, "snippet_batch_size": 1, "eval_batch_size": 1,
             "snippet_length": 1, "snippet_stride": 1, "eval_repeats": 1, "max_pairs_per_task": 1,
             "val_repeats": 1, "val_max_pairs_per_task": 1, "num_workers": 0, "min_heldout_per_task": 2,
-            "val_videos_per_task": 0,
+            "val_videos_per_task": 0, "none_max_pairs_per_task": 1,
         }
         for key, minimum in at_least.items():
             value = hp[key]
@@ -170,6 +225,8 @@ class ReacherDataModule(L.LightningDataModule):
                 raise ValueError(f"data.{key}: expected an integer >= {minimum}, got {value!r}")
         if hp.videos_per_task is not None and (not isinstance(hp.videos_per_task, int) or hp.videos_per_task < 2):
             raise ValueError(f"data.videos_per_task: expected null or an integer >= 2, got {hp.videos_per_task!r}")
+        if hp.none_test is not None and not isinstance(hp.none_test, bool):
+            raise ValueError(f"data.none_test: expected true, false or null (on for preset b), got {hp.none_test!r}")
         if not 0.0 <= hp.heldout_fraction < 1.0:
             raise ValueError(f"data.heldout_fraction: expected a number in [0, 1), got {hp.heldout_fraction!r}")
 
@@ -222,7 +279,7 @@ class ReacherDataModule(L.LightningDataModule):
         if split not in self._videos:
             store = self._open_store()
             hp = self.hparams
-            videos = []
+            videos, shown = [], []
             for i, video in enumerate(store.load(split)):
                 if len(video.labels) < hp.snippet_length:
                     raise ValueError(
@@ -238,7 +295,9 @@ class ReacherDataModule(L.LightningDataModule):
                         "with a single label; lower data.snippet_length or set data.drop_mixed_windows=false"
                     )
                 videos.append(seq)
+                shown.append(tuple(int(c) for c in video.colors))
             self._videos[split] = videos
+            self._shown_colors[split] = shown
             self._tasks[split] = {int(t): tuple(sorted(c)) for t, c in store.tasks(split).items()}
             log.info("loaded split %r: %d videos, %d snippets", split, len(videos), sum(len(v) for v in videos))
         return self._videos[split]
@@ -257,6 +316,12 @@ class ReacherDataModule(L.LightningDataModule):
                 )
             self.heldout_videos = [videos[i] for i in heldout]
             self.train_videos, self.val_videos = self._validation_split([videos[i] for i in train], rng)
+            if self.none_test and not self._none_pairs(self.heldout_videos, 1, 1):
+                raise ValueError(
+                    f"data.none_test: no held-out video of preset {self.hparams.preset!r} has a partner task (the demo's "
+                    "task with one goal replaced by a colour the demo shows, unreached): use more tasks "
+                    "(data.dataset_overrides.n_tasks) or set data.none_test=false"
+                )
 
     def _validation_split(self, train: list[SnippetVideo], rng) -> tuple[list[SnippetVideo], list[SnippetVideo]]:
         """Validation videos taken from the training part, so that choosing a checkpoint by
@@ -271,6 +336,14 @@ class ReacherDataModule(L.LightningDataModule):
                 "validating on the held-out (same_task) videos, as the original did", MIN_TRAIN_PER_TASK, per_task,
             )
         return train, self.heldout_videos
+
+    def _none_pairs(self, videos: list[SnippetVideo], repeats: int, max_pairs: int) -> list[EvaluationPair]:
+        """``unseen_goal_pairs`` of some videos of the train split (held-out or validation)."""
+        position = {id(v): i for i, v in enumerate(self._videos[TRAIN_SPLIT])}
+        shown = [self._shown_colors[TRAIN_SPLIT][position[id(v)]] for v in videos]
+        return unseen_goal_pairs(
+            [v.task_id for v in videos], shown, self.train_task_classes, repeats, max_pairs, self.hparams.seed
+        )
 
     @property
     def train_task_classes(self) -> dict[int, tuple[int, ...]]:
@@ -303,11 +376,17 @@ class ReacherDataModule(L.LightningDataModule):
     def train_dataloader(self) -> DataLoader:
         hp = self.hparams
         if hp.train_sampling == "snippets":
-            dataset = SnippetDataset(self.train_videos, self.train_classes, augment=hp.augment)
-            generator = torch.Generator().manual_seed(hp.seed)
+            dataset = SnippetDataset(self.train_videos, self.train_classes, augment=hp.augment, seed=hp.seed)
+            drop_last = len(dataset) >= hp.snippet_batch_size
+            # each epoch's order from (seed, epoch); resumed mid-epoch (ckpt_path=, Lightning has
+            # restored its loop counters), it skips the snippets its epoch already used
+            sampler = ShuffledEpochSampler(len(dataset), hp.seed)
+            if self.trainer is not None:
+                batches_done = self.trainer.fit_loop.epoch_loop.batch_progress.current.completed
+                sampler.skip_batches(batches_done, hp.snippet_batch_size, drop_last)
             return self._loader(
-                dataset, batch_size=hp.snippet_batch_size, shuffle=True, drop_last=len(dataset) >= hp.snippet_batch_size,
-                generator=generator, collate_fn=partial(collate_snippets, as_float=False),
+                dataset, batch_size=hp.snippet_batch_size, sampler=sampler, drop_last=drop_last,
+                collate_fn=partial(collate_snippets, as_float=False),
             )
         dataset = EpisodeDataset(
             self.train_videos, hp.episodes_per_epoch, hp.seed, self.train_task_classes, augment=hp.augment
@@ -333,6 +412,23 @@ class ReacherDataModule(L.LightningDataModule):
             EvaluationDataset(videos, pairs), batch_size=self.hparams.eval_batch_size, collate_fn=partial(collate_episodes, as_float=False)
         )
 
+    def _episode_loader(self, dataset) -> DataLoader:
+        return self._loader(dataset, batch_size=self.hparams.eval_batch_size, collate_fn=partial(collate_episodes, as_float=False))
+
+    def none_val_dataloader(self) -> DataLoader | None:
+        """Validation episodes whose target reaches a goal the demo never does (label -1), for
+        choosing a "none of the above" threshold; None when ``none_test`` is off."""
+        if not self.none_test:
+            return None
+        if self.val_videos is self.heldout_videos:
+            log.warning(
+                "validation uses the held-out videos (data.val_videos_per_task): a threshold chosen on "
+                "none_val_dataloader() has seen the videos of the %s test set", NONE_TEST_SET,
+            )
+        hp = self.hparams
+        pairs = self._none_pairs(self.val_videos, hp.val_repeats, hp.val_max_pairs_per_task)
+        return self._episode_loader(EvaluationDataset(self.val_videos, pairs))
+
     def val_dataloader(self) -> DataLoader:
         hp = self.hparams
         return self._evaluation_loader(self.val_videos, self.train_task_classes, hp.val_repeats, hp.val_max_pairs_per_task)
@@ -341,6 +437,10 @@ class ReacherDataModule(L.LightningDataModule):
         hp = self.hparams
         loaders = []
         for name in self.test_set_names:
+            if name == NONE_TEST_SET:
+                pairs = self._none_pairs(self.heldout_videos, hp.eval_repeats, hp.none_max_pairs_per_task)
+                loaders.append(self._episode_loader(EvaluationDataset(self.heldout_videos, pairs)))
+                continue
             if name == "same_task":
                 videos, classes = self.heldout_videos, self.train_task_classes
             else:

@@ -23,16 +23,25 @@ ONE video to `(N, K)` logits, so the same module serves the reacher 3D CNN and t
 
 Target labels: argmax, or -1 where every class probability is below `none_threshold`; the
 "smoothed" metrics decode the probabilities over time first (`lfo.decoding`, `decoding`).
+
+Chosen on validation, never on a test set (`on_test_start`, before the first test batch, with
+the weights being tested): `none_threshold="auto"` takes the threshold of best "none" F1 over
+`none_threshold_grid` on the datamodule's `none_val_dataloader()` episodes; `switch_penalty="auto"`
+takes the Viterbi penalty of best smoothed mIoU over `switch_penalty_grid` on `val_dataloader()`.
+Until then (during fit) "auto" means no none threshold and a penalty of 2.0. Test sets whose
+ground truth has -1 also get a threshold sweep over `none_threshold_grid` (`none_sweeps`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import logging
 
 import learn2learn as l2l
 import lightning as L
 import numpy as np
 import torch
+from lightning.pytorch.utilities import move_data_to_device
 from torch import nn
 
 from lfo import decoding as temporal
@@ -41,8 +50,13 @@ from lfo.metrics import ProtocolAggregator, pair_metrics
 from lfo.models.checkpoints import NetFromSpec
 from lfo.models.classifier_module import to_primitive
 
+log = logging.getLogger(__name__)
+
 ALGORITHMS = ("maml", "reptile")
 INNER_PARAMS = ("all", "head")
+AUTO = "auto"
+# the Viterbi switch penalty while "auto" has not been chosen yet (validation during fit)
+PROVISIONAL_SWITCH_PENALTY = 2.0
 
 
 @contextlib.contextmanager
@@ -80,9 +94,11 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         eval_inner_steps: adaptation steps on the demo at validation/test (null: `inner_steps`).
         lr, weight_decay: the outer Adam.
         none_threshold: null = off; else a target snippet whose max class probability is below it
-            is labelled -1 ("none of the above").
+            is labelled -1 ("none of the above"); "auto": chosen on validation (module docstring).
+        none_threshold_grid: the thresholds "auto" chooses from, and of every test sweep.
         init_from: a checkpoint whose weights start meta-training (head excluded).
-        decoding, switch_penalty, median_window: the temporal decoding of the smoothed metrics.
+        decoding, switch_penalty, median_window: the temporal decoding of the smoothed metrics;
+            switch_penalty "auto": chosen on validation from `switch_penalty_grid`.
     """
 
     # the datamodule's count that sizes the head when model.net.n_way is null
@@ -100,15 +116,19 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         reptile_inner_optimizer: str = "sgd",
         lr: float = 1e-4,
         weight_decay: float = 0.0,
-        none_threshold: float | None = None,
+        none_threshold: float | str | None = None,
         init_from: str | None = None,
         decoding: str = "viterbi",
-        switch_penalty: float = 2.0,
+        switch_penalty: float | str = AUTO,
         median_window: int = 5,
+        none_threshold_grid: tuple[float, ...] = (0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99),
+        switch_penalty_grid: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0),
     ):
         super().__init__()
         # Hydra hands over DictConfigs; hyper-parameters must stay plain (weights_only checkpoints)
         net = dict(to_primitive(net))
+        none_threshold_grid = [float(t) for t in to_primitive(none_threshold_grid)]
+        switch_penalty_grid = [float(p) for p in to_primitive(switch_penalty_grid)]
         if algorithm not in ALGORITHMS:
             raise ValueError(f"model.algorithm must be one of {ALGORITHMS}, got {algorithm!r}")
         if reptile_inner_optimizer not in REPTILE_INNER_OPTIMIZERS:
@@ -121,8 +141,24 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             raise ValueError(f"model.decoding must be one of {temporal.DECODING_METHODS}, got {decoding!r}")
         if inner_steps < 1 or (eval_inner_steps is not None and eval_inner_steps < 1):
             raise ValueError(f"model.inner_steps / eval_inner_steps must be >= 1, got {inner_steps} / {eval_inner_steps}")
-        if none_threshold is not None and not 0.0 < none_threshold < 1.0:
-            raise ValueError(f"model.none_threshold must lie in (0, 1) or be null, got {none_threshold}")
+        if none_threshold is not None and none_threshold != AUTO and not (
+            isinstance(none_threshold, (int, float)) and 0.0 < none_threshold < 1.0
+        ):
+            raise ValueError(f"model.none_threshold must lie in (0, 1), be null (off) or 'auto', got {none_threshold!r}")
+        if switch_penalty != AUTO and not (isinstance(switch_penalty, (int, float)) and switch_penalty >= 0):
+            raise ValueError(f"model.switch_penalty must be a number >= 0 or 'auto', got {switch_penalty!r}")
+        # distinct in two decimals: the sweep's metric keys name a threshold by round(100 t)
+        if (
+            not none_threshold_grid
+            or not all(0.0 < t < 1.0 for t in none_threshold_grid)
+            or len({round(100 * t) for t in none_threshold_grid}) != len(none_threshold_grid)
+        ):
+            raise ValueError(
+                f"model.none_threshold_grid must be a non-empty list of numbers in (0, 1) that differ in their first "
+                f"two decimals, got {none_threshold_grid}"
+            )
+        if not switch_penalty_grid or min(switch_penalty_grid) < 0:
+            raise ValueError(f"model.switch_penalty_grid must be a non-empty list of numbers >= 0, got {switch_penalty_grid}")
         self.save_hyperparameters()
         self.net: nn.Module | None = None
         if net.get("n_way") is not None:
@@ -131,6 +167,12 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         self._none_counts: dict[str, np.ndarray] = {}
         # per test set: (query probabilities, query labels) of every pair, for the threshold sweep
         self.test_predictions: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+        # what "auto" chose on validation (None: not chosen yet), with the scores behind the choice
+        self.chosen_none_threshold: float | None = None
+        self.chosen_switch_penalty: float | None = None
+        self.penalty_scores: list[dict] = []  # validation smoothed mIoU per switch penalty
+        # "none" sweeps over none_threshold_grid: "validation" (what auto chose from), test sets
+        self.none_sweeps: dict[str, list[dict]] = {}
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         # the weights are in this checkpoint: loading it must not need the init_from file again
@@ -142,6 +184,20 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
     @property
     def n_way(self) -> int:
         return int(self.hparams.net["n_way"])
+
+    @property
+    def none_threshold(self) -> float | None:
+        """The "none of the above" threshold in use (None: off, or "auto" not chosen yet)."""
+        if self.hparams.none_threshold == AUTO:
+            return self.chosen_none_threshold
+        return self.hparams.none_threshold
+
+    @property
+    def switch_penalty(self) -> float:
+        """The Viterbi switch penalty in use."""
+        if self.hparams.switch_penalty == AUTO:
+            return PROVISIONAL_SWITCH_PENALTY if self.chosen_switch_penalty is None else self.chosen_switch_penalty
+        return float(self.hparams.switch_penalty)
 
     # ------------------------------------------------------------------------------------------
     # episodes
@@ -218,9 +274,9 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         return temporal.decode(
             probs,
             method,
-            switch_penalty=self.hparams.switch_penalty,
+            switch_penalty=self.switch_penalty,
             median_window=self.hparams.median_window,
-            none_threshold=self.hparams.none_threshold,
+            none_threshold=self.none_threshold,
         )
 
     # ------------------------------------------------------------------------------------------
@@ -309,8 +365,54 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             return names[dataloader_idx]
         return "" if dataloader_idx == 0 else str(dataloader_idx)
 
+    # ------------------------------------------------------------------------------------------
+    # choices made on validation episodes, before testing
+
+    def _validation_pairs(self, loader) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(query probabilities, query labels) of the episodes of a validation loader, at most
+        `trainer.limit_val_batches` batches (the same episodes on every process)."""
+        limit = self.trainer.limit_val_batches
+        pairs = []
+        for one_loader in loader if isinstance(loader, (list, tuple)) else [loader]:
+            n_batches = len(one_loader)
+            n_batches = min(n_batches, limit) if isinstance(limit, int) else int(n_batches * limit)
+            for batch_idx, batch in enumerate(one_loader):
+                if batch_idx >= n_batches:
+                    break
+                batch = move_data_to_device(batch, self.device)
+                for support_x, support_y, query_x, query_y in self._episodes(batch):
+                    probs = self.localize(support_x, support_y, query_x)
+                    pairs.append((probs.cpu().numpy(), query_y.cpu().numpy()))
+        return pairs
+
+    def on_test_start(self) -> None:
+        """Choose the "auto" none threshold and switch penalty on validation episodes."""
+        datamodule = self.trainer.datamodule
+        if self.hparams.none_threshold == AUTO:
+            loader = getattr(datamodule, "none_val_dataloader", lambda: None)()
+            pairs = self._validation_pairs(loader) if loader is not None else []
+            if not pairs:
+                raise ValueError(
+                    "model.none_threshold=auto chooses the threshold on validation episodes whose target shows a "
+                    "goal the demo does not (datamodule.none_val_dataloader()); this datamodule gives none: "
+                    "set data.none_test=true (reacher) or a number for model.none_threshold"
+                )
+            rows = temporal.none_threshold_sweep(pairs, self.hparams.none_threshold_grid)
+            self.none_sweeps["validation"] = rows
+            self.chosen_none_threshold = float(self.trainer.strategy.broadcast(temporal.best_none_threshold(rows)))
+        if self.hparams.switch_penalty == AUTO and self.hparams.decoding == "viterbi":
+            pairs = self._validation_pairs(datamodule.val_dataloader()) if datamodule is not None else []
+            if pairs:
+                penalty, self.penalty_scores = temporal.best_switch_penalty(
+                    pairs, self.hparams.switch_penalty_grid, self.none_threshold
+                )
+                self.chosen_switch_penalty = float(self.trainer.strategy.broadcast(penalty))
+            else:
+                log.warning("switch_penalty=auto: no validation episodes; the smoothed metrics use %s", self.switch_penalty)
+
     def on_test_epoch_start(self) -> None:
         self._test_aggregators, self._none_counts, self.test_predictions = {}, {}, {}
+        self.none_sweeps = {k: v for k, v in self.none_sweeps.items() if k == "validation"}
 
     def test_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
         name = self._test_set_name(dataloader_idx)
@@ -334,11 +436,35 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
                 key = f"test/{metric}_{name}" if name else f"test/{metric}"
                 self.log(key, mean, sync_dist=False)
                 self.log(f"{key}_std", std, sync_dist=False)
-            if self.hparams.none_threshold is not None:
+            suffix = f"_{name}" if name else ""
+            if self.none_threshold is not None:
                 precision, recall = temporal.precision_recall(*np.sum(self._from_every_process(self._none_counts[name]), axis=0))
-                suffix = f"_{name}" if name else ""
                 self.log(f"test/none_precision{suffix}", precision, sync_dist=False)
                 self.log(f"test/none_recall{suffix}", recall, sync_dist=False)
+                self.log(f"test/none_f1{suffix}", temporal.none_f1(precision, recall), sync_dist=False)
+            self._log_none_sweep(name, suffix)
+        if self.none_threshold is not None:
+            self.log("test/none_threshold", float(self.none_threshold), sync_dist=False)
+        if self.hparams.decoding == "viterbi":
+            self.log("test/viterbi_penalty", float(self.switch_penalty), sync_dist=False)
+
+    def _log_none_sweep(self, name: str, suffix: str) -> None:
+        """Sets whose ground truth has -1: precision/recall/F1 of "none" at every grid threshold
+        (`test/none_precision@50_<set>` for 0.5), pooled over the pairs of every process."""
+        grid = self.hparams.none_threshold_grid
+        pairs = self.test_predictions.get(name, [])
+        totals = temporal.none_sweep_totals(pairs, grid) if pairs else np.zeros((len(grid), len(temporal.SWEEP_TOTALS)))
+        gathered = self._from_every_process((totals, len(pairs)))
+        totals, n_pairs = sum(t for t, _ in gathered), sum(n for _, n in gathered)
+        tp, fn = totals[0, 0], totals[0, 2]
+        if n_pairs == 0 or tp + fn == 0:
+            return  # no snippet to find: "none" recall is undefined at every threshold
+        rows = temporal.sweep_rows(grid, totals, n_pairs)
+        self.none_sweeps[name] = rows
+        for row in rows:
+            at = f"@{round(100 * row['threshold'])}"
+            for metric in ("none_precision", "none_recall", "none_f1"):
+                self.log(f"test/{metric}{at}{suffix}", row[metric], sync_dist=False)
 
     def _from_every_process(self, value) -> list:
         """[value] of each process under DDP (so every rank logs the same protocol numbers)."""
