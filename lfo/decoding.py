@@ -204,10 +204,13 @@ def none_threshold_sweep(pairs, thresholds, method: str = "argmax", **decode_opt
 
 
 def best_none_threshold(rows: list[dict]) -> float:
-    """The threshold of highest "none" F1 (ties: the lowest, i.e. the fewest "none" labels)."""
+    """The threshold of highest snippet mIoU on the sweep's episodes, "none" counted as a class
+    (ties: highest "none" F1, then the lowest threshold). Not "none" F1 alone: with an unsure
+    localizer, F1 is best when nearly every snippet is "none" (recall 1 at the base-rate
+    precision), which wipes out the real segments (measured, docs/results.md)."""
     if not rows:
         raise ValueError("best_none_threshold needs the rows of a non-empty sweep")
-    best = max(rows, key=lambda row: (row["none_f1"], -row["threshold"]))
+    best = max(rows, key=lambda row: (row["miou"], row["none_f1"], -row["threshold"]))
     return best["threshold"]
 
 

@@ -260,3 +260,13 @@ def test_train_py_on_tiny_preset_b_writes_the_none_metrics_and_the_sweep(data_di
     assert {r["episodes"] for r in rows} == {"validation", NONE_TEST_SET}
     assert sum(r["chosen"] == "True" for r in rows) == 2  # the chosen threshold, in both
     assert (tmp_path / "results" / "viterbi_penalty.csv").is_file()
+
+
+def test_threshold_choice_is_by_miou_not_by_none_f1_alone():
+    # the measured case (docs/results.md): an unsure localizer gets its best "none" F1 by calling
+    # every snippet "none" (0.9), which costs the real segments; mIoU picks the threshold between
+    rows = [{"threshold": 0.6, "miou": 0.236, "none_f1": 0.485}, {"threshold": 0.7, "miou": 0.280, "none_f1": 0.627},
+            {"threshold": 0.9, "miou": 0.253, "none_f1": 0.672}]
+    assert best_none_threshold(rows) == 0.7
+    tie = [{"threshold": 0.8, "miou": 0.3, "none_f1": 0.5}, {"threshold": 0.6, "miou": 0.3, "none_f1": 0.4}]
+    assert best_none_threshold(tie) == 0.8

@@ -24,7 +24,7 @@ reptile_inner_optimizer: sgd  # unused by MAML
 lr: 1.0e-4
 weight_decay: 0.0
 # null: off; else a target snippet whose max class probability is below it is labelled -1;
-# auto: the grid threshold of best "none" F1 on the validation none-of-the-above episodes
+# auto: the grid threshold of best mIoU ("none" a class) on the validation none-of-the-above episodes
 # (data.none_test), chosen at test start. Test sets with -1 ground truth also get a sweep over the
 # grid (test/none_f1@50_<set>, results/none_threshold_sweep.csv)
 none_threshold: null

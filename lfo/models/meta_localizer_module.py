@@ -25,7 +25,7 @@ Target labels: argmax, or -1 where every class probability is below `none_thresh
 "smoothed" metrics decode the probabilities over time first (`lfo.decoding`, `decoding`).
 
 Chosen on validation, never on a test set (`on_test_start`, before the first test batch, with
-the weights being tested): `none_threshold="auto"` takes the threshold of best "none" F1 over
+the weights being tested): `none_threshold="auto"` takes the threshold of best mIoU ("none" a class; ties: "none" F1) over
 `none_threshold_grid` on the datamodule's `none_val_dataloader()` episodes; `switch_penalty="auto"`
 takes the Viterbi penalty of best smoothed mIoU over `switch_penalty_grid` on `val_dataloader()`.
 Until then (during fit) "auto" means no none threshold and a penalty of 2.0. Test sets whose
