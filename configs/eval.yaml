@@ -12,3 +12,6 @@ task_name: eval
 tags: []
 seed: 0
 ckpt_path: ???
+# settings of the checkpoint's module to change for this evaluation (its weights are kept), e.g.
+# +model_overrides.none_threshold=auto +model_overrides.switch_penalty=1.0; empty: as trained
+model_overrides: {}

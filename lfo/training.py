@@ -69,7 +69,8 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
     _start_run(cfg)
 
     datamodule: L.LightningDataModule = hydra.utils.instantiate(cfg.data)
-    model = runs.load_module(cfg.ckpt_path)
+    overrides = cfg.get("model_overrides")
+    model = runs.load_module(cfg.ckpt_path, **(OmegaConf.to_container(overrides, resolve=True) if overrides else {}))
     loggers = runs.instantiate_group(cfg.get("logger"))
     results_table = ResultsTable(Path(cfg.paths.output_dir) / "results")
     trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=[results_table], logger=loggers or False)

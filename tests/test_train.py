@@ -89,3 +89,17 @@ def test_eval_on_the_trained_checkpoint(trained_run):
     assert proc.returncode == 0, proc.stderr[-3000:]
     metrics = json.loads((eval_out / "metrics.json").read_text())
     assert 0.0 <= metrics["test/miou_same_task"] <= 1.0
+
+
+def test_eval_overrides_settings_of_the_checkpoint_module(trained_run):
+    tmp, out = trained_run
+    eval_out = tmp / "eval_argmax"
+    proc = _run("eval.py", [f"ckpt_path={out}/checkpoints/last.ckpt", "data.videos_per_task=3",
+                            "+data.dataset_overrides.unseen_videos_per_task=3", "trainer.limit_test_batches=2",
+                            "+model_overrides.decoding=argmax",
+                            f"paths.data_dir={tmp}/data", f"paths.output_dir={eval_out}"], tmp)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    metrics = json.loads((eval_out / "metrics.json").read_text())
+    # "smoothed" with argmax decoding is the raw prediction
+    for row in ("same_task", "unseen_task"):
+        assert metrics[f"test/miou_smoothed_{row}"] == metrics[f"test/miou_{row}"]
