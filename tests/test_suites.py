@@ -97,3 +97,14 @@ def test_resume_reads_finished_columns_instead_of_training(tmp_path):
                                    "smoothed": pytest.approx(0.6)}
     assert record["unseen_task"]["meta_learning"] == 0.25
     assert not (tmp_path / "no_data").exists()  # nothing was generated or trained
+
+
+@pytest.mark.parametrize("experiment", ["demo", "table1_a", "table1_b", "table1_c"])
+def test_table1_experiments_compose_both_columns(experiment, tmp_path):
+    cfg, columns = _columns([f"experiment={experiment}"], tmp_path)
+    assert cfg.suite.kind == "table1" and set(cfg.suite.panel) <= set(paper.TABLE1)
+    classifier, meta = columns["classifier"][1], columns["meta_learning"][1]
+    assert classifier.model._target_.endswith("ClassifierLocalizer")
+    assert meta.model._target_.endswith("MetaLocalizer")
+    assert meta.model.init_from == str(tmp_path / "classifier/checkpoints/last.ckpt")
+    assert classifier.data.preset == meta.data.preset == cfg.suite.panel
