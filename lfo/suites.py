@@ -134,11 +134,7 @@ def table2_body(suite: DictConfig, results: dict[str, dict[str, float]], steps: 
 
 def table2_markdown(name: str, body: dict, record: dict, extra: dict[str, float | None]) -> str:
     lines = [
-        f"### {name}",
-        "",
-        f"Command: `{record['command']}`; seeds {record['seeds']}; wall time {record['wall_s']:.0f} s; "
-        f"machine: {record['machine']}.",
-        "",
+        *_heading(name, record),
         "PPO success rate over the evaluation episodes, per subtask (the demo's order; the paper: orange / green).",
         "",
         "| reward source | subtask 0 (ours) | subtask 1 (ours) | subtask 0 (paper) | subtask 1 (paper) | PPO steps per policy |",
@@ -158,17 +154,24 @@ def table2_markdown(name: str, body: dict, record: dict, extra: dict[str, float 
     return "\n".join(lines) + "\n"
 
 
+def _heading(name: str, record: dict) -> list[str]:
+    """A table section's title and how it was made."""
+    return [
+        f"### {name}",
+        "",
+        f"Command: `{record['command']}`; seeds {record['seeds']}; wall time {record['wall_s']:.0f} s; "
+        f"machine: {record['machine']}.",
+        "",
+    ]
+
+
 def _fmt(value) -> str:
     return "–" if value is None else f"{value:.4f}"
 
 
 def table1_markdown(name: str, panel: str, rows: dict, record: dict) -> str:
     lines = [
-        f"### {name}",
-        "",
-        f"Command: `{record['command']}`; seeds {record['seeds']}; wall time {record['wall_s']:.0f} s; "
-        f"machine: {record['machine']}.",
-        "",
+        *_heading(name, record),
         "| row | classifier (ours) | classifier (paper) | meta-learning (ours) | std | meta-learning (paper) | smoothed (ours) |",
         "|---|---|---|---|---|---|---|",
     ]

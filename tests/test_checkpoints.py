@@ -4,8 +4,6 @@ fine-tune (``model.init_from=``) loads weights only, and every localizer's check
 ``weights_only=True``."""
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -15,19 +13,12 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
+from cli import ROOT, TINY_REACHER, train_ok
 from lfo import runs
 from lfo.data.episodes import EpochSampler, ShuffledEpochSampler, SnippetDataset
 from lfo.data.reacher_datamodule import ReacherDataModule
 
-ROOT = Path(__file__).resolve().parents[1]
-TINY = [
-    "debug=fast",
-    "data.videos_per_task=3",
-    "+data.dataset_overrides.unseen_videos_per_task=3",
-    "callbacks.progress_bar=null",
-    "+print_config=false",
-    "trainer.limit_val_batches=1",
-]
+TINY = TINY_REACHER + ["+print_config=false", "trainer.limit_val_batches=1"]
 # Reptile, 2 episodes a step, 3 steps an epoch: stopping at step 2 interrupts an epoch
 REPTILE = [
     "model=reptile_cnn3d",
@@ -50,13 +41,7 @@ CLASSIFIER = [
 
 
 def _train(overrides, tmp, out):
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "train.py"), *TINY, f"paths.data_dir={tmp}/data", f"paths.output_dir={out}",
-         *overrides],
-        cwd=tmp, capture_output=True, text=True, timeout=900,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return proc
+    return train_ok(TINY, overrides, tmp, out)
 
 
 def _load(path):

@@ -5,25 +5,18 @@ MAML, whose meta-gradient is back-propagated. (Reptile's, theta - mean(theta_ada
 difference of nearly equal float32 weights: its rounding depends on how the mean is split, and
 Adam turns that noise on near-zero components into steps of size lr.)"""
 
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 
+from cli import TINY_REACHER, train_ok
 from lfo import runs
 
-ROOT = Path(__file__).resolve().parents[1]
-COMMON = [
+COMMON = TINY_REACHER + [
     "model=maml_cnn3d",
     "model.first_order=true",
     "model.inner_params=head",
     "model.inner_steps=1",
-    "debug=fast",
-    "data.videos_per_task=3",
-    "+data.dataset_overrides.unseen_videos_per_task=3",
-    "callbacks.progress_bar=null",
     "+print_config=false",
     "trainer.max_steps=2",
     "trainer.val_check_interval=2",
@@ -33,13 +26,7 @@ COMMON = [
 
 
 def _train(overrides, tmp, out):
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "train.py"), *COMMON, f"paths.data_dir={tmp}/data", f"paths.output_dir={out}",
-         *overrides],
-        cwd=tmp, capture_output=True, text=True, timeout=900,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return proc
+    return train_ok(COMMON, overrides, tmp, out)
 
 
 @pytest.mark.slow

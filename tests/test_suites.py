@@ -3,17 +3,14 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
 
+from cli import ROOT, run_script
 from lfo import paper
 from lfo.suites import column_configs, ppo_steps, table2_body, table2_markdown
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _columns(overrides, output_dir):
@@ -85,11 +82,9 @@ def test_resume_reads_finished_columns_instead_of_training(tmp_path):
         metrics = {"test/miou_same_task": value, "test/miou_unseen_task": value / 2,
                    "test/miou_same_task_std": 0.01, "test/miou_smoothed_same_task": value + 0.1}
         (out / column / "metrics.json").write_text(json.dumps(metrics))
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "train.py"), "experiment=demo", "suite.resume=true",
-         f"paths.output_dir={out}", f"paths.data_dir={tmp_path}/no_data", "hydra.run.dir=" + str(tmp_path / "h")],
-        cwd=tmp_path, capture_output=True, text=True, timeout=300,
-    )
+    proc = run_script("train.py", ["experiment=demo", "suite.resume=true", f"paths.output_dir={out}",
+                                   f"paths.data_dir={tmp_path}/no_data", "hydra.run.dir=" + str(tmp_path / "h")],
+                      tmp_path, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "already finished" in proc.stdout
     record = json.loads((out / "demo.json").read_text())

@@ -4,9 +4,6 @@ every job saves its config and finishes its own wandb run."""
 import csv
 import json
 import os
-import subprocess
-import sys
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -14,9 +11,9 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
+from cli import ROOT, run_script
 from lfo.callbacks.results_table import SET_COLUMNS, TASK_COLUMNS, ResultsTable
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_wandb_logger_config_is_offline_and_under_the_run_dir():
@@ -91,8 +88,7 @@ def test_multirun_over_seeds_finishes_one_offline_wandb_run_per_job(tmp_path):
         "trainer.limit_test_batches=1", f"paths.data_dir={tmp_path}/data", f"hydra.sweep.dir={sweep}",
     ]
     env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true"}
-    proc = subprocess.run([sys.executable, str(ROOT / "train.py"), *overrides], cwd=tmp_path, env=env,
-                          capture_output=True, text=True, timeout=1200)
+    proc = run_script("train.py", overrides, tmp_path, timeout=1200, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     run_ids = set()
     for job, seed in [("0", 0), ("1", 1)]:

@@ -1,21 +1,13 @@
 """train.py and eval.py through the real configs: composition, bad input, a tiny end-to-end run."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 
-ROOT = Path(__file__).resolve().parents[1]
-TINY = [
-    "debug=fast",
-    "data.videos_per_task=3",
-    "+data.dataset_overrides.unseen_videos_per_task=3",
-    "callbacks.progress_bar=null",
-]
+from cli import ROOT, TINY_REACHER, run_script
+
 
 
 def _compose(overrides):
@@ -23,12 +15,6 @@ def _compose(overrides):
         return compose(config_name="train", overrides=overrides)
 
 
-def _run(script, overrides, tmp_path, **kwargs):
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / script), *overrides],
-        cwd=tmp_path, capture_output=True, text=True, timeout=900, **kwargs,
-    )
-    return proc
 
 
 def test_overrides_reach_the_config():
@@ -55,7 +41,7 @@ def test_unknown_group_or_key_fails_in_hydra(override):
 
 
 def test_impossible_value_fails_before_any_work(tmp_path):
-    proc = _run("train.py", ["data.videos_per_task=-2", f"paths.data_dir={tmp_path}/data",
+    proc = run_script("train.py", ["data.videos_per_task=-2", f"paths.data_dir={tmp_path}/data",
                              f"paths.output_dir={tmp_path}/out"], tmp_path)
     assert proc.returncode != 0
     assert "videos_per_task" in proc.stderr + proc.stdout
@@ -66,7 +52,7 @@ def test_impossible_value_fails_before_any_work(tmp_path):
 def trained_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("train")
     out = tmp / "out"
-    proc = _run("train.py", TINY + [f"paths.data_dir={tmp}/data", f"paths.output_dir={out}"], tmp)
+    proc = run_script("train.py", TINY_REACHER + [f"paths.data_dir={tmp}/data", f"paths.output_dir={out}"], tmp)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return tmp, out
 
@@ -83,7 +69,7 @@ def test_classifier_end_to_end_writes_metrics(trained_run):
 def test_eval_on_the_trained_checkpoint(trained_run):
     tmp, out = trained_run
     eval_out = tmp / "eval"
-    proc = _run("eval.py", [f"ckpt_path={out}/checkpoints/last.ckpt", "data.videos_per_task=3",
+    proc = run_script("eval.py", [f"ckpt_path={out}/checkpoints/last.ckpt", "data.videos_per_task=3",
                             "+data.dataset_overrides.unseen_videos_per_task=3", "trainer.limit_test_batches=2",
                             f"paths.data_dir={tmp}/data", f"paths.output_dir={eval_out}"], tmp)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -94,7 +80,7 @@ def test_eval_on_the_trained_checkpoint(trained_run):
 def test_eval_overrides_settings_of_the_checkpoint_module(trained_run):
     tmp, out = trained_run
     eval_out = tmp / "eval_argmax"
-    proc = _run("eval.py", [f"ckpt_path={out}/checkpoints/last.ckpt", "data.videos_per_task=3",
+    proc = run_script("eval.py", [f"ckpt_path={out}/checkpoints/last.ckpt", "data.videos_per_task=3",
                             "+data.dataset_overrides.unseen_videos_per_task=3", "trainer.limit_test_batches=2",
                             "+model_overrides.decoding=argmax",
                             f"paths.data_dir={tmp}/data", f"paths.output_dir={eval_out}"], tmp)

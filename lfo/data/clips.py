@@ -28,6 +28,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from lfo.data.episodes import dihedral
+
 CLIP_SOURCES = ("gt", "localizer", "single_demo", "unsegmented")
 # REFERENCE §4 drops clips of 32 frames or fewer
 DEFAULT_MIN_CLIP_LENGTH = 33
@@ -181,15 +183,12 @@ class FramePairDataset(Dataset):
             clip = clips[rng.integers(len(clips))]
             t, t_other = rng.choice(clip.length, size=2, replace=False)
             frames = self.video_frames[clip.video]
-            pair = np.stack([frames[clip.start + t], frames[clip.start + t_other]])
+            pair = torch.from_numpy(np.stack([frames[clip.start + t], frames[clip.start + t_other]]))
             if self.augment:
-                # (2, H, W, 3): the image plane is axes 1, 2
-                k = int(rng.integers(8))
-                pair = np.rot90(pair, k % 4, axes=(1, 2))
-                pair = np.ascontiguousarray(pair[:, :, ::-1] if k >= 4 else pair)
+                pair = dihedral(pair, int(rng.integers(8)), dims=(1, 2))  # (2, H, W, 3): H, W are dims 1, 2
             pairs.append(pair)
             labels.append(float(t < t_other))
-        return {"frames": torch.from_numpy(np.stack(pairs)), "label": torch.tensor(labels, dtype=torch.float32)}
+        return {"frames": torch.stack(pairs), "label": torch.tensor(labels, dtype=torch.float32)}
 
 
 class SegmentDataset(Dataset):

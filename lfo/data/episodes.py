@@ -75,13 +75,13 @@ def to_unit_float(x: torch.Tensor) -> torch.Tensor:
     return x.float()
 
 
-def dihedral(x: torch.Tensor, k: int) -> torch.Tensor:
-    """One of the 8 symmetries of the square image plane (the last two dims): ``k % 4`` quarter
-    turns, mirrored when ``k >= 4``. For the top-down reacher view they keep every label (which
-    target is being reached) while changing the layout, against memorising layouts
-    (docs/diagnosis_localization.md)."""
-    x = torch.rot90(x, k % 4, dims=(-2, -1))
-    return x.flip(-1) if k >= 4 else x
+def dihedral(x: torch.Tensor, k: int, dims: tuple[int, int] = (-2, -1)) -> torch.Tensor:
+    """One of the 8 symmetries of the square image plane (``dims``: height, width; the last two
+    by default): ``k % 4`` quarter turns, mirrored (width reversed) when ``k >= 4``. For the
+    top-down reacher view they keep every label (which target is being reached) while changing
+    the layout, against memorising layouts (docs/diagnosis_localization.md)."""
+    x = torch.rot90(x, k % 4, dims=dims)
+    return x.flip(dims[1]) if k >= 4 else x
 
 
 class LabelledSequence(Protocol):
