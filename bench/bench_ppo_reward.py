@@ -1,12 +1,12 @@
 """PPO env steps per second with the learned reward vs the ground-truth reward, in ONE run.
 
     .venv/bin/python bench/bench_ppo_reward.py [--steps 8192] [--n-envs 1 2] [--vec-env dummy|subproc]
-        [--reward-ckpt R.ckpt] [--json out.json]
+        [--batching rollout step] [--reward-ckpt R.ckpt] [--json out.json]
 
 For each ``--n-envs`` value: the same PPO (REFERENCE §4 settings, ``n_steps`` 2048 per env) on
-subtask 0 of a two-target task, once with the env's reward and once with the learned reward
-(every step rendered, g on all envs' frames in one batch), alternating, so both see the same
-machine load. The learned reward is the given reward checkpoint's subtask 0, or an untrained g
+subtask 0 of a two-target task, once with the env's reward and once per ``--batching`` mode of the
+learned reward (every step rendered; g on all envs' frames once per step, or on a whole rollout's
+frames at its end), alternating, so all see the same machine load. The learned reward is the given reward checkpoint's subtask 0, or an untrained g
 (the cost does not depend on the weights). Also times the parts of one step in isolation: env
 step, render, g on a batch of ``n_envs`` frames. Target: learned/ground-truth >= 0.6.
 """
@@ -68,6 +68,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2, help="alternating measurements per condition")
     parser.add_argument("--vec-env", default="dummy", choices=["dummy", "subproc"],
                         help="vector env of the learned-reward condition (ground truth: always dummy, its fastest)")
+    parser.add_argument("--batching", nargs="+", default=["rollout", "step"], choices=["rollout", "step"],
+                        help="ppo.reward_batching modes of the learned reward to time")
     parser.add_argument("--reward-ckpt", default=None)
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
@@ -78,25 +80,31 @@ def main() -> None:
     torch.set_num_threads(1)
     for n_envs in args.n_envs:
         gt_settings = PPOSettings(total_timesteps=args.steps, n_envs=n_envs, n_steps=2048, eval_episodes=0, seed=0)
-        learned_settings = PPOSettings(**{**vars(gt_settings), "vec_env": args.vec_env})
-        speeds = {"ground_truth": [], "learned": []}
+        conditions = [("ground_truth", None, gt_settings)] + [
+            (f"learned_{mode}", reward, PPOSettings(**{**vars(gt_settings), "vec_env": args.vec_env, "reward_batching": mode}))
+            for mode in args.batching
+        ]
+        speeds = {name: [] for name, _, _ in conditions}
         for _ in range(args.repeats):
-            for name, condition, settings in (("ground_truth", None, gt_settings), ("learned", reward, learned_settings)):
+            for name, condition, settings in conditions:
                 run = train_ppo(settings, subtask_env_factory(TASK, 0), condition, output_dir=None, evaluate=False)
                 speeds[name].append(run.steps_per_s)
         row = {"n_envs": n_envs, "learned_vec_env": args.vec_env,
-               "gt_steps_per_s": float(np.median(speeds["ground_truth"])),
-               "learned_steps_per_s": float(np.median(speeds["learned"])),
+               **{f"{name}_steps_per_s": float(np.median(v)) for name, v in speeds.items()},
                **time_parts(reward, n_envs)}
-        row["ratio"] = row["learned_steps_per_s"] / row["gt_steps_per_s"]
+        for mode in args.batching:
+            row[f"ratio_{mode}"] = row[f"learned_{mode}_steps_per_s"] / row["ground_truth_steps_per_s"]
         results["rows"].append(row)
         print(json.dumps(row), flush=True)
-    print("| n_envs | ground truth steps/s | learned steps/s | ratio | env step ms | render ms | g ms |")
-    print("|---|---|---|---|---|---|---|")
+    modes = args.batching
+    print("| n_envs | ground truth steps/s | " + " | ".join(f"learned ({m}) steps/s | ratio ({m})" for m in modes)
+          + " | env step ms | render ms | g ms (per step call) |")
+    print("|---|---|" + "---|---|" * len(modes) + "---|---|---|")
     for row in results["rows"]:
         g_key = next(k for k in row if k.startswith("g_batch"))
-        print(f"| {row['n_envs']} | {row['gt_steps_per_s']:.0f} | {row['learned_steps_per_s']:.0f} | "
-              f"{row['ratio']:.2f} | {row['env_step_ms']:.3f} | {row['render_ms']:.3f} | {row[g_key]:.3f} |")
+        cells = " | ".join(f"{row[f'learned_{m}_steps_per_s']:.0f} | {row[f'ratio_{m}']:.2f}" for m in modes)
+        print(f"| {row['n_envs']} | {row['ground_truth_steps_per_s']:.0f} | {cells} | "
+              f"{row['env_step_ms']:.3f} | {row['render_ms']:.3f} | {row[g_key]:.3f} |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

@@ -79,18 +79,36 @@ def test_learned_reward_is_the_difference_of_g_along_the_sequence():
     assert not reward.net.training  # stays in inference mode: BatchNorm uses running statistics
 
 
+def test_difference_head_is_antisymmetric_and_its_reward_ignores_the_first_frame():
+    torch.manual_seed(0)
+    net = TimeOrderNet(order_head="difference")
+    net.eval()
+    a, b = torch.rand(4, 3, 64, 64), torch.rand(4, 3, 64, 64)
+    assert torch.allclose(net(a, b), -net(b, a), atol=1e-5)
+    assert torch.allclose(net(a, a), torch.zeros(4), atol=1e-6)
+    reward = LearnedReward(net)
+    frames = torch.randint(0, 256, (1, 6, 64, 64, 3), dtype=torch.uint8)
+    other_start = frames.clone()
+    other_start[:, 0] = torch.randint(0, 256, (64, 64, 3), dtype=torch.uint8)
+    # R_t = h(o_{t+1}) - h(o_t): the episode's first frame only shifts the potential
+    assert torch.allclose(reward(frames)[:, 1:], reward(other_start)[:, 1:], atol=1e-4)
+    with pytest.raises(ValueError, match="order_head"):
+        TimeOrderNet(order_head="sum")
+
+
 def _datamodule(videos, **kwargs) -> RewardClipDataModule:
     defaults = dict(videos=videos, n_subtasks=2, min_clip_length=33, train_pairs_per_epoch=320, val_pairs=64,
                     batch_size=32, seed=0)
     return RewardClipDataModule(**{**defaults, **kwargs})
 
 
-def test_g_learns_the_order_of_a_synthetic_monotone_sequence(tmp_path):
+@pytest.mark.parametrize("order_head", ["concat", "difference"])
+def test_g_learns_the_order_of_a_synthetic_monotone_sequence(tmp_path, order_head):
     rng = np.random.default_rng(0)
     videos = [moving_square_video(rng) for _ in range(10)]
     L.seed_everything(0)
     datamodule = _datamodule(videos)
-    module = RewardPairwiseModule(n_subtasks=2)
+    module = RewardPairwiseModule(n_subtasks=2, order_head=order_head)
     trainer = L.Trainer(max_steps=120, accelerator="cpu", logger=False, enable_checkpointing=False,
                         enable_progress_bar=False, enable_model_summary=False, default_root_dir=tmp_path)
     trainer.fit(module, datamodule=datamodule)
@@ -189,6 +207,54 @@ def test_pairs_are_distinct_frames_of_one_clip_labelled_by_order():
     assert torch.equal(dataset[5]["frames"], dataset[5]["frames"])  # an index is a reproducible draw
     labels = torch.stack([dataset[i]["label"] for i in range(200)])
     assert 0.3 < labels.mean() < 0.7
+
+
+def test_off_demo_pairs_put_a_rendered_frame_before_a_clip_end():
+    frames = [np.arange(100, dtype=np.uint8)[:, None, None, None].repeat(2, 1).repeat(2, 2).repeat(3, 3)]
+    grouped = [[C.Clip(0, 0, 10, 50)], [C.Clip(0, 1, 60, 100)]]
+    off_demo = np.full((5, 2, 2, 3), 200, dtype=np.uint8)  # a value no clip frame has
+    dataset = C.FramePairDataset(frames, grouped, length=400, seed=0, off_demo_frames=off_demo,
+                                 off_demo_fraction=0.5)
+    counts = 0
+    for i in range(400):
+        item = dataset[i]
+        for k, (low, high) in enumerate([(10, 50), (60, 100)]):
+            first, second = int(item["frames"][k, 0, 0, 0, 0]), int(item["frames"][k, 1, 0, 0, 0])
+            if 200 in (first, second):
+                counts += 1
+                goal = second if first == 200 else first
+                assert high - 4 <= goal < high  # the last 10% of the 40-frame clip
+                assert item["label"][k] == float(first == 200)
+            else:
+                assert item["label"][k] == float(first < second)
+    assert 0.4 < counts / 800 < 0.6
+    # without off-demo frames the draws are the paper's pairs, unchanged
+    plain = C.FramePairDataset(frames, grouped, length=10, seed=0)
+    unused = C.FramePairDataset(frames, grouped, length=10, seed=0, off_demo_frames=off_demo, off_demo_fraction=0.0)
+    assert all(torch.equal(plain[i]["frames"], unused[i]["frames"]) for i in range(10))
+    with pytest.raises(ValueError, match="off_demo_frames"):
+        C.FramePairDataset(frames, grouped, length=10, off_demo_fraction=0.3)
+
+
+def test_off_demo_frames_show_the_task_scene_at_random_poses():
+    from lfo.data.reward_datamodule import render_off_demo_frames
+
+    task = {"task_colors": [3, 7], "subtask_colors": [7, 3], "n_joints": 2}
+    frames = render_off_demo_frames(task, 6, seed=0)
+    assert frames.shape == (6, 64, 64, 3) and frames.dtype == np.uint8
+    assert len({f.tobytes() for f in frames}) == 6
+    assert np.array_equal(frames, render_off_demo_frames(task, 6, seed=0))
+
+
+def test_datamodule_renders_off_demo_frames_for_training_pairs_only():
+    videos = [moving_square_video(np.random.default_rng(i)) for i in range(5)]
+    datamodule = _datamodule(videos, off_demo_frames=8, off_demo_fraction=0.5)
+    datamodule.setup("fit")
+    assert datamodule.off_demo.shape == (8, 64, 64, 3)
+    assert datamodule.train_dataloader().dataset.off_demo_fraction == 0.5
+    assert all(getattr(loader.dataset, "off_demo_fraction", 0.0) == 0.0 for loader in datamodule.val_dataloader())
+    with pytest.raises(ValueError, match="off_demo_frames"):
+        _datamodule(videos, off_demo_frames=-1)
 
 
 def test_spearman():

@@ -122,6 +122,58 @@ def test_vector_reward_is_batched_and_matches_the_single_env_wrapper():
     venv.close()
 
 
+def test_deferred_rollout_rewards_equal_the_per_step_ones():
+    reward = _random_reward()
+    n_envs = 2
+    stacks = {defer: LearnedRewardVecEnv(DummyVecEnv([lambda: RenderFrame(_subtask_env(max_steps=7 + i))
+                                                      for i in range(n_envs)]), reward, defer=defer)
+              for defer in (False, True)}
+    for venv in stacks.values():
+        venv.seed(3)
+        venv.reset()
+    rng = np.random.default_rng(1)
+    per_step, deferred_zeros, dones = [], [], []
+    for step in range(25):  # episodes of 7 and 8 steps: several resets inside the "rollout"
+        if step == 12:  # a rollout boundary in the middle of episodes
+            first, first_dones = stacks[True].rollout_rewards()
+        actions = rng.uniform(-1, 1, size=(n_envs, 2)).astype(np.float32)
+        _, r_step, d_step, _ = stacks[False].step(actions)
+        _, r_defer, d_defer, _ = stacks[True].step(actions)
+        assert np.array_equal(d_step, d_defer)
+        per_step.append(r_step), deferred_zeros.append(r_defer), dones.append(d_step)
+    second, second_dones = stacks[True].rollout_rewards()
+    assert first.shape == (12, n_envs) and second.shape == (13, n_envs)
+    assert np.allclose(np.concatenate([first, second]), np.stack(per_step), atol=1e-5)
+    assert np.array_equal(np.concatenate([first_dones, second_dones]), np.stack(dones))
+    assert np.stack(dones).sum() >= 4 and not np.any(np.stack(deferred_zeros))
+    assert len(stacks[True].recorded.frames) <= 2 * n_envs  # only o_0 and the latest frame are kept
+    for venv in stacks.values():
+        venv.close()
+
+
+def test_rollout_batched_reward_trains_ppo_exactly_as_the_per_step_one(tmp_path):
+    # same seed, same rewards (normalised), same truncation bootstraps: the same policy
+    runs = {}
+    for batching in ("step", "rollout"):
+        settings = PPOSettings(total_timesteps=192, n_steps=48, n_minibatches=4, n_epochs=2, n_envs=2,
+                               eval_episodes=0, max_episode_steps=20, normalize_reward=True,
+                               reward_batching=batching, progress_bar=False)
+        runs[batching] = train_ppo(settings, subtask_env_factory(TASK, 0, 20), _random_reward(),
+                                   output_dir=tmp_path / batching)
+    for a, b in zip(runs["step"].model.policy.parameters(), runs["rollout"].model.policy.parameters()):
+        assert torch.allclose(a, b, atol=1e-4)
+    logs = {k: (tmp_path / k / "progress.csv").read_text().splitlines() for k in runs}
+    column = logs["step"][0].split(",").index("rollout/ep_rew_mean")
+    learned_returns = {k: [float(row.split(",")[column]) for row in rows[1:]] for k, rows in logs.items()}
+    assert np.allclose(learned_returns["step"], learned_returns["rollout"], atol=1e-4)
+    assert any(abs(v) > 0 for v in learned_returns["rollout"])
+
+
+def test_reward_batching_setting_is_checked():
+    with pytest.raises(ValueError, match="reward_batching"):
+        PPOSettings(reward_batching="episode")
+
+
 # ---- PPO pieces ---------------------------------------------------------------------------------------
 def test_observations_from_states_match_the_env():
     env = MultiReacherEnv(n_targets=2, goal_sequence=(1,))

@@ -36,6 +36,8 @@ ppo_evaluation:
     net_arch: [64, 64]
     normalize_obs: true
     normalize_reward: false
+    # learned reward: rollout (all of a rollout's frames through g at once) | step (one call per env step)
+    reward_batching: rollout
     max_episode_steps: 150
     eval_episodes: 300
     curve_every: 0

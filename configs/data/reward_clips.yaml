@@ -33,5 +33,9 @@ batch_size: 32
 # beyond the paper: the same random rotation/mirror of the top-down view for both frames of a
 # training pair (validation pairs stay as they are)
 augment: false
+# beyond the paper: N frames of the task's scene at random arm poses (the robot's own env, no demo)
+# and the share of training pairs that put one of them before a frame of a clip's last 10%
+off_demo_frames: 0
+off_demo_fraction: 0.25
 num_workers: 0
 seed: ${seed}

@@ -13,6 +13,9 @@ model:
   image_size: 64
   embed_dim: 32
   hidden_dim: 32
+  # how g joins the two frames: concat (the paper) | difference (g(o, o') = h(o') - h(o), a
+  # per-frame progress score; the reward is then a potential of the current frame alone)
+  order_head: concat
   # multiplies every learned reward (the paper: 1)
   reward_scale: 1.0
   # fine-tune from a reward checkpoint (weights only); resuming is ckpt_path=

@@ -159,10 +159,19 @@ class FramePairDataset(Dataset):
     ``augment``: both frames of a pair get the same random one of the 8 symmetries of the top-down
     view (as for localization, :func:`lfo.data.episodes.dihedral`): the time order is unchanged,
     the target layout is not, against a g that memorises the layouts of its few training videos.
+
+    ``off_demo_frames`` ``(N, H, W, 3)`` (beyond the paper): frames of states no demo shows (the
+    robot's own env at random poses). With probability ``off_demo_fraction`` a subtask's pair is
+    one of them against a frame of the last ``GOAL_TAIL`` of one of its clips, in random order,
+    labelled as if the off-demo frame came first: the subtask's end beats anywhere else, which the
+    clips alone never say about states off their paths.
     """
 
+    GOAL_TAIL = 0.1
+
     def __init__(self, video_frames: Sequence[np.ndarray], grouped_clips: Sequence[Sequence[Clip]],
-                 length: int, seed: int = 0, augment: bool = False):
+                 length: int, seed: int = 0, augment: bool = False,
+                 off_demo_frames: np.ndarray | None = None, off_demo_fraction: float = 0.0):
         if any(len(c) == 0 for c in grouped_clips):
             raise ValueError("every subtask needs at least one clip to draw pairs from")
         if any(c.length < 2 for clips in grouped_clips for c in clips):
@@ -172,22 +181,36 @@ class FramePairDataset(Dataset):
         self.length = int(length)
         self.seed = int(seed)
         self.augment = bool(augment)
+        if not 0.0 <= off_demo_fraction <= 1.0:
+            raise ValueError(f"off_demo_fraction must be in [0, 1], got {off_demo_fraction}")
+        if off_demo_fraction > 0 and (off_demo_frames is None or len(off_demo_frames) == 0):
+            raise ValueError("off_demo_fraction > 0 needs off_demo_frames to draw from")
+        self.off_demo_frames = off_demo_frames
+        self.off_demo_fraction = float(off_demo_fraction) if off_demo_frames is not None else 0.0
 
     def __len__(self) -> int:
         return self.length
+
+    def _pair(self, rng: np.random.Generator, clip: Clip) -> tuple[np.ndarray, np.ndarray, bool]:
+        frames = self.video_frames[clip.video]
+        if self.off_demo_fraction and rng.random() < self.off_demo_fraction:
+            tail = max(1, int(round(self.GOAL_TAIL * clip.length)))
+            goal = frames[clip.start + clip.length - 1 - rng.integers(tail)]
+            off_demo = self.off_demo_frames[rng.integers(len(self.off_demo_frames))]
+            return (off_demo, goal, True) if rng.random() < 0.5 else (goal, off_demo, False)
+        t, t_other = rng.choice(clip.length, size=2, replace=False)
+        return frames[clip.start + t], frames[clip.start + t_other], bool(t < t_other)
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         rng = np.random.default_rng((self.seed, int(index)))
         pairs, labels = [], []
         for clips in self.grouped_clips:
-            clip = clips[rng.integers(len(clips))]
-            t, t_other = rng.choice(clip.length, size=2, replace=False)
-            frames = self.video_frames[clip.video]
-            pair = torch.from_numpy(np.stack([frames[clip.start + t], frames[clip.start + t_other]]))
+            first, second, first_is_earlier = self._pair(rng, clips[rng.integers(len(clips))])
+            pair = torch.from_numpy(np.stack([first, second]))
             if self.augment:
                 pair = dihedral(pair, int(rng.integers(8)), dims=(1, 2))  # (2, H, W, 3): H, W are dims 1, 2
             pairs.append(pair)
-            labels.append(float(t < t_other))
+            labels.append(float(first_is_earlier))
         return {"frames": torch.stack(pairs), "label": torch.tensor(labels, dtype=torch.float32)}
 
 

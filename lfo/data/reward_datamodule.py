@@ -17,6 +17,10 @@ Loaders:
   ``single_demo``, which has only the demo), (1) the held-out videos' ground-truth segments, one
   at a time, for the reward-quality metrics (Spearman); test: the same as val.
 
+Beyond the paper, ``data.off_demo_frames=N`` renders N frames of the task's scene at random poses
+(:func:`render_off_demo_frames`) and makes ``data.off_demo_fraction`` of the training pairs "an
+off-demo frame before a clip's end" (:class:`lfo.data.clips.FramePairDataset`).
+
 ``task_info`` (read by the reward module and kept in its checkpoints): ``task_colors``,
 ``subtask_colors``, ``n_joints``, ``clip_source`` and the demo's ``demo_states``,
 ``demo_actions``, ``demo_labels`` (behavioural cloning).
@@ -101,6 +105,28 @@ def localize_videos(ckpt_path: str | Path, demo, targets: Sequence, subtask_colo
     return predictions
 
 
+def render_off_demo_frames(task_info: dict, n_frames: int, seed: int, image_size: int = 64) -> np.ndarray:
+    """``(n_frames, H, W, 3)`` uint8 frames of the task's scene at random arm poses and target layouts
+    (the env's reset distribution): states of the robot's own env that no demonstration needs to show."""
+    from tqdm.auto import tqdm
+
+    from lfo.envs.colors import color_rgb
+    from lfo.envs.reacher import MultiReacherEnv
+
+    colors = list(task_info["task_colors"])
+    env = MultiReacherEnv(n_targets=len(colors), colors=[color_rgb(c) for c in colors], goal_sequence=(0,),
+                          n_joints=int(task_info.get("n_joints", 2)), render_mode="rgb_array", image_size=image_size)
+    try:
+        env.reset(seed=seed)
+        frames = []
+        for _ in tqdm(range(n_frames), desc="off-demo frames", leave=False):
+            env.reset()
+            frames.append(env.render())
+    finally:
+        env.close()
+    return np.stack(frames)
+
+
 class RewardClipDataModule(L.LightningDataModule):
     def __init__(
         self,
@@ -124,6 +150,8 @@ class RewardClipDataModule(L.LightningDataModule):
         num_workers: int = 0,
         seed: int = 0,
         augment: bool = False,
+        off_demo_frames: int = 0,
+        off_demo_fraction: float = 0.25,
     ):
         super().__init__()
         if clip_source not in C.CLIP_SOURCES:
@@ -132,7 +160,8 @@ class RewardClipDataModule(L.LightningDataModule):
             raise ValueError("data.clip_source=localizer needs data.localizer_ckpt=<a MetaLocalizer checkpoint>")
         for key, value, minimum in [("n_subtasks", n_subtasks, 1), ("min_clip_length", min_clip_length, 2),
                                     ("min_clips", min_clips, 1), ("batch_size", batch_size, 1),
-                                    ("train_pairs_per_epoch", train_pairs_per_epoch, 1), ("val_pairs", val_pairs, 0)]:
+                                    ("train_pairs_per_epoch", train_pairs_per_epoch, 1), ("val_pairs", val_pairs, 0),
+                                    ("off_demo_frames", off_demo_frames, 0)]:
             if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
                 raise ValueError(f"data.{key}: expected an integer >= {minimum}, got {value!r}")
         # plain containers (not Hydra's DictConfig/ListConfig): checkpoints load with weights_only
@@ -147,6 +176,7 @@ class RewardClipDataModule(L.LightningDataModule):
         self.quality_segments: list[C.Clip] = []
         self.train_videos: list[int] = []
         self.val_videos: list[int] = []
+        self.off_demo: np.ndarray | None = None
 
     # ---- videos ---------------------------------------------------------------------------------
     def _store_videos(self) -> list:
@@ -210,6 +240,9 @@ class RewardClipDataModule(L.LightningDataModule):
         val_clips = [] if hp.clip_source == "single_demo" else self._clips(self.val_videos)
         self.val_clips = C.clips_by_subtask(C.drop_short(val_clips, hp.min_clip_length), hp.n_subtasks)
         self.quality_segments = C.drop_short(C.gt_clips(videos, self.val_videos, subtask_colors), hp.min_clip_length)
+        if hp.off_demo_frames:
+            self.off_demo = render_off_demo_frames(self.task_info, hp.off_demo_frames, seed=hp.seed,
+                                                   image_size=int(np.asarray(demo.frames).shape[1]))
         log.info("reward clips (%s): train %s, val %s per subtask; %d held-out segments",
                  hp.clip_source, [len(c) for c in self.train_clips], [len(c) for c in self.val_clips],
                  len(self.quality_segments))
@@ -247,7 +280,9 @@ class RewardClipDataModule(L.LightningDataModule):
 
     def train_dataloader(self) -> DataLoader:
         hp = self.hparams
-        dataset = C.FramePairDataset(self._frames, self.train_clips, _INDEX_RANGE, seed=hp.seed, augment=hp.augment)
+        dataset = C.FramePairDataset(self._frames, self.train_clips, _INDEX_RANGE, seed=hp.seed, augment=hp.augment,
+                                     off_demo_frames=self.off_demo,
+                                     off_demo_fraction=hp.off_demo_fraction if self.off_demo is not None else 0.0)
         # fresh pair indices every epoch, drawn from the torch generator seeded by seed_everything
         sampler = RandomSampler(_IndexRange(_INDEX_RANGE), replacement=True, num_samples=hp.train_pairs_per_epoch)
         return DataLoader(dataset, batch_size=hp.batch_size, sampler=sampler, num_workers=hp.num_workers,

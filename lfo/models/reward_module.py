@@ -48,6 +48,7 @@ class RewardPairwiseModule(L.LightningModule):
         image_size: int = 64,
         embed_dim: int = 32,
         hidden_dim: int = 32,
+        order_head: str = "concat",
         reward_scale: float = 1.0,
         init_from: str | None = None,
         figure: bool = True,
@@ -56,7 +57,7 @@ class RewardPairwiseModule(L.LightningModule):
         if n_subtasks < 1:
             raise ValueError(f"model.n_subtasks must be >= 1, got {n_subtasks}")
         self.save_hyperparameters()
-        self.nets = nn.ModuleList(TimeOrderNet(image_size, embed_dim, hidden_dim) for _ in range(n_subtasks))
+        self.nets = nn.ModuleList(TimeOrderNet(image_size, embed_dim, hidden_dim, order_head) for _ in range(n_subtasks))
         self.task_info: dict = {}
         self._quality: dict[str, list[list[float]]] = {}
         self._pair_stats: list[torch.Tensor] = []

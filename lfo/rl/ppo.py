@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from gymnasium.wrappers import TimeLimit
 from stable_baselines3 import PPO
+from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger, configure
 from stable_baselines3.common.running_mean_std import RunningMeanStd
@@ -60,6 +61,9 @@ class PPOSettings:
     net_arch: Sequence[int] = (64, 64)
     normalize_obs: bool = True
     normalize_reward: bool = False
+    # learned reward: "rollout" computes it for a whole rollout at once, before the advantages
+    # (LearnedRewardRolloutBuffer; same rewards, far fewer calls of g); "step": once per env step
+    reward_batching: str = "rollout"
     max_episode_steps: int = 150
     eval_episodes: int = 300
     # success-vs-steps curve: a deterministic evaluation of `curve_episodes` every `curve_every`
@@ -93,6 +97,8 @@ class PPOSettings:
     def __post_init__(self):
         if self.vec_env not in VEC_ENVS:
             raise ValueError(f"ppo.vec_env: expected one of {sorted(VEC_ENVS)}, got {self.vec_env!r}")
+        if self.reward_batching not in ("rollout", "step"):
+            raise ValueError(f"ppo.reward_batching: expected 'rollout' or 'step', got {self.reward_batching!r}")
 
     @property
     def batch_size(self) -> int:
@@ -143,19 +149,88 @@ def subtask_env_factory(task: dict, subtask: int, max_episode_steps: int = 150,
 
 def make_vec_env(make_env: Callable[[], gym.Env], n_envs: int, reward: LearnedReward | None,
                  seed: int, normalize_obs: bool = True, normalize_reward: bool = False,
-                 gamma: float = 0.99, vec_env: str = "dummy") -> VecEnv:
-    """The training stack (see :mod:`lfo.rl.wrappers` for why the monitor sits where it does)."""
+                 gamma: float = 0.99, vec_env: str = "dummy", defer_reward: bool = False) -> VecEnv:
+    """The training stack (see :mod:`lfo.rl.wrappers` for why the monitor sits where it does).
+
+    ``defer_reward``: the learned reward is computed per rollout by :class:`LearnedRewardRolloutBuffer`,
+    which then also normalises it, so VecNormalize here normalises observations only."""
     vec_class = VEC_ENVS[vec_env]
     if reward is not None:
         venv = vec_class([lambda: RenderFrame(make_env()) for _ in range(n_envs)])
-        venv = LearnedRewardVecEnv(venv, reward)
+        venv = LearnedRewardVecEnv(venv, reward, defer=defer_reward)
     else:
         venv = vec_class([make_env for _ in range(n_envs)])
     venv.seed(seed)
     venv = VecMonitor(venv)
+    if reward is not None and defer_reward:
+        normalize_reward = False
     if normalize_obs or normalize_reward:
         venv = VecNormalize(venv, norm_obs=normalize_obs, norm_reward=normalize_reward, gamma=gamma)
     return venv
+
+
+def find_wrapper(venv: VecEnv, wrapper_class: type) -> VecEnv | None:
+    """The first ``wrapper_class`` in a stack of VecEnv wrappers, or None."""
+    while venv is not None:
+        if isinstance(venv, wrapper_class):
+            return venv
+        venv = getattr(venv, "venv", None)
+    return None
+
+
+class ReturnNormalizer:
+    """VecNormalize's reward scaling, applied to a rollout's rewards after the fact: each reward is
+    divided by the running std of the discounted return (then clipped), updated step by step in
+    the order VecNormalize would have seen them."""
+
+    def __init__(self, n_envs: int, gamma: float, clip: float = 10.0, epsilon: float = 1e-8):
+        self.rms = RunningMeanStd(shape=())
+        self.returns = np.zeros(n_envs)
+        self.gamma, self.clip, self.epsilon = gamma, clip, epsilon
+
+    def __call__(self, rewards: np.ndarray, dones: np.ndarray) -> np.ndarray:
+        normalized = np.empty_like(rewards)
+        for t, (reward, done) in enumerate(zip(rewards, dones)):
+            self.returns = self.returns * self.gamma + reward
+            self.rms.update(self.returns)
+            normalized[t] = np.clip(reward / np.sqrt(self.rms.var + self.epsilon), -self.clip, self.clip)
+            self.returns[done] = 0.0
+        return normalized
+
+
+class LearnedRewardRolloutBuffer(RolloutBuffer):
+    """A rollout buffer that adds the learned reward of the whole rollout, computed in one go by a
+    deferred :class:`LearnedRewardVecEnv`, just before PPO computes returns and advantages (the
+    only place PPO reads rewards). The env's rewards were zeros, so what is already in the buffer
+    is SB3's bootstrap of time-limit truncations, to which the learned reward adds.
+
+    ``episode_returns`` holds the learned returns of the episodes that ended in the rollout (in
+    the order they ended), for :class:`TrainingProgress` to report as ``rollout/ep_rew_mean``."""
+
+    learned_reward_env: LearnedRewardVecEnv | None = None
+    normalizer: ReturnNormalizer | None = None
+
+    def attach(self, learned_reward_env: LearnedRewardVecEnv, normalizer: ReturnNormalizer | None) -> None:
+        self.learned_reward_env, self.normalizer = learned_reward_env, normalizer
+        self._running_returns = np.zeros(self.n_envs)
+        self.episode_returns: list[float] = []
+
+    def compute_returns_and_advantage(self, last_values: torch.Tensor, dones: np.ndarray) -> None:
+        if self.learned_reward_env is None:
+            raise RuntimeError("LearnedRewardRolloutBuffer: attach() a deferred LearnedRewardVecEnv first")
+        rewards, step_dones = self.learned_reward_env.rollout_rewards()
+        if rewards.shape != self.rewards.shape:
+            raise RuntimeError(
+                f"the learned-reward env recorded {rewards.shape[0]} steps of {rewards.shape[1]} envs, the "
+                f"rollout has {self.rewards.shape}: step that env only through PPO's rollouts"
+            )
+        self.episode_returns = []
+        for reward, done in zip(rewards, step_dones):
+            self._running_returns += reward
+            self.episode_returns.extend(self._running_returns[done].tolist())
+            self._running_returns[done] = 0.0
+        self.rewards += self.normalizer(rewards, step_dones) if self.normalizer is not None else rewards
+        super().compute_returns_and_advantage(last_values, dones)
 
 
 def observation_normalizer(venv: VecEnv) -> RunningMeanStd | None:
@@ -234,6 +309,13 @@ class TrainingProgress(BaseCallback):
         return True
 
     def _on_rollout_end(self) -> None:
+        learned = getattr(self.model.rollout_buffer, "episode_returns", None)
+        if learned:
+            # deferred learned reward: the monitor saw zeros; give its episode records the learned
+            # returns (the same episodes, in the same order), which SB3 logs as rollout/ep_rew_mean
+            records = list(self.model.ep_info_buffer)[-len(learned):]
+            for record, value in zip(records, learned[-len(records):]):
+                record["r"] = value
         row = {"steps": int(self.num_timesteps)}
         if self._successes:
             row["train_success_rate"] = float(np.mean(self._successes))
@@ -340,11 +422,13 @@ def train_ppo(settings: PPOSettings, make_env: Callable[[], gym.Env], reward: Le
 
 
 def _train_ppo(settings, make_env, reward, output_dir, bc_pairs, evaluate) -> PPORun:
+    defer = reward is not None and settings.reward_batching == "rollout"
     venv = make_vec_env(make_env, settings.n_envs, reward, settings.seed, settings.normalize_obs,
-                        settings.normalize_reward, settings.gamma, settings.vec_env)
+                        settings.normalize_reward, settings.gamma, settings.vec_env, defer_reward=defer)
     model = PPO(
         "MlpPolicy",
         venv,
+        rollout_buffer_class=LearnedRewardRolloutBuffer if defer else None,
         n_steps=settings.n_steps,
         batch_size=settings.batch_size,
         n_epochs=settings.n_epochs,
@@ -359,6 +443,9 @@ def _train_ppo(settings, make_env, reward, output_dir, bc_pairs, evaluate) -> PP
         seed=settings.seed,
         verbose=0,
     )
+    if defer:
+        normalizer = ReturnNormalizer(settings.n_envs, settings.gamma) if settings.normalize_reward else None
+        model.rollout_buffer.attach(find_wrapper(venv, LearnedRewardVecEnv), normalizer)
     model.set_logger(sb3_logger(output_dir))
     if bc_pairs is not None and settings.bc_epochs > 0:
         observations, actions = bc_pairs

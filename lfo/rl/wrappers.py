@@ -5,7 +5,8 @@ Two wrappers share one bookkeeping class (:class:`ProgressTracker`):
 - :class:`LearnedRewardWrapper` (``gymnasium.Wrapper``): one env, for use outside SB3 and for
   ``check_env``;
 - :class:`LearnedRewardVecEnv` (SB3 ``VecEnvWrapper``): every sub-env's frame goes through g in
-  ONE batch per step, which is what makes the learned reward affordable.
+  ONE batch per step, or (``defer=True``, what PPO uses) the frames of a whole rollout go through
+  g in a few batches of 1 024 at its end: on a CPU, g on one small frame is mostly per-call overhead.
 
 Per step: R_t = g(o_0, o_{t+1}) - g(o_0, o_t) with o_0 the episode's first frame; g(o_0, o_t) is
 remembered from the previous step, so each step embeds one frame per env.
@@ -115,17 +116,73 @@ class LearnedRewardWrapper(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
+class RolloutFrames:
+    """The frames of the steps since the last :meth:`LearnedRewardVecEnv.rollout_rewards`, with, per
+    step and env, which stored frames are its o_0, o_t and o_{t+1}: enough to compute every reward
+    of a rollout in a few large batches instead of one call of g per step."""
+
+    def __init__(self, first_frames: np.ndarray):
+        n_envs = len(first_frames)
+        self.frames: list[np.ndarray] = list(first_frames)
+        self.anchor = np.arange(n_envs)  # index of each env's o_0
+        self.last = np.arange(n_envs)  # index of each env's latest frame
+        self.steps: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (anchor, before, after)
+        self.dones: list[np.ndarray] = []
+
+    def _append(self, frames: np.ndarray) -> np.ndarray:
+        start = len(self.frames)
+        self.frames.extend(frames)
+        return np.arange(start, start + len(frames))
+
+    def step(self, step_frames: np.ndarray, dones: np.ndarray, reset_frames: np.ndarray | None) -> None:
+        after = self._append(step_frames)
+        self.steps.append((self.anchor.copy(), self.last.copy(), after))
+        self.dones.append(dones.copy())
+        self.last = after.copy()
+        finished = np.flatnonzero(dones)
+        if finished.size:
+            new = self._append(reset_frames)
+            self.anchor[finished] = new
+            self.last[finished] = new
+
+    def rewards(self, reward: LearnedReward, chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+        """``(T, n_envs)`` rewards and dones of the recorded steps; keeps only what the next steps need."""
+        if not self.steps:
+            n_envs = len(self.anchor)
+            return np.zeros((0, n_envs), np.float32), np.zeros((0, n_envs), bool)
+        frames = np.stack(self.frames)
+        embeddings = torch.cat([reward.embed_frames(frames[i : i + chunk]) for i in range(0, len(frames), chunk)])
+        anchor, before, after = (torch.as_tensor(np.stack(column), device=embeddings.device) for column in zip(*self.steps))
+        with torch.no_grad():
+            logit = reward.net.order_logit
+            rewards = reward.scale * (logit(embeddings[anchor], embeddings[after]) - logit(embeddings[anchor], embeddings[before]))
+        dones = np.stack(self.dones)
+        keep = np.unique(np.concatenate([self.anchor, self.last]))
+        remap = {int(old): new for new, old in enumerate(keep)}
+        self.frames = [frames[i] for i in keep]
+        self.anchor = np.array([remap[int(i)] for i in self.anchor])
+        self.last = np.array([remap[int(i)] for i in self.last])
+        self.steps, self.dones = [], []
+        return rewards.cpu().numpy().astype(np.float32), dones
+
+
 class LearnedRewardVecEnv(VecEnvWrapper):
-    """Vector env: the learned reward of all sub-envs computed in one batch per step.
+    """Vector env: the learned reward of all sub-envs computed in one batch per step, or, with
+    ``defer=True``, for a whole rollout at once.
 
-    The sub-envs must be wrapped in :class:`RenderFrame` (so each step's frame, the terminal one
-    included, is at hand after the step)."""
+    Deferred, :meth:`step_wait` returns zero rewards and keeps the frames; whoever needs the
+    rewards (PPO, before its advantages: :class:`lfo.rl.ppo.LearnedRewardRolloutBuffer`) calls
+    :meth:`rollout_rewards`. The sub-envs must be wrapped in :class:`RenderFrame` (so each step's
+    frame, the terminal one included, is at hand after the step)."""
 
-    def __init__(self, venv: VecEnv, reward: LearnedReward):
+    def __init__(self, venv: VecEnv, reward: LearnedReward, defer: bool = False):
         super().__init__(venv)
         for render_mode in venv.get_attr("render_mode"):
             _check_renders(render_mode)
+        self.reward = reward
+        self.defer = bool(defer)
         self.tracker = ProgressTracker(reward, venv.num_envs)
+        self.recorded: RolloutFrames | None = None
         self.true_returns = np.zeros(venv.num_envs)
 
     def _frames(self, name: str, indices: np.ndarray | None = None) -> np.ndarray:
@@ -136,21 +193,39 @@ class LearnedRewardVecEnv(VecEnvWrapper):
 
     def reset(self):
         obs = self.venv.reset()
-        self.tracker.start(self._frames("reset_frame"))
+        frames = self._frames("reset_frame")
+        if self.defer:
+            self.recorded = RolloutFrames(frames)
+        else:
+            self.tracker.start(frames)
         self.true_returns[:] = 0.0
         return obs
 
     def step_wait(self):
         obs, true_rewards, dones, infos = self.venv.step_wait()
-        rewards = self.tracker.advance(self._frames("step_frame"))
+        step_frames = self._frames("step_frame")
+        finished = np.flatnonzero(dones)
+        # the sub-envs already auto-reset: their reset_frame is the new episode's first frame
+        reset_frames = self._frames("reset_frame", finished) if finished.size else None
+        if self.defer:
+            if self.recorded is None:
+                raise RuntimeError("reset() the environment before step()")
+            self.recorded.step(step_frames, dones, reset_frames)
+            rewards = np.zeros(self.num_envs, dtype=np.float32)
+        else:
+            rewards = self.tracker.advance(step_frames)
+            if finished.size:
+                self.tracker.start(reset_frames, finished)
         self.true_returns += true_rewards
         for i, info in enumerate(infos):
             info["true_reward"] = float(true_rewards[i])
             if dones[i]:
                 info["episode_true_return"] = float(self.true_returns[i])
-        finished = np.flatnonzero(dones)
-        if finished.size:
-            # the sub-envs already auto-reset: their reset_frame is the new episode's first frame
-            self.tracker.start(self._frames("reset_frame", finished), finished)
-            self.true_returns[finished] = 0.0
+        self.true_returns[finished] = 0.0
         return obs, rewards, dones, infos
+
+    def rollout_rewards(self) -> tuple[np.ndarray, np.ndarray]:
+        """Deferred mode: ``(T, n_envs)`` learned rewards and dones of the steps since the last call."""
+        if not self.defer or self.recorded is None:
+            raise RuntimeError("rollout_rewards() needs LearnedRewardVecEnv(defer=True) after reset()")
+        return self.recorded.rewards(self.reward)

@@ -88,14 +88,27 @@ class InferenceEmbedder(nn.Module):
 
 
 class TimeOrderNet(nn.Module):
-    """g: two frame embeddings, concatenated (64) -> FC 64->32 ReLU -> FC 32->1 logit."""
+    """g: a logit for "the first frame comes before the second", from the two frames' embeddings.
 
-    def __init__(self, image_size: int = 64, embed_dim: int = EMBED_DIM, hidden_dim: int = 32):
+    ``order_head`` says how the two embeddings meet:
+    - ``concat`` (the paper): concatenated (64) -> FC 64->32 ReLU -> FC 32->1;
+    - ``difference`` (beyond the paper): one progress score per frame, h = FC 32->32 ReLU -> FC 32->1,
+      and g(o, o') = h(o') - h(o). g is then antisymmetric by construction, and the reward
+      R_t = h(o_{t+1}) - h(o_t) is the step of a potential of the current frame alone, whatever the
+      episode's first frame (which, for a later subtask, the demos never show from a random pose).
+    """
+
+    ORDER_HEADS = ("concat", "difference")
+
+    def __init__(self, image_size: int = 64, embed_dim: int = EMBED_DIM, hidden_dim: int = 32,
+                 order_head: str = "concat"):
         super().__init__()
+        if order_head not in self.ORDER_HEADS:
+            raise ValueError(f"model.order_head must be one of {self.ORDER_HEADS}, got {order_head!r}")
+        self.order_head_kind = order_head
         self.embedder = FrameEmbedder(image_size, embed_dim)
-        self.order_head = nn.Sequential(
-            nn.Linear(2 * embed_dim, hidden_dim), nn.ReLU(inplace=True), nn.Linear(hidden_dim, 1)
-        )
+        inputs = 2 * embed_dim if order_head == "concat" else embed_dim
+        self.order_head = nn.Sequential(nn.Linear(inputs, hidden_dim), nn.ReLU(inplace=True), nn.Linear(hidden_dim, 1))
 
     def embed(self, x: torch.Tensor) -> torch.Tensor:
         """``(..., 3, H, W)`` float frames -> ``(..., D)`` embeddings."""
@@ -104,6 +117,8 @@ class TimeOrderNet(nn.Module):
 
     def order_logit(self, first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
         """Embeddings ``(..., D)`` of two frames -> ``(...)`` logit of "first comes before second"."""
+        if self.order_head_kind == "difference":
+            return (self.order_head(second) - self.order_head(first)).squeeze(-1)
         return self.order_head(torch.cat([first, second], dim=-1)).squeeze(-1)
 
     def forward(self, frames_a: torch.Tensor, frames_b: torch.Tensor) -> torch.Tensor:
