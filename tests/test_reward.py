@@ -11,7 +11,7 @@ import torch
 
 from lfo.data import clips as C
 from lfo.data.reward_datamodule import RewardClipDataModule
-from lfo.models.components.reward_net import LearnedReward, TimeOrderNet, frames_to_input
+from lfo.models.components.reward_net import LearnedReward, TimeOrderEnsemble, TimeOrderNet, frames_to_input
 from lfo.models.reward_module import RewardPairwiseModule
 
 
@@ -94,6 +94,31 @@ def test_difference_head_is_antisymmetric_and_its_reward_ignores_the_first_frame
     assert torch.allclose(reward(frames)[:, 1:], reward(other_start)[:, 1:], atol=1e-4)
     with pytest.raises(ValueError, match="order_head"):
         TimeOrderNet(order_head="sum")
+
+
+def test_ensemble_trains_each_member_and_rewards_with_their_mean(tmp_path):
+    torch.manual_seed(0)
+    members = [TimeOrderNet(order_head="difference") for _ in range(3)]
+    ensemble = TimeOrderEnsemble(members)
+    ensemble.eval()
+    frames = torch.randint(0, 256, (1, 5, 64, 64, 3), dtype=torch.uint8)
+    mean_reward = torch.stack([LearnedReward(m)(frames) for m in members]).mean(0)
+    assert torch.allclose(LearnedReward(ensemble)(frames), mean_reward, atol=1e-4)
+    # the module: each member gets its own gradient, the members start apart
+    rng = np.random.default_rng(0)
+    videos = [moving_square_video(rng) for _ in range(6)]
+    L.seed_everything(0)
+    module = RewardPairwiseModule(n_subtasks=2, ensemble=2)
+    first, second = module.nets[0].members
+    assert not torch.equal(first.order_head[0].weight, second.order_head[0].weight)
+    before = [p.detach().clone() for p in second.parameters()]
+    trainer = L.Trainer(max_steps=3, accelerator="cpu", logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, default_root_dir=tmp_path)
+    trainer.fit(module, datamodule=_datamodule(videos))
+    assert any(not torch.equal(a, b) for a, b in zip(before, second.parameters()))
+    assert module.reward(1)(torch.from_numpy(videos[0].frames[:4])[None]).shape == (1, 3)
+    with pytest.raises(ValueError, match="model.ensemble"):
+        RewardPairwiseModule(ensemble=0)
 
 
 def _datamodule(videos, **kwargs) -> RewardClipDataModule:

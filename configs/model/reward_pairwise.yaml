@@ -16,6 +16,9 @@ model:
   # how g joins the two frames: concat (the paper) | difference (g(o, o') = h(o') - h(o), a
   # per-frame progress score; the reward is then a potential of the current frame alone)
   order_head: concat
+  # g's per subtask (beyond the paper: > 1 is an ensemble of independently initialised g's, each
+  # trained on its own loss; the reward is their mean)
+  ensemble: 1
   # multiplies every learned reward (the paper: 1)
   reward_scale: 1.0
   # fine-tune from a reward checkpoint (weights only); resuming is ckpt_path=

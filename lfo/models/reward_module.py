@@ -1,6 +1,7 @@
 """``model=reward_pairwise``: one time-ordering network g per subtask, trained on frame pairs.
 
-Loss (paper eq. 3): sigmoid cross-entropy of g(o_t, o_t') against 1(t < t'), per subtask, summed.
+Loss (paper eq. 3): sigmoid cross-entropy of g(o_t, o_t') against 1(t < t'), per subtask, summed
+(with ``model.ensemble`` > 1, per member of the subtask's ensemble, averaged over members).
 
 Batches (``lfo.data.reward_datamodule``):
 - train / first val loader: ``{"frames": (B, K, 2, H, W, 3) uint8, "label": (B, K)}``;
@@ -34,7 +35,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from lfo.data.clips import spearman
-from lfo.models.components.reward_net import LearnedReward, TimeOrderNet, frames_to_input
+from lfo.models.components.reward_net import LearnedReward, TimeOrderEnsemble, TimeOrderNet, frames_to_input
 
 TASK_INFO_KEY = "lfo_reward_task"
 
@@ -49,6 +50,7 @@ class RewardPairwiseModule(L.LightningModule):
         embed_dim: int = 32,
         hidden_dim: int = 32,
         order_head: str = "concat",
+        ensemble: int = 1,
         reward_scale: float = 1.0,
         init_from: str | None = None,
         figure: bool = True,
@@ -57,7 +59,14 @@ class RewardPairwiseModule(L.LightningModule):
         if n_subtasks < 1:
             raise ValueError(f"model.n_subtasks must be >= 1, got {n_subtasks}")
         self.save_hyperparameters()
-        self.nets = nn.ModuleList(TimeOrderNet(image_size, embed_dim, hidden_dim, order_head) for _ in range(n_subtasks))
+        if isinstance(ensemble, bool) or not isinstance(ensemble, int) or ensemble < 1:
+            raise ValueError(f"model.ensemble must be an integer >= 1 (g's per subtask), got {ensemble!r}")
+
+        def subtask_net() -> TimeOrderNet | TimeOrderEnsemble:
+            members = [TimeOrderNet(image_size, embed_dim, hidden_dim, order_head) for _ in range(ensemble)]
+            return members[0] if ensemble == 1 else TimeOrderEnsemble(members)
+
+        self.nets = nn.ModuleList(subtask_net() for _ in range(n_subtasks))
         self.task_info: dict = {}
         self._quality: dict[str, list[list[float]]] = {}
         self._pair_stats: list[torch.Tensor] = []
@@ -108,8 +117,11 @@ class RewardPairwiseModule(L.LightningModule):
         labels = batch["label"].to(self.device)
         losses, accuracies = [], []
         for k, net in enumerate(self.nets):
-            logits = net(frames[:, k, 0], frames[:, k, 1])
-            losses.append(F.binary_cross_entropy_with_logits(logits, labels[:, k]))
+            # an ensemble's members each learn from their own loss (the mean over members: each
+            # member's gradient is its own loss's, Adam removes the 1/N)
+            member_logits = [member(frames[:, k, 0], frames[:, k, 1]) for member in net.members]
+            losses.append(torch.stack([F.binary_cross_entropy_with_logits(l, labels[:, k]) for l in member_logits]).mean())
+            logits = torch.stack(member_logits).mean(0)
             accuracies.append(((logits > 0).float() == labels[:, k]).float().mean())
         return torch.stack(losses), torch.stack(accuracies)
 

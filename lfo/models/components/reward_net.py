@@ -128,6 +128,53 @@ class TimeOrderNet(nn.Module):
         first, second = embeddings.chunk(2, dim=0)
         return self.order_logit(first, second)
 
+    @property
+    def members(self) -> list["TimeOrderNet"]:
+        return [self]
+
+    def inference_embedder(self) -> nn.Module:
+        return InferenceEmbedder(self.embedder)
+
+
+class TimeOrderEnsemble(nn.Module):
+    """Several independently initialised g's of one subtask (beyond the paper), with g's interface:
+    an embedding is the members' embeddings side by side, the logit is the mean of the members'
+    logits. Each member is trained on its own loss (the reward module sums them); PPO then climbs
+    the mean, where one member's spurious maxima off the demos are outvoted."""
+
+    def __init__(self, members: list[TimeOrderNet]):
+        super().__init__()
+        if len(members) < 2:
+            raise ValueError(f"an ensemble needs at least 2 members, got {len(members)}")
+        self.nets = nn.ModuleList(members)
+        self.embed_dim = members[0].embedder.fc[-1].out_features
+
+    @property
+    def members(self) -> list[TimeOrderNet]:
+        return list(self.nets)
+
+    def embed(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.cat([net.embed(x) for net in self.nets], dim=-1)
+
+    def order_logit(self, first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
+        parts = zip(first.split(self.embed_dim, dim=-1), second.split(self.embed_dim, dim=-1))
+        return torch.stack([net.order_logit(a, b) for net, (a, b) in zip(self.nets, parts)]).mean(0)
+
+    def forward(self, frames_a: torch.Tensor, frames_b: torch.Tensor) -> torch.Tensor:
+        return torch.stack([net(frames_a, frames_b) for net in self.nets]).mean(0)
+
+    def inference_embedder(self) -> nn.Module:
+        return _ConcatEmbedders([InferenceEmbedder(net.embedder) for net in self.nets])
+
+
+class _ConcatEmbedders(nn.Module):
+    def __init__(self, embedders: list[nn.Module]):
+        super().__init__()
+        self.embedders = nn.ModuleList(embedders)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.cat([embedder(x) for embedder in self.embedders], dim=-1)
+
 
 class LearnedReward(nn.Module):
     """R_t = g(o_0, o_{t+1}) - g(o_0, o_t), batched, in inference mode.
@@ -142,13 +189,13 @@ class LearnedReward(nn.Module):
     frames are embedded by an :class:`InferenceEmbedder` folded from ``net`` when it is built.
     """
 
-    def __init__(self, net: TimeOrderNet, scale: float = 1.0):
+    def __init__(self, net: TimeOrderNet | TimeOrderEnsemble, scale: float = 1.0):
         super().__init__()
         self.net = net
         self.scale = float(scale)
         self.requires_grad_(False)
         self.train(False)
-        self.embedder = InferenceEmbedder(net.embedder)
+        self.embedder = net.inference_embedder()
 
     def train(self, mode: bool = True) -> "LearnedReward":
         # always inference: BatchNorm must use its running statistics, whatever the batch size
