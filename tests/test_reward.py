@@ -261,6 +261,25 @@ def test_off_demo_pairs_put_a_rendered_frame_before_a_clip_end():
         C.FramePairDataset(frames, grouped, length=10, off_demo_fraction=0.3)
 
 
+def test_near_pairs_are_close_distinct_frames_of_one_clip():
+    frames = [np.arange(100, dtype=np.uint8)[:, None, None, None].repeat(2, 1).repeat(2, 2).repeat(3, 3)]
+    grouped = [[C.Clip(0, 0, 10, 50)], [C.Clip(0, 1, 60, 63)]]  # a 3-frame clip: gaps beyond it are cut
+    dataset = C.FramePairDataset(frames, grouped, length=300, seed=0, near_pair_fraction=1.0, near_pair_gap=5)
+    gaps = []
+    for i in range(300):
+        item = dataset[i]
+        for k, (low, high) in enumerate([(10, 50), (60, 63)]):
+            t, t_other = int(item["frames"][k, 0, 0, 0, 0]), int(item["frames"][k, 1, 0, 0, 0])
+            assert low <= t < high and low <= t_other < high and 1 <= abs(t - t_other) <= 5
+            assert item["label"][k] == float(t < t_other)
+            gaps.append(abs(t - t_other)) if k == 0 else None
+    assert set(gaps) == {1, 2, 3, 4, 5}
+    labels = torch.stack([dataset[i]["label"] for i in range(300)])
+    assert 0.35 < labels.mean() < 0.65
+    with pytest.raises(ValueError, match="near pairs"):
+        C.FramePairDataset(frames, grouped, length=3, near_pair_fraction=0.5, near_pair_gap=0)
+
+
 def test_off_demo_frames_show_the_task_scene_at_random_poses():
     from lfo.data.reward_datamodule import render_off_demo_frames
 

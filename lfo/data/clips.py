@@ -165,13 +165,18 @@ class FramePairDataset(Dataset):
     one of them against a frame of the last ``GOAL_TAIL`` of one of its clips, in random order,
     labelled as if the off-demo frame came first: the subtask's end beats anywhere else, which the
     clips alone never say about states off their paths.
+
+    ``near_pair_fraction`` of the pairs (beyond the paper) are at most ``near_pair_gap`` frames
+    apart: PPO's advantages compare frames a few steps apart, where the arm moves under a pixel per
+    step, while two random frames of a clip are tens of frames apart.
     """
 
     GOAL_TAIL = 0.1
 
     def __init__(self, video_frames: Sequence[np.ndarray], grouped_clips: Sequence[Sequence[Clip]],
                  length: int, seed: int = 0, augment: bool = False,
-                 off_demo_frames: np.ndarray | None = None, off_demo_fraction: float = 0.0):
+                 off_demo_frames: np.ndarray | None = None, off_demo_fraction: float = 0.0,
+                 near_pair_fraction: float = 0.0, near_pair_gap: int = 8):
         if any(len(c) == 0 for c in grouped_clips):
             raise ValueError("every subtask needs at least one clip to draw pairs from")
         if any(c.length < 2 for clips in grouped_clips for c in clips):
@@ -187,6 +192,9 @@ class FramePairDataset(Dataset):
             raise ValueError("off_demo_fraction > 0 needs off_demo_frames to draw from")
         self.off_demo_frames = off_demo_frames
         self.off_demo_fraction = float(off_demo_fraction) if off_demo_frames is not None else 0.0
+        if not 0.0 <= near_pair_fraction <= 1.0 or near_pair_gap < 1:
+            raise ValueError(f"near pairs: expected a fraction in [0, 1] and a gap >= 1, got {near_pair_fraction}, {near_pair_gap}")
+        self.near_pair_fraction, self.near_pair_gap = float(near_pair_fraction), int(near_pair_gap)
 
     def __len__(self) -> int:
         return self.length
@@ -198,7 +206,14 @@ class FramePairDataset(Dataset):
             goal = frames[clip.start + clip.length - 1 - rng.integers(tail)]
             off_demo = self.off_demo_frames[rng.integers(len(self.off_demo_frames))]
             return (off_demo, goal, True) if rng.random() < 0.5 else (goal, off_demo, False)
-        t, t_other = rng.choice(clip.length, size=2, replace=False)
+        if self.near_pair_fraction and rng.random() < self.near_pair_fraction:
+            t = int(rng.integers(clip.length))
+            room = max(t, clip.length - 1 - t)  # the farther side always has room for the gap
+            gap = int(rng.integers(1, min(self.near_pair_gap, room) + 1))
+            others = [u for u in (t - gap, t + gap) if 0 <= u < clip.length]
+            t_other = others[int(rng.integers(len(others)))]
+        else:
+            t, t_other = rng.choice(clip.length, size=2, replace=False)
         return frames[clip.start + t], frames[clip.start + t_other], bool(t < t_other)
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:

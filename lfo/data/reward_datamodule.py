@@ -19,7 +19,8 @@ Loaders:
 
 Beyond the paper, ``data.off_demo_frames=N`` renders N frames of the task's scene at random poses
 (:func:`render_off_demo_frames`) and makes ``data.off_demo_fraction`` of the training pairs "an
-off-demo frame before a clip's end" (:class:`lfo.data.clips.FramePairDataset`).
+off-demo frame before a clip's end" (:class:`lfo.data.clips.FramePairDataset`);
+``data.near_pair_fraction`` of them are at most ``data.near_pair_gap`` frames apart.
 
 ``task_info`` (read by the reward module and kept in its checkpoints): ``task_colors``,
 ``subtask_colors``, ``n_joints``, ``clip_source`` and the demo's ``demo_states``,
@@ -152,6 +153,8 @@ class RewardClipDataModule(L.LightningDataModule):
         augment: bool = False,
         off_demo_frames: int = 0,
         off_demo_fraction: float = 0.25,
+        near_pair_fraction: float = 0.0,
+        near_pair_gap: int = 8,
     ):
         super().__init__()
         if clip_source not in C.CLIP_SOURCES:
@@ -282,7 +285,8 @@ class RewardClipDataModule(L.LightningDataModule):
         hp = self.hparams
         dataset = C.FramePairDataset(self._frames, self.train_clips, _INDEX_RANGE, seed=hp.seed, augment=hp.augment,
                                      off_demo_frames=self.off_demo,
-                                     off_demo_fraction=hp.off_demo_fraction if self.off_demo is not None else 0.0)
+                                     off_demo_fraction=hp.off_demo_fraction if self.off_demo is not None else 0.0,
+                                     near_pair_fraction=hp.near_pair_fraction, near_pair_gap=hp.near_pair_gap)
         # fresh pair indices every epoch, drawn from the torch generator seeded by seed_everything
         sampler = RandomSampler(_IndexRange(_INDEX_RANGE), replacement=True, num_samples=hp.train_pairs_per_epoch)
         return DataLoader(dataset, batch_size=hp.batch_size, sampler=sampler, num_workers=hp.num_workers,
