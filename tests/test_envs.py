@@ -213,3 +213,14 @@ def test_palette_has_distinct_colours_and_the_reference_splits():
     assert first_block_hues == {h % 360 for h in range(0, 360, 20)}
     assert list(PALETTE[:18].max(axis=1)) == [1.0] * 18  # V = 1
     assert set(META_TRAIN_COLORS).isdisjoint(UNSEEN_COLORS)
+
+
+def test_set_arm_pose_moves_the_fingertip_and_the_goal_distance(make_env):
+    env = make_env(n_joints=2, render_mode="rgb_array")
+    env.reset(seed=0)
+    before = env.render()
+    env.set_arm_pose([0.5, -1.0])
+    assert np.allclose(env.fingertip, fingertip_position(np.array([0.5, -1.0]), 2))
+    goal = env.get_state()[6 + 2 * env.current_target: 8 + 2 * env.current_target]
+    assert env.goal_distance == pytest.approx(float(np.linalg.norm(env.fingertip - goal)), abs=1e-6)
+    assert not np.array_equal(env.render(), before)

@@ -413,6 +413,20 @@ class MultiReacherEnv(gym.Env):
             [self._angles, self._velocities, self._fingertip, self._target_positions.ravel()]
         ).astype(np.float32)
 
+    def set_arm_pose(self, angles, velocities=None) -> None:
+        """Puts the arm at joint ``angles`` (and ``velocities``, default 0) without stepping the
+        physics, for probing a reward at chosen states; the targets and the episode stay as they are."""
+        angles = np.asarray(angles, dtype=np.float64).reshape(self.n_joints)
+        velocities = np.zeros(self.n_joints) if velocities is None else np.asarray(velocities, np.float64).reshape(self.n_joints)
+        for joint, angle, velocity in zip(self._joints, angles, velocities):
+            self._client.resetJointState(self._arm, joint, float(angle), float(velocity))
+        self._read_joints()
+
+    @property
+    def goal_distance(self) -> float:
+        """Fingertip distance to the current goal's target."""
+        return self._distance()
+
     @property
     def state_dim(self) -> int:
         return state_dim(self.n_joints, self.n_targets)
