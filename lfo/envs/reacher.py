@@ -155,6 +155,17 @@ def _arm_urdf(n_joints: int) -> str:
     return "\n".join(parts)
 
 
+class _BulletClient(bullet_client.BulletClient):
+    """pybullet's client, whose ``__del__`` fails when it runs during interpreter shutdown (``os``
+    is already gone) for an env nobody closed; the physics server goes with the process anyway."""
+
+    def __del__(self):
+        try:
+            super().__del__()
+        except Exception:
+            pass
+
+
 class MultiReacherEnv(gym.Env):
     """Reach ``goal_sequence``'s targets in order; observation for the current goal.
 
@@ -234,7 +245,7 @@ class MultiReacherEnv(gym.Env):
         return sequence
 
     def _connect(self) -> None:
-        client = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
+        client = _BulletClient(connection_mode=pybullet.DIRECT)
         self._client = client
         client.setGravity(0, 0, 0)
         client.setTimeStep(TIMESTEP)
