@@ -56,7 +56,7 @@ def time_parts(reward: LearnedReward, n_envs: int, repeats: int = 300) -> dict[s
     anchors = reward.embed_frames(frames)
     start = time.perf_counter()
     for _ in range(repeats):
-        reward.progress(anchors, frames)
+        reward.step_rewards(anchors, anchors, reward.embed_frames(frames))
     g_ms = (time.perf_counter() - start) / repeats * 1e3
     return {"env_step_ms": step_ms, "render_ms": render_ms, f"g_batch{n_envs}_ms": g_ms}
 

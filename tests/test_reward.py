@@ -70,9 +70,11 @@ def test_learned_reward_is_the_difference_of_g_along_the_sequence():
     assert rewards.shape == (2, 5)
     # R_t = g(o_0, o_{t+1}) - g(o_0, o_t)
     anchors = reward.embed_frames(frames[:, 0])
-    g3 = reward.progress(anchors, frames[:, 3])
-    g4 = reward.progress(anchors, frames[:, 4])
+    g3 = 2.0 * reward.net.order_logit(anchors, reward.embed_frames(frames[:, 3]))
+    g4 = 2.0 * reward.net.order_logit(anchors, reward.embed_frames(frames[:, 4]))
     assert torch.allclose(rewards[:, 3], g4 - g3, atol=1e-5)
+    step = reward.step_rewards(anchors, reward.embed_frames(frames[:, 3]), reward.embed_frames(frames[:, 4]))
+    assert torch.allclose(step, rewards[:, 3], atol=1e-5)
     assert torch.allclose(reward.cumulative_reward(frames)[:, 1:].diff(dim=1), rewards[:, 1:], atol=1e-5)
     assert not reward.training and not any(p.requires_grad for p in reward.parameters())
     reward.train()
@@ -119,6 +121,25 @@ def test_ensemble_trains_each_member_and_rewards_with_their_mean(tmp_path):
     assert module.reward(1)(torch.from_numpy(videos[0].frames[:4])[None]).shape == (1, 3)
     with pytest.raises(ValueError, match="model.ensemble"):
         RewardPairwiseModule(ensemble=0)
+
+
+def test_potential_reward_is_the_score_of_the_next_frame_against_the_goal():
+    torch.manual_seed(0)
+    net = TimeOrderNet(order_head="difference")
+    frames = torch.randint(0, 256, (2, 5, 64, 64, 3), dtype=torch.uint8)
+    goal = frames[0, 2]
+    reward = LearnedReward(net, scale=3.0, form="potential", goal_frame=goal)
+    h = net.order_head(reward.embed_frames(frames)).squeeze(-1)  # per-frame score
+    h_goal = net.order_head(reward.embed_frames(goal[None])).squeeze(-1)
+    assert torch.allclose(reward(frames), 3.0 * (h[:, 1:] - h_goal), atol=1e-4)
+    assert reward(frames)[0, 1].abs() < 1e-4  # the step that lands on the goal frame
+    assert torch.allclose(reward.cumulative_reward(frames)[:, 1:], reward(frames).cumsum(1), atol=1e-4)
+    with pytest.raises(ValueError, match="order_head=difference"):
+        LearnedReward(TimeOrderNet(), form="potential", goal_frame=goal)
+    with pytest.raises(ValueError, match="goal frame"):
+        LearnedReward(net, form="potential")
+    with pytest.raises(ValueError, match="order_head=difference"):
+        RewardPairwiseModule(reward_form="potential")
 
 
 def _datamodule(videos, **kwargs) -> RewardClipDataModule:
@@ -299,6 +320,22 @@ def test_datamodule_renders_off_demo_frames_for_training_pairs_only():
     assert all(getattr(loader.dataset, "off_demo_fraction", 0.0) == 0.0 for loader in datamodule.val_dataloader())
     with pytest.raises(ValueError, match="off_demo_frames"):
         _datamodule(videos, off_demo_frames=-1)
+
+
+def test_task_keeps_the_demo_goal_frames_and_the_module_builds_potential_rewards():
+    videos = [moving_square_video(np.random.default_rng(i)) for i in range(5)]
+    datamodule = _datamodule(videos)
+    datamodule.setup("fit")
+    demo = videos[0]
+    goals = datamodule.task_info["demo_goal_frames"]
+    for k, color in enumerate(datamodule.task_info["subtask_colors"]):
+        last = np.flatnonzero(np.asarray(demo.labels) == color)[-1]
+        assert np.array_equal(goals[k].numpy(), demo.frames[last])
+    module = RewardPairwiseModule(n_subtasks=2, order_head="difference", reward_form="potential")
+    module.task_info = datamodule.task_info
+    reward = module.reward(1)
+    assert reward.form == "potential"
+    assert reward(torch.from_numpy(goals[1].numpy()[None, None]).expand(1, 2, -1, -1, -1)).abs().max() < 1e-4
 
 
 def test_spearman():

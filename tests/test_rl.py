@@ -122,8 +122,15 @@ def test_vector_reward_is_batched_and_matches_the_single_env_wrapper():
     venv.close()
 
 
-def test_deferred_rollout_rewards_equal_the_per_step_ones():
-    reward = _random_reward()
+def _potential_reward() -> LearnedReward:
+    torch.manual_seed(0)
+    goal = np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    return LearnedReward(TimeOrderNet(order_head="difference"), form="potential", goal_frame=goal)
+
+
+@pytest.mark.parametrize("make_reward", [_random_reward, _potential_reward], ids=["progress", "potential"])
+def test_deferred_rollout_rewards_equal_the_per_step_ones(make_reward):
+    reward = make_reward()
     n_envs = 2
     stacks = {defer: LearnedRewardVecEnv(DummyVecEnv([lambda: RenderFrame(_subtask_env(max_steps=7 + i))
                                                       for i in range(n_envs)]), reward, defer=defer)

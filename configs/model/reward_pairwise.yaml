@@ -19,6 +19,9 @@ model:
   # g's per subtask (beyond the paper: > 1 is an ensemble of independently initialised g's, each
   # trained on its own loss; the reward is their mean)
   ensemble: 1
+  # progress (the paper: R_t = g(o_0, o_{t+1}) - g(o_0, o_t)) | potential (beyond the paper, needs
+  # order_head=difference: R_t = h(o_{t+1}) - h(demo's goal frame), a state reward)
+  reward_form: progress
   # multiplies every learned reward (the paper: 1)
   reward_scale: 1.0
   # fine-tune from a reward checkpoint (weights only); resuming is ckpt_path=

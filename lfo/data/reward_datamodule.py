@@ -24,7 +24,8 @@ off-demo frame before a clip's end" (:class:`lfo.data.clips.FramePairDataset`);
 
 ``task_info`` (read by the reward module and kept in its checkpoints): ``task_colors``,
 ``subtask_colors``, ``n_joints``, ``clip_source`` and the demo's ``demo_states``,
-``demo_actions``, ``demo_labels`` (behavioural cloning).
+``demo_actions``, ``demo_labels`` (behavioural cloning) and ``demo_goal_frames`` (its last frame of
+each subtask, for the potential form of the reward).
 """
 
 from __future__ import annotations
@@ -104,6 +105,18 @@ def localize_videos(ckpt_path: str | Path, demo, targets: Sequence, subtask_colo
         probs = localizer.class_probabilities(adapted, query_x)
         predictions.append(localizer.label(probs, smoothed=smoothed).cpu().numpy())
     return predictions
+
+
+def demo_goal_frames(demo, subtask_colors: Sequence[int]) -> np.ndarray:
+    """``(K, H, W, 3)`` uint8: the demo's last frame of each subtask (its goal, as the demo shows it)."""
+    labels = np.asarray(demo.labels)
+    frames = []
+    for k, color in enumerate(subtask_colors):
+        where = np.flatnonzero(labels == color)
+        if where.size == 0:
+            raise ValueError(f"the demo has no frame of subtask {k} (colour {color})")
+        frames.append(np.asarray(demo.frames[where[-1]]))
+    return np.stack(frames)
 
 
 def render_off_demo_frames(task_info: dict, n_frames: int, seed: int, image_size: int = 64) -> np.ndarray:
@@ -230,6 +243,7 @@ class RewardClipDataModule(L.LightningDataModule):
             "demo_states": torch.as_tensor(np.asarray(demo.states, dtype=np.float32)),
             "demo_actions": torch.as_tensor(np.asarray(demo.actions, dtype=np.float32)),
             "demo_labels": torch.as_tensor(np.asarray(demo.labels, dtype=np.int64)),
+            "demo_goal_frames": torch.as_tensor(demo_goal_frames(demo, subtask_colors)),
         }
 
         rng = np.random.default_rng((hp.seed, 5))

@@ -51,6 +51,7 @@ class RewardPairwiseModule(L.LightningModule):
         hidden_dim: int = 32,
         order_head: str = "concat",
         ensemble: int = 1,
+        reward_form: str = "progress",
         reward_scale: float = 1.0,
         init_from: str | None = None,
         figure: bool = True,
@@ -59,6 +60,10 @@ class RewardPairwiseModule(L.LightningModule):
         if n_subtasks < 1:
             raise ValueError(f"model.n_subtasks must be >= 1, got {n_subtasks}")
         self.save_hyperparameters()
+        if reward_form not in LearnedReward.FORMS:
+            raise ValueError(f"model.reward_form must be one of {LearnedReward.FORMS}, got {reward_form!r}")
+        if reward_form == "potential" and order_head != "difference":
+            raise ValueError("model.reward_form=potential needs model.order_head=difference (a per-frame score h)")
         if isinstance(ensemble, bool) or not isinstance(ensemble, int) or ensemble < 1:
             raise ValueError(f"model.ensemble must be an integer >= 1 (g's per subtask), got {ensemble!r}")
 
@@ -87,11 +92,20 @@ class RewardPairwiseModule(L.LightningModule):
             self.task_info = dict(info)
 
     def reward(self, subtask: int, scale: float | None = None) -> LearnedReward:
-        """A frozen copy of subtask ``subtask``'s g as a :class:`LearnedReward` (on this module's device)."""
+        """A frozen copy of subtask ``subtask``'s g as a :class:`LearnedReward` (on this module's
+        device), in the form ``model.reward_form``."""
         if not 0 <= subtask < len(self.nets):
             raise ValueError(f"subtask {subtask} not in this reward model (it has {len(self.nets)} subtasks)")
         scale = self.hparams.reward_scale if scale is None else scale
-        return LearnedReward(copy.deepcopy(self.nets[subtask]), scale=scale)
+        form = self.hparams.get("reward_form", "progress")
+        goal_frame = None
+        if form == "potential":
+            goals = self.task_info.get("demo_goal_frames")
+            if goals is None:
+                raise ValueError("model.reward_form=potential needs the demo's goal frames in the checkpoint's task "
+                                 "(reward checkpoints written since they were added)")
+            goal_frame = goals[subtask]
+        return LearnedReward(copy.deepcopy(self.nets[subtask]), scale=scale, form=form, goal_frame=goal_frame)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint[TASK_INFO_KEY] = self.task_info

@@ -8,8 +8,9 @@ Two wrappers share one bookkeeping class (:class:`ProgressTracker`):
   ONE batch per step, or (``defer=True``, what PPO uses) the frames of a whole rollout go through
   g in a few batches of 1 024 at its end: on a CPU, g on one small frame is mostly per-call overhead.
 
-Per step: R_t = g(o_0, o_{t+1}) - g(o_0, o_t) with o_0 the episode's first frame; g(o_0, o_t) is
-remembered from the previous step, so each step embeds one frame per env.
+Per step: R_t from the embeddings of o_0 (the episode's first frame), o_t and o_{t+1}
+(:meth:`LearnedReward.step_rewards`); o_t's is remembered from the previous step, so each step
+embeds one frame per env.
 ``info["true_reward"]`` holds the env's own reward of the step; at the end of an episode
 ``info["episode_true_return"]`` holds its sum (the env's return, for logging beside the learned one).
 
@@ -33,35 +34,33 @@ from lfo.models.components.reward_net import LearnedReward
 
 
 class ProgressTracker:
-    """Per env: the embedding of the episode's first frame o_0 and the last g(o_0, o_t)."""
+    """Per env: the embeddings of the episode's first frame o_0 and of its latest frame o_t."""
 
     def __init__(self, reward: LearnedReward, n_envs: int):
         self.reward = reward
         self.n_envs = int(n_envs)
         self.anchors: torch.Tensor | None = None
-        self.last_progress: torch.Tensor | None = None
+        self.last: torch.Tensor | None = None
 
     def start(self, frames: np.ndarray, indices: np.ndarray | None = None) -> None:
         """New episodes begin at ``frames`` (B, H, W, 3) for envs ``indices`` (all when None)."""
         anchors = self.reward.embed_frames(frames)
-        with torch.no_grad():
-            progress = self.reward.scale * self.reward.net.order_logit(anchors, anchors)
         if indices is None or self.anchors is None:
             if indices is not None and len(indices) != self.n_envs:
                 raise RuntimeError("the first start() must cover every env")
-            self.anchors, self.last_progress = anchors, progress
+            self.anchors, self.last = anchors, anchors.clone()
         else:
             rows = torch.as_tensor(indices, device=self.anchors.device)
             self.anchors[rows] = anchors
-            self.last_progress[rows] = progress
+            self.last[rows] = anchors
 
     def advance(self, frames: np.ndarray) -> np.ndarray:
         """Frames after this step (n_envs, H, W, 3) -> learned rewards (n_envs,) float32."""
         if self.anchors is None:
             raise RuntimeError("reset() the environment before step()")
-        progress = self.reward.progress(self.anchors, frames)
-        rewards = progress - self.last_progress
-        self.last_progress = progress
+        embeddings = self.reward.embed_frames(frames)
+        rewards = self.reward.step_rewards(self.anchors, self.last, embeddings)
+        self.last = embeddings
         return rewards.cpu().numpy().astype(np.float32)
 
 
@@ -153,9 +152,7 @@ class RolloutFrames:
         frames = np.stack(self.frames)
         embeddings = torch.cat([reward.embed_frames(frames[i : i + chunk]) for i in range(0, len(frames), chunk)])
         anchor, before, after = (torch.as_tensor(np.stack(column), device=embeddings.device) for column in zip(*self.steps))
-        with torch.no_grad():
-            logit = reward.net.order_logit
-            rewards = reward.scale * (logit(embeddings[anchor], embeddings[after]) - logit(embeddings[anchor], embeddings[before]))
+        rewards = reward.step_rewards(embeddings[anchor], embeddings[before], embeddings[after])
         dones = np.stack(self.dones)
         keep = np.unique(np.concatenate([self.anchor, self.last]))
         remap = {int(old): new for new, old in enumerate(keep)}

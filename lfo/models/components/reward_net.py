@@ -177,25 +177,44 @@ class _ConcatEmbedders(nn.Module):
 
 
 class LearnedReward(nn.Module):
-    """R_t = g(o_0, o_{t+1}) - g(o_0, o_t), batched, in inference mode.
+    """The reward of one subtask's g, batched, in inference mode. Two forms:
 
-    Two ways to use it:
-    - whole sequences: ``reward(frames)`` with ``frames (B, T, H, W, 3)`` -> ``(B, T-1)`` rewards,
-      ``cumulative_reward(frames)`` -> ``(B, T)`` = g(o_0, o_t) - g(o_0, o_0);
-    - step by step for vector envs (what the RL wrapper does): ``embed_frames`` the first frames
-      once, then ``progress(anchor_embeddings, frames)`` each step and difference it.
+    - ``progress`` (the paper): R_t = g(o_0, o_{t+1}) - g(o_0, o_t), o_0 the episode's first frame;
+    - ``potential`` (beyond the paper; needs g's ``difference`` head): R_t = h(o_{t+1}) - h(goal),
+      with ``goal_frame`` the demo's last frame of the subtask. A state reward rather than a
+      difference of states: per step it says how far from the demo's end the state looks, where
+      the progress form says how much one step changed that, which for a step under a pixel is
+      mostly noise (docs/results.md). It is <= 0 near the demo's end, so, as with the env's own
+      reward, finishing the subtask (which ends the episode) is never worse than lingering.
+
+    Use: whole sequences ``reward(frames)`` with ``frames (B, T, H, W, 3)`` -> ``(B, T-1)`` rewards,
+    ``cumulative_reward(frames)`` -> ``(B, T)``; step by step (the RL wrappers) ``embed_frames``
+    once per frame and ``step_rewards(anchor, before, after)`` on embeddings.
 
     ``scale`` multiplies every reward (a tunable the paper left at 1). The reward is a frozen copy:
     frames are embedded by an :class:`InferenceEmbedder` folded from ``net`` when it is built.
     """
 
-    def __init__(self, net: TimeOrderNet | TimeOrderEnsemble, scale: float = 1.0):
+    FORMS = ("progress", "potential")
+
+    def __init__(self, net: TimeOrderNet | TimeOrderEnsemble, scale: float = 1.0, form: str = "progress",
+                 goal_frame: np.ndarray | torch.Tensor | None = None):
         super().__init__()
+        if form not in self.FORMS:
+            raise ValueError(f"reward form must be one of {self.FORMS}, got {form!r}")
         self.net = net
         self.scale = float(scale)
+        self.form = form
         self.requires_grad_(False)
         self.train(False)
         self.embedder = net.inference_embedder()
+        self.goal_embedding: torch.Tensor | None = None
+        if form == "potential":
+            if any(member.order_head_kind != "difference" for member in net.members):
+                raise ValueError("the potential reward needs g's per-frame score: train it with model.order_head=difference")
+            if goal_frame is None:
+                raise ValueError("the potential reward needs the demo's goal frame of the subtask")
+            self.goal_embedding = self.embed_frames(torch.as_tensor(goal_frame)[None])
 
     def train(self, mode: bool = True) -> "LearnedReward":
         # always inference: BatchNorm must use its running statistics, whatever the batch size
@@ -211,15 +230,21 @@ class LearnedReward(nn.Module):
         return self.embedder(x.reshape(-1, *x.shape[-3:])).reshape(*x.shape[:-3], -1)
 
     @torch.no_grad()
-    def progress(self, anchor_embeddings: torch.Tensor, frames: np.ndarray | torch.Tensor) -> torch.Tensor:
-        """g(o_0, o) for anchors ``(B, D)`` and frames ``(B, ...)`` -> ``(B,)``, already scaled."""
-        return self.scale * self.net.order_logit(anchor_embeddings, self.embed_frames(frames))
+    def step_rewards(self, anchor: torch.Tensor, before: torch.Tensor, after: torch.Tensor) -> torch.Tensor:
+        """Embeddings ``(..., D)`` of o_0, o_t and o_{t+1} -> rewards R_t ``(...)``."""
+        logit = self.net.order_logit
+        if self.form == "potential":
+            return self.scale * logit(self.goal_embedding.expand_as(after), after)
+        return self.scale * (logit(anchor, after) - logit(anchor, before))
 
     @torch.no_grad()
     def cumulative_reward(self, frames: np.ndarray | torch.Tensor) -> torch.Tensor:
-        """``(B, T, ...)`` frames -> ``(B, T)``: the sum of R_0..R_{t-1}, i.e. g(o_0, o_t) - g(o_0, o_0)."""
+        """``(B, T, ...)`` frames -> ``(B, T)``: the sum of R_0..R_{t-1} (progress form: g(o_0, o_t) - g(o_0, o_0))."""
         embeddings = self.embed_frames(frames)
         anchors = embeddings[:, :1].expand_as(embeddings)
+        if self.form == "potential":
+            rewards = self.step_rewards(anchors[:, 1:], embeddings[:, :-1], embeddings[:, 1:])
+            return torch.cat([torch.zeros_like(rewards[:, :1]), rewards.cumsum(dim=1)], dim=1)
         g = self.scale * self.net.order_logit(anchors, embeddings)
         return g - g[:, :1]
 
