@@ -39,13 +39,19 @@ def _command_line() -> str:
 
 def column_configs(cfg: DictConfig, base_overrides: list[str]) -> dict[str, tuple[Path, DictConfig]]:
     """Each column's output folder and composed config: the command line's overrides, then the
-    column's own (``{column}`` filled with that column's folder), then its ``paths.output_dir``."""
+    column's own (``{column}`` filled with that column's folder), then ``suite.extra_overrides``
+    of that column (a variant experiment's additions), then its ``paths.output_dir``."""
     suite = cfg.suite
     out = Path(cfg.paths.output_dir)
     base = [o for o in base_overrides if not o.startswith("paths.output_dir=")]
     column_dirs = {name: out / name for name in suite.columns}
+    extras = suite.get("extra_overrides") or {}
+    unknown = sorted(set(extras) - set(suite.columns))
+    if unknown:
+        raise ValueError(f"suite.extra_overrides: no column(s) {unknown} in experiment {suite.name}; it has {list(suite.columns)}")
     configs = {}
     for name, overrides in suite.columns.items():
+        overrides = list(overrides) + list(extras.get(name) or [])
         filled = [str(o).format(**{k: str(v) for k, v in column_dirs.items()}) for o in overrides]
         configs[name] = column_dirs[name], compose(
             config_name="train",

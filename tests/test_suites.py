@@ -46,6 +46,21 @@ def test_table2_columns_compose_with_the_suite_budgets(tmp_path):
     assert {spec.column for spec in cfg.suite.sources.values()} <= set(columns)
 
 
+def test_table2_beyond_adds_the_reward_recipe_to_the_reward_columns_only(tmp_path):
+    _, columns = _columns(["experiment=table2_beyond"], tmp_path)
+    for name in ("gt_segmentation", "localizer_clips", "single_demo", "unsegmented", "gt_segmentation_bc"):
+        column = columns[name][1]
+        assert column.model.order_head == "difference" and column.model.ensemble == 3
+        assert column.model.reward_form == "potential"
+        assert column.data.off_demo_frames == 4000 and column.data.near_pair_fraction == 0.5
+    assert "order_head" not in columns["localizer"][1].model
+    assert columns["localizer_clips"][1].data.clip_source == "localizer"  # the column's own still apply
+    _, paper_columns = _columns(["experiment=table2"], tmp_path)
+    assert paper_columns["gt_segmentation"][1].model.order_head == "concat"
+    with pytest.raises(ValueError, match="extra_overrides"):
+        _columns(["experiment=table2", "+suite.extra_overrides.nope=[trainer.max_steps]"], tmp_path)
+
+
 def test_table2_body_reads_each_source_from_its_column_and_prefix(tmp_path):
     cfg, _ = _columns(["experiment=table2", "suite.ppo_steps=500"], tmp_path)
     results = {

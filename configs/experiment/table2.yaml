@@ -17,6 +17,8 @@ suite:
   resume: false
   # run only these columns (null: all); the others are read back when finished
   only: null
+  # column -> overrides appended to its own (variants such as experiment=table2_beyond)
+  extra_overrides: {}
   n_subtasks: 2
   # PPO steps per policy (the paper: 1e6; the issue's aim: <= 3e5)
   ppo_steps: 150000

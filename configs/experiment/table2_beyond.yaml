@@ -1,0 +1,27 @@
+# @package _global_
+# Table II with our reward recipe (beyond the paper), everything else as in experiment=table2:
+#   python train.py experiment=table2_beyond
+# Every learned-reward column (so single-demo and unsegmented get the same help) trains an ensemble
+# of 3 g's with the difference head on the paper's pairs plus near pairs and off-demo frames, and
+# PPO climbs the potential form of the reward. docs/results.md says how each piece was chosen.
+defaults:
+  - table2
+  - _self_
+
+task_name: table2_beyond
+
+suite:
+  name: table2_beyond
+  reward_recipe:
+    - model.order_head=difference
+    - model.ensemble=3
+    - model.reward_form=potential
+    - data.off_demo_frames=4000
+    - data.near_pair_fraction=0.5
+  # appended to those columns' own overrides
+  extra_overrides:
+    gt_segmentation: ${suite.reward_recipe}
+    localizer_clips: ${suite.reward_recipe}
+    single_demo: ${suite.reward_recipe}
+    unsegmented: ${suite.reward_recipe}
+    gt_segmentation_bc: ${suite.reward_recipe}
