@@ -51,7 +51,7 @@ def test_table2_beyond_adds_the_reward_recipe_to_the_reward_columns_only(tmp_pat
     for name in ("gt_segmentation", "localizer_clips", "single_demo", "unsegmented", "gt_segmentation_bc"):
         column = columns[name][1]
         assert column.model.order_head == "difference" and column.model.ensemble == 3
-        assert column.model.reward_form == "potential"
+        assert column.model.reward_form == "progress"
         assert column.data.off_demo_frames == 4000 and column.data.near_pair_fraction == 0.5
     assert "order_head" not in columns["localizer"][1].model
     assert columns["localizer_clips"][1].data.clip_source == "localizer"  # the column's own still apply

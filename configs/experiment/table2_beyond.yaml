@@ -2,8 +2,8 @@
 # Table II with our reward recipe (beyond the paper), everything else as in experiment=table2:
 #   python train.py experiment=table2_beyond
 # Every learned-reward column (so single-demo and unsegmented get the same help) trains an ensemble
-# of 3 g's with the difference head on the paper's pairs plus near pairs and off-demo frames, and
-# PPO climbs the potential form of the reward. docs/results.md says how each piece was chosen.
+# of 3 g's with the difference head on the paper's pairs plus near pairs and off-demo frames; the
+# reward keeps the paper's progress form. docs/results.md says how each piece was chosen.
 defaults:
   - table2
   - _self_
@@ -15,7 +15,6 @@ suite:
   reward_recipe:
     - model.order_head=difference
     - model.ensemble=3
-    - model.reward_form=potential
     - data.off_demo_frames=4000
     - data.near_pair_fraction=0.5
   # appended to those columns' own overrides
