@@ -24,6 +24,7 @@ import numpy as np
 from scipy.stats import spearmanr
 
 from lfo.envs.experts import ReachingExpert
+from lfo.models.components.reward_net import LearnedReward
 from lfo.models.reward_module import RewardPairwiseModule
 from lfo.rl.ppo import make_task_env, subtask_target
 
@@ -98,7 +99,9 @@ def main() -> None:
         raise SystemExit(f"{args.ckpt}: no task in the checkpoint (train it through the reward DataModule)")
     results = {"ckpt": args.ckpt, "subtasks": {}}
     for k in range(len(module.nets)):
-        reward, env = module.reward(k), make_task_env(task, (subtask_target(task, k),))
+        # the progress form whatever model.reward_form says: its cumulative sum is g's potential
+        reward = LearnedReward(module.reward(k).net, scale=module.hparams.reward_scale)
+        env = make_task_env(task, (subtask_target(task, k),))
         rng = np.random.default_rng(k)
         try:
             results["subtasks"][k] = {"expert": expert_paths(reward, env, args.episodes),

@@ -118,6 +118,17 @@ def test_ensemble_trains_each_member_and_rewards_with_their_mean(tmp_path):
                         enable_progress_bar=False, enable_model_summary=False, default_root_dir=tmp_path)
     trainer.fit(module, datamodule=_datamodule(videos))
     assert any(not torch.equal(a, b) for a, b in zip(before, second.parameters()))
+    # each member's gradient is that of its own loss (over N), not of a loss on the mean logit
+    module.zero_grad()
+    datamodule = _datamodule(videos)
+    datamodule.setup("fit")
+    batch = next(iter(datamodule.train_dataloader()))
+    module.train()
+    module._pair_losses(batch)[0][0].backward()
+    frames = frames_to_input(batch["frames"], "cpu")
+    own = torch.nn.functional.binary_cross_entropy_with_logits(first(frames[:, 0, 0], frames[:, 0, 1]), batch["label"][:, 0]) / 2
+    expected = torch.autograd.grad(own, first.order_head[0].weight)[0]
+    assert torch.allclose(first.order_head[0].weight.grad, expected, atol=1e-6)
     assert module.reward(1)(torch.from_numpy(videos[0].frames[:4])[None]).shape == (1, 3)
     with pytest.raises(ValueError, match="model.ensemble"):
         RewardPairwiseModule(ensemble=0)

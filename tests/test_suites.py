@@ -54,6 +54,7 @@ def test_table2_beyond_adds_the_reward_recipe_to_the_reward_columns_only(tmp_pat
         assert column.model.reward_form == "progress"
         assert column.data.off_demo_frames == 4000 and column.data.near_pair_fraction == 0.5
     assert "order_head" not in columns["localizer"][1].model
+    assert columns["gt_segmentation_bc"][1].callbacks.ppo_evaluation.chain_trials == 300
     assert columns["localizer_clips"][1].data.clip_source == "localizer"  # the column's own still apply
     _, paper_columns = _columns(["experiment=table2"], tmp_path)
     assert paper_columns["gt_segmentation"][1].model.order_head == "concat"

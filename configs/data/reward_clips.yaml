@@ -37,8 +37,8 @@ augment: false
 # and the share of training pairs that put one of them before a frame of a clip's last 10%
 off_demo_frames: 0
 off_demo_fraction: 0.25
-# beyond the paper: the share of training pairs at most near_pair_gap frames apart (the scale of
-# PPO's steps; the paper's pairs are any two frames of a clip)
+# beyond the paper: the share of the (non-off-demo) training pairs at most near_pair_gap frames
+# apart (the scale of PPO's steps; the paper's pairs are any two frames of a clip)
 near_pair_fraction: 0.0
 near_pair_gap: 8
 num_workers: 0

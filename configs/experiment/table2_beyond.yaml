@@ -23,4 +23,6 @@ suite:
     localizer_clips: ${suite.reward_recipe}
     single_demo: ${suite.reward_recipe}
     unsegmented: ${suite.reward_recipe}
-    gt_segmentation_bc: ${suite.reward_recipe}
+    # + the chained whole task of the warm-started policies
+    gt_segmentation_bc: [model.order_head=difference, model.ensemble=3, data.off_demo_frames=4000,
+                         data.near_pair_fraction=0.5, callbacks.ppo_evaluation.chain_trials=300]

@@ -166,8 +166,8 @@ class FramePairDataset(Dataset):
     labelled as if the off-demo frame came first: the subtask's end beats anywhere else, which the
     clips alone never say about states off their paths.
 
-    ``near_pair_fraction`` of the pairs (beyond the paper) are at most ``near_pair_gap`` frames
-    apart: PPO's advantages compare frames a few steps apart, where the arm moves under a pixel per
+    ``near_pair_fraction`` of the pairs that are not off-demo pairs (beyond the paper) are at most
+    ``near_pair_gap`` frames apart (with both: ``(1 - off_demo_fraction) * near_pair_fraction`` of all): PPO's advantages compare frames a few steps apart, where the arm moves under a pixel per
     step, while two random frames of a clip are tens of frames apart.
     """
 

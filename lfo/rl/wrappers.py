@@ -18,9 +18,10 @@ Wrapping order for PPO (:func:`lfo.rl.ppo.make_vec_env`)::
 
     VecNormalize(obs only)( VecMonitor( LearnedRewardVecEnv( DummyVecEnv([RenderFrame(TimeLimit(env))]) ) ) )
 
-The learned reward is applied *before* the monitor sees the reward, so ``rollout/ep_rew_mean``
-is the learned return PPO optimises; the true return is logged beside it as
-``rollout/ep_true_rew_mean``.
+Per step, the learned reward is applied *before* the monitor sees the reward, so
+``rollout/ep_rew_mean`` is the learned return PPO optimises. Deferred (PPO's default), the monitor
+sees zeros and :class:`lfo.rl.ppo.TrainingProgress` writes the learned returns into SB3's episode
+records. The true return is logged beside it as ``rollout/ep_true_rew_mean``.
 """
 
 from __future__ import annotations

@@ -139,7 +139,7 @@ class TimeOrderNet(nn.Module):
 class TimeOrderEnsemble(nn.Module):
     """Several independently initialised g's of one subtask (beyond the paper), with g's interface:
     an embedding is the members' embeddings side by side, the logit is the mean of the members'
-    logits. Each member is trained on its own loss (the reward module sums them); PPO then climbs
+    logits. Each member is trained on its own loss (the reward module averages them); PPO then climbs
     the mean, where one member's spurious maxima off the demos are outvoted."""
 
     def __init__(self, members: list[TimeOrderNet]):
@@ -208,13 +208,13 @@ class LearnedReward(nn.Module):
         self.requires_grad_(False)
         self.train(False)
         self.embedder = net.inference_embedder()
-        self.goal_embedding: torch.Tensor | None = None
+        self.register_buffer("goal_embedding", None, persistent=False)
         if form == "potential":
             if any(member.order_head_kind != "difference" for member in net.members):
                 raise ValueError("the potential reward needs g's per-frame score: train it with model.order_head=difference")
             if goal_frame is None:
                 raise ValueError("the potential reward needs the demo's goal frame of the subtask")
-            self.goal_embedding = self.embed_frames(torch.as_tensor(goal_frame)[None])
+            self.register_buffer("goal_embedding", self.embed_frames(torch.as_tensor(goal_frame)[None]), persistent=False)
 
     def train(self, mode: bool = True) -> "LearnedReward":
         # always inference: BatchNorm must use its running statistics, whatever the batch size
