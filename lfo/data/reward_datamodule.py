@@ -124,12 +124,9 @@ def render_off_demo_frames(task_info: dict, n_frames: int, seed: int, image_size
     (the env's reset distribution): states of the robot's own env that no demonstration needs to show."""
     from tqdm.auto import tqdm
 
-    from lfo.envs.colors import color_rgb
-    from lfo.envs.reacher import MultiReacherEnv
+    from lfo.rl.ppo import make_task_env
 
-    colors = list(task_info["task_colors"])
-    env = MultiReacherEnv(n_targets=len(colors), colors=[color_rgb(c) for c in colors], goal_sequence=(0,),
-                          n_joints=int(task_info.get("n_joints", 2)), render_mode="rgb_array", image_size=image_size)
+    env = make_task_env(task_info, goal_sequence=(0,), image_size=image_size)
     try:
         env.reset(seed=seed)
         frames = []

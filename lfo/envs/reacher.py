@@ -343,15 +343,13 @@ class MultiReacherEnv(gym.Env):
                 break
         else:
             raise RuntimeError(f"no start pose with the fingertip {min_start_distance} from the first goal")
-        for joint, angle in zip(self._joints, angles):
-            self._client.resetJointState(self._arm, joint, float(angle), 0.0)
+        self.set_arm_pose(angles)
         for body, (x, y) in zip(self._target_bodies, self._target_positions):
             self._client.resetBasePositionAndOrientation(body, [x, y, ARM_HEIGHT], [0, 0, 0, 1])
 
         self._subtask = 0
         self._inside_history.clear()
         self._done = False
-        self._read_joints()
         self._last_distance = self._distance()
         return self._observation(), self._info(subtask_completed=False)
 

@@ -33,7 +33,8 @@ from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger, configure
 from stable_baselines3.common.running_mean_std import RunningMeanStd
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor, VecNormalize
+from stable_baselines3.common.vec_env import (DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor, VecNormalize,
+                                              unwrap_vec_wrapper)
 
 from lfo.envs.colors import color_rgb
 from lfo.envs.reacher import MultiReacherEnv
@@ -126,13 +127,14 @@ def subtask_target(task: dict, subtask: int) -> int:
     return task_colors.index(color)
 
 
-def make_task_env(task: dict, goal_sequence: Sequence[int], render: bool = True) -> MultiReacherEnv:
+def make_task_env(task: dict, goal_sequence: Sequence[int], render: bool = True, image_size: int = 64) -> MultiReacherEnv:
     return MultiReacherEnv(
         n_targets=len(task["task_colors"]),
         colors=[color_rgb(c) for c in task["task_colors"]],
         goal_sequence=tuple(goal_sequence),
         n_joints=int(task.get("n_joints", 2)),
         render_mode="rgb_array" if render else None,
+        image_size=image_size,
     )
 
 
@@ -167,15 +169,6 @@ def make_vec_env(make_env: Callable[[], gym.Env], n_envs: int, reward: LearnedRe
     if normalize_obs or normalize_reward:
         venv = VecNormalize(venv, norm_obs=normalize_obs, norm_reward=normalize_reward, gamma=gamma)
     return venv
-
-
-def find_wrapper(venv: VecEnv, wrapper_class: type) -> VecEnv | None:
-    """The first ``wrapper_class`` in a stack of VecEnv wrappers, or None."""
-    while venv is not None:
-        if isinstance(venv, wrapper_class):
-            return venv
-        venv = getattr(venv, "venv", None)
-    return None
 
 
 class ReturnNormalizer:
@@ -445,7 +438,7 @@ def _train_ppo(settings, make_env, reward, output_dir, bc_pairs, evaluate) -> PP
     )
     if defer:
         normalizer = ReturnNormalizer(settings.n_envs, settings.gamma) if settings.normalize_reward else None
-        model.rollout_buffer.attach(find_wrapper(venv, LearnedRewardVecEnv), normalizer)
+        model.rollout_buffer.attach(unwrap_vec_wrapper(venv, LearnedRewardVecEnv), normalizer)
     model.set_logger(sb3_logger(output_dir))
     if bc_pairs is not None and settings.bc_epochs > 0:
         observations, actions = bc_pairs

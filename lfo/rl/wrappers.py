@@ -179,7 +179,7 @@ class LearnedRewardVecEnv(VecEnvWrapper):
             _check_renders(render_mode)
         self.reward = reward
         self.defer = bool(defer)
-        self.tracker = ProgressTracker(reward, venv.num_envs)
+        self.tracker = None if self.defer else ProgressTracker(reward, venv.num_envs)
         self.recorded: RolloutFrames | None = None
         self.true_returns = np.zeros(venv.num_envs)
 
