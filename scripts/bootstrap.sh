@@ -20,6 +20,13 @@ fail() { echo "bootstrap: FAILED at: $1 (the incomplete $VENV is left without a 
 command -v "$PY" >/dev/null || fail "finding $PY (set LFO_PYTHON to a Python 3.11 interpreter)"
 echo "bootstrap: creating $VENV with $($PY --version)"
 rm -rf "$VENV"
+# The CUDA build of torch that pip takes here makes .venv about 6.5 GB: say so before a
+# half-installed venv runs the disk full (REFERENCE §6).
+need_gb=8
+free_gb=$(( $(df -Pk . | awk 'NR==2 {print $4}') / 1024 / 1024 ))
+if (( free_gb < need_gb )); then
+    fail "checking disk space: $(pwd) has ${free_gb} GB free, .venv needs about ${need_gb} GB (free some space, e.g. old clones with their .venv)"
+fi
 "$PY" -m venv "$VENV" || fail "python -m venv"
 # pip's notes about this machine's local index folders are noise; keep everything else.
 pip_install() {
