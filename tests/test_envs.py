@@ -10,7 +10,7 @@ import pytest
 
 import lfo.envs
 from lfo.envs.colors import META_TRAIN_COLORS, N_COLORS, PALETTE, UNSEEN_COLORS, color_rgb
-from lfo.envs.experts import _InverseKinematics
+from lfo.envs.reacher import InverseKinematics
 from lfo.envs.reacher import REACH, TARGET_MIN_RADIUS, MultiReacherEnv, fingertip_position
 
 
@@ -140,7 +140,7 @@ def test_observation_layout(make_env):
 
 
 def _put_fingertip_on(env, point):
-    angles = _InverseKinematics(env.n_joints).solve(point, env._angles)
+    angles = InverseKinematics(env.n_joints).solve(point, env._angles)
     for joint, angle in zip(env._joints, angles):
         env._client.resetJointState(env._arm, joint, float(angle), 0.0)
     env._read_joints()
@@ -185,6 +185,19 @@ def test_reset_options_colours_goals_and_start_distance(make_env):
         assert info["distance"] >= 0.15
     with pytest.raises(ValueError, match="unknown reset options"):
         env.reset(options={"colour": red})
+
+
+def test_start_near_target_puts_the_resting_fingertip_in_the_completion_disc(make_env):
+    env = make_env()
+    elbows = set()
+    for seed in range(40):
+        env.reset(seed=seed, options={"start_near_target": 2})
+        assert np.linalg.norm(env.fingertip - env.target_positions[2]) <= env.completion_radius + 1e-6
+        assert np.all(env.get_state()[env.n_joints : 2 * env.n_joints] == 0.0)
+        elbows.add(bool(env.get_state()[1] > 0))
+    assert elbows == {True, False}  # either IK solution
+    with pytest.raises(ValueError, match="start_near_target"):
+        env.reset(options={"start_near_target": 7})
 
 
 def test_render_is_a_64_pixel_rgb_top_down_view(make_env):

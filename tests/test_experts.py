@@ -4,8 +4,8 @@ expert overshoots."""
 import numpy as np
 import pytest
 
-from lfo.envs.experts import ReachingExpert, UnderdampedReachingExpert, _InverseKinematics, make_expert, mass_matrix
-from lfo.envs.reacher import MultiReacherEnv, fingertip_position
+from lfo.envs.experts import ReachingExpert, UnderdampedReachingExpert, make_expert, mass_matrix
+from lfo.envs.reacher import InverseKinematics, MultiReacherEnv, fingertip_position
 
 
 def run_demo(env, expert, seed, goal_sequence, max_frames=500, min_start_distance=0.15):
@@ -59,7 +59,7 @@ def test_underdamped_expert_overshoots_but_finishes():
 
 @pytest.mark.parametrize("n_joints", [2, 3])
 def test_inverse_kinematics_reaches_points_in_the_workspace(n_joints):
-    ik = _InverseKinematics(n_joints)
+    ik = InverseKinematics(n_joints)
     rng = np.random.default_rng(0)
     for _ in range(50):
         # Targets lie at 0.16..0.21; the 3-joint IK (equal distal bends) reaches down to ~0.08.

@@ -203,6 +203,25 @@ def test_subtask_not_in_task_and_bad_settings_are_clear_errors():
         PPOEvaluation(subtasks=[5]).on_fit_start(None, type("M", (), {"task_info": TASK})())
 
 
+def test_previous_target_start_holds_for_auto_resets_and_leaves_subtask_0_random():
+    later = DummyVecEnv([subtask_env_factory(TASK, 1, max_episode_steps=3, render=False, start="previous_target")])
+    later.seed(0)
+    later.reset()
+    env = later.envs[0].unwrapped
+    for step in range(7):  # two auto-resets inside
+        near = np.linalg.norm(env.fingertip - env.target_positions[subtask_target(TASK, 0)])
+        assert near <= env.completion_radius + 0.01, step  # one step moves the fingertip little
+        later.step(np.zeros((1, 2)))
+    later.close()
+    first = [subtask_env_factory(TASK, 0, render=False, start=start)() for start in ("random", "previous_target")]
+    observations = [env.reset(seed=4)[0] for env in first]
+    assert np.array_equal(*observations)
+    with pytest.raises(ValueError, match="subtask_start"):
+        subtask_env_factory(TASK, 1, start="home")
+    with pytest.raises(ValueError, match="subtask_start"):
+        PPOSettings(subtask_start="home")
+
+
 def test_tiny_ppo_learned_and_true_reward_leave_no_sb3_temp_folders(tmp_path):
     before = {p for p in os.listdir(tempfile.gettempdir()) if p.startswith("SB3-")}
     settings = PPOSettings(total_timesteps=128, n_steps=64, n_minibatches=4, n_epochs=1, n_envs=2,

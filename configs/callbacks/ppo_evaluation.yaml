@@ -39,6 +39,9 @@ ppo_evaluation:
     # learned reward: rollout (all of a rollout's frames through g at once) | step (one call per env step)
     reward_batching: rollout
     max_episode_steps: 150
+    # where subtask k > 0 starts: random (the paper) | previous_target (at rest on subtask k-1's target,
+    # as in the chained whole task; beyond the paper)
+    subtask_start: random
     eval_episodes: 300
     curve_every: 0
     curve_episodes: 50

@@ -141,7 +141,8 @@ class PPOEvaluation(L.Callback):
                 successes, returns, speeds = [], [], []
                 for k in self._subtasks(task):
                     name = f"{prefix}_subtask_{k}"
-                    make_env = subtask_env_factory(task, k, self.settings.max_episode_steps)
+                    make_env = subtask_env_factory(task, k, self.settings.max_episode_steps,
+                                                   start=self.settings.subtask_start)
                     reward = pl_module.reward(k) if learned else None
                     bc_pairs = demo_subtask_pairs(task, k) if self.behavior_cloning else None
                     run = train_ppo(self.settings, make_env, reward, root / name, bc_pairs)

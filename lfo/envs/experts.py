@@ -18,12 +18,7 @@ import math
 
 import numpy as np
 
-from lfo.envs.reacher import JOINT_LIMIT, MAX_TORQUE, arm_geometry, link_mass_properties
-
-
-def wrap_angle(angle):
-    """Angle(s) wrapped to [-π, π)."""
-    return (np.asarray(angle) + math.pi) % (2 * math.pi) - math.pi
+from lfo.envs.reacher import MAX_TORQUE, InverseKinematics, arm_geometry, link_mass_properties, wrap_angle
 
 
 def joints_from_observation(obs: np.ndarray, n_joints: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -65,60 +60,6 @@ def mass_matrix(angles: np.ndarray, n_joints: int) -> np.ndarray:
     return inertia + tip_mass * tip_jacobian.T @ tip_jacobian
 
 
-class _InverseKinematics:
-    """Joint angles that put the fingertip on a point, nearest the current configuration.
-
-    Two joints: the analytic two-link solution (elbow left/right). Three joints: the two distal
-    joints bend by the same angle φ (a one-parameter family, so the solution is unique up to the
-    sign of φ), φ found by bisection on the reach, which decreases monotonically in φ on [0, 3] (the
-    joint limit). Its reach is 0.08..0.21; targets lie at 0.16..0.21.
-    """
-
-    def __init__(self, n_joints: int):
-        self.n_joints = n_joints
-        links, tip_offset = arm_geometry(n_joints)
-        self.lengths = np.array(links[:-1] + (tip_offset,))
-        self.max_reach = float(self.lengths.sum())
-        self._bend_cache: dict[float, float] = {}
-
-    def _chain_point(self, bend: float) -> complex:
-        """Fingertip as a complex number with joint 0 at angle 0 and every distal joint at ``bend``."""
-        return sum(length * np.exp(1j * bend * i) for i, length in enumerate(self.lengths))
-
-    def _bend_for_reach(self, reach: float) -> float:
-        if self.n_joints == 2:  # law of cosines
-            l1, l2 = self.lengths
-            return math.acos(np.clip((reach**2 - l1**2 - l2**2) / (2 * l1 * l2), math.cos(JOINT_LIMIT), 1.0))
-        if reach in self._bend_cache:  # the goal, hence its reach, is fixed for a whole subtask
-            return self._bend_cache[reach]
-        if len(self._bend_cache) > 1024:
-            self._bend_cache.clear()
-        low, high = 0.0, JOINT_LIMIT
-        for _ in range(40):
-            middle = 0.5 * (low + high)
-            if abs(self._chain_point(middle)) > reach:
-                low = middle
-            else:
-                high = middle
-        self._bend_cache[reach] = 0.5 * (low + high)
-        return self._bend_cache[reach]
-
-    def solve(self, point: np.ndarray, current: np.ndarray) -> np.ndarray:
-        reach = float(np.clip(np.hypot(*point), abs(self._chain_point(JOINT_LIMIT)) + 1e-6, self.max_reach - 1e-6))
-        bend = self._bend_for_reach(reach)
-        candidates = []
-        for signed_bend in (bend, -bend):
-            chain = self._chain_point(signed_bend)
-            base = math.atan2(point[1], point[0]) - math.atan2(chain.imag, chain.real)
-            candidates.append(np.array([base] + [signed_bend] * (self.n_joints - 1)))
-        # Nearest in joint space; joint 0 is unlimited, so its error is wrapped.
-        def cost(q):
-            error = q - current
-            error[0] = wrap_angle(error[0])
-            return float(np.sum(error**2))
-        return min(candidates, key=cost)
-
-
 class ReachingExpert:
     """Well-damped reaching controller (see the module docstring).
 
@@ -134,7 +75,7 @@ class ReachingExpert:
     def __init__(self, n_joints: int = 2, max_joint_speed: float = 2.0, position_gain: float = 4.0,
                  velocity_bandwidth: float = 10.0):
         self.n_joints = int(n_joints)
-        self.ik = _InverseKinematics(self.n_joints)
+        self.ik = InverseKinematics(self.n_joints)
         self.max_joint_speed = float(max_joint_speed)
         self.position_gain = float(position_gain)
         self.velocity_bandwidth = float(velocity_bandwidth)

@@ -33,7 +33,10 @@ window starts empty at each subtask, so a subtask lasts at least ``completion_co
 ``reset(options=...)`` accepts (all optional, gymnasium's standard channel for per-episode
 settings): ``colors`` (RGB triples, one per target), ``goal_sequence`` (target indices) and
 ``min_start_distance`` (resample the start pose until the fingertip is at least this far from
-the first goal; default 0 = the original start distribution).
+the first goal; default 0 = the original start distribution) and ``start_near_target`` (a target
+index: the arm starts at rest with the fingertip at a uniform point within ``completion_radius``
+of that target, the elbow on a random side; how a later subtask starts when the previous one has
+just been completed).
 """
 
 import math
@@ -86,6 +89,65 @@ def fingertip_position(joint_angles: np.ndarray, n_joints: int) -> np.ndarray:
     lengths = np.array(links[:-1] + (tip_offset,))
     absolute = np.cumsum(joint_angles)
     return np.array([np.sum(lengths * np.cos(absolute)), np.sum(lengths * np.sin(absolute))])
+
+
+def wrap_angle(angle):
+    """Angle(s) wrapped to [-π, π)."""
+    return (np.asarray(angle) + math.pi) % (2 * math.pi) - math.pi
+
+
+class InverseKinematics:
+    """Joint angles that put the fingertip on a point, nearest the current configuration.
+
+    Two joints: the analytic two-link solution (elbow left/right). Three joints: the two distal
+    joints bend by the same angle φ (a one-parameter family, so the solution is unique up to the
+    sign of φ), φ found by bisection on the reach, which decreases monotonically in φ on [0, 3] (the
+    joint limit). Its reach is 0.08..0.21; targets lie at 0.16..0.21.
+    """
+
+    def __init__(self, n_joints: int):
+        self.n_joints = n_joints
+        links, tip_offset = arm_geometry(n_joints)
+        self.lengths = np.array(links[:-1] + (tip_offset,))
+        self.max_reach = float(self.lengths.sum())
+        self._bend_cache: dict[float, float] = {}
+
+    def _chain_point(self, bend: float) -> complex:
+        """Fingertip as a complex number with joint 0 at angle 0 and every distal joint at ``bend``."""
+        return sum(length * np.exp(1j * bend * i) for i, length in enumerate(self.lengths))
+
+    def _bend_for_reach(self, reach: float) -> float:
+        if self.n_joints == 2:  # law of cosines
+            l1, l2 = self.lengths
+            return math.acos(np.clip((reach**2 - l1**2 - l2**2) / (2 * l1 * l2), math.cos(JOINT_LIMIT), 1.0))
+        if reach in self._bend_cache:  # the goal, hence its reach, is fixed for a whole subtask
+            return self._bend_cache[reach]
+        if len(self._bend_cache) > 1024:
+            self._bend_cache.clear()
+        low, high = 0.0, JOINT_LIMIT
+        for _ in range(40):
+            middle = 0.5 * (low + high)
+            if abs(self._chain_point(middle)) > reach:
+                low = middle
+            else:
+                high = middle
+        self._bend_cache[reach] = 0.5 * (low + high)
+        return self._bend_cache[reach]
+
+    def solve(self, point: np.ndarray, current: np.ndarray) -> np.ndarray:
+        reach = float(np.clip(np.hypot(*point), abs(self._chain_point(JOINT_LIMIT)) + 1e-6, self.max_reach - 1e-6))
+        bend = self._bend_for_reach(reach)
+        candidates = []
+        for signed_bend in (bend, -bend):
+            chain = self._chain_point(signed_bend)
+            base = math.atan2(point[1], point[0]) - math.atan2(chain.imag, chain.real)
+            candidates.append(np.array([base] + [signed_bend] * (self.n_joints - 1)))
+        # Nearest in joint space; joint 0 is unlimited, so its error is wrapped.
+        def cost(q):
+            error = q - current
+            error[0] = wrap_angle(error[0])
+            return float(np.sum(error**2))
+        return min(candidates, key=cost)
 
 
 def state_dim(n_joints: int, n_targets: int) -> int:
@@ -224,6 +286,7 @@ class MultiReacherEnv(gym.Env):
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.n_joints,), dtype=np.float32)
 
         self._client = None
+        self._ik = None  # built on the first start_near_target reset
         self._connect()
         self._target_positions = np.zeros((self.n_targets, 2))
         self._subtask = 0
@@ -321,12 +384,23 @@ class MultiReacherEnv(gym.Env):
         angles[1:] = np.clip(angles[1:], -JOINT_LIMIT, JOINT_LIMIT)
         return angles
 
+    def _pose_near(self, point: np.ndarray) -> np.ndarray:
+        """Joint angles with the fingertip at a uniform point of the completion disc around ``point``;
+        of the IK's two solutions, the one nearer a random pose (so either elbow side)."""
+        radius = self.completion_radius * math.sqrt(self.np_random.uniform())
+        angle = self.np_random.uniform(-math.pi, math.pi)
+        goal = np.asarray(point) + radius * np.array([math.cos(angle), math.sin(angle)])
+        if self._ik is None:
+            self._ik = InverseKinematics(self.n_joints)
+        return self._ik.solve(goal, self._sample_start_pose())
+
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         options = dict(options or {})
-        unknown = set(options) - {"colors", "goal_sequence", "min_start_distance"}
+        known = {"colors", "goal_sequence", "min_start_distance", "start_near_target"}
+        unknown = set(options) - known
         if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)} (expected colors, goal_sequence, min_start_distance)")
+            raise ValueError(f"unknown reset options {sorted(unknown)} (expected some of {sorted(known)})")
         if "colors" in options:
             self._colors = self._check_colors(options["colors"])
             for body, rgb in zip(self._target_bodies, self._colors):
@@ -335,14 +409,22 @@ class MultiReacherEnv(gym.Env):
             self._goal_sequence = self._check_goal_sequence(options["goal_sequence"])
         min_start_distance = float(options.get("min_start_distance", 0.0))
 
+        start_near = options.get("start_near_target")
+        if start_near is not None and not 0 <= int(start_near) < self.n_targets:
+            raise ValueError(f"reset option start_near_target: expected a target index in 0..{self.n_targets - 1}, "
+                             f"got {start_near!r}")
+
         self._target_positions = self._sample_targets()
-        first_goal = self._target_positions[self._goal_sequence[0]]
-        for _ in range(1000):
-            angles = self._sample_start_pose()
-            if np.linalg.norm(fingertip_position(angles, self.n_joints) - first_goal) >= min_start_distance:
-                break
+        if start_near is not None:
+            angles = self._pose_near(self._target_positions[int(start_near)])
         else:
-            raise RuntimeError(f"no start pose with the fingertip {min_start_distance} from the first goal")
+            first_goal = self._target_positions[self._goal_sequence[0]]
+            for _ in range(1000):
+                angles = self._sample_start_pose()
+                if np.linalg.norm(fingertip_position(angles, self.n_joints) - first_goal) >= min_start_distance:
+                    break
+            else:
+                raise RuntimeError(f"no start pose with the fingertip {min_start_distance} from the first goal")
         self.set_arm_pose(angles)
         for body, (x, y) in zip(self._target_bodies, self._target_positions):
             self._client.resetBasePositionAndOrientation(body, [x, y, ARM_HEIGHT], [0, 0, 0, 1])

@@ -43,6 +43,7 @@ from lfo.rl.wrappers import LearnedRewardVecEnv, RenderFrame
 
 
 VEC_ENVS = {"dummy": DummyVecEnv, "subproc": SubprocVecEnv}
+SUBTASK_STARTS = ("random", "previous_target")
 
 
 @dataclass
@@ -66,6 +67,8 @@ class PPOSettings:
     # (LearnedRewardRolloutBuffer; same rewards, far fewer calls of g); "step": once per env step
     reward_batching: str = "rollout"
     max_episode_steps: int = 150
+    # where subtask k > 0's episodes start: "random" (the paper) or "previous_target" (subtask_env_factory)
+    subtask_start: str = "random"
     eval_episodes: int = 300
     # success-vs-steps curve: a deterministic evaluation of `curve_episodes` every `curve_every`
     # env steps (0: only the training episodes' success, which costs nothing)
@@ -98,6 +101,8 @@ class PPOSettings:
     def __post_init__(self):
         if self.vec_env not in VEC_ENVS:
             raise ValueError(f"ppo.vec_env: expected one of {sorted(VEC_ENVS)}, got {self.vec_env!r}")
+        if self.subtask_start not in SUBTASK_STARTS:
+            raise ValueError(f"ppo.subtask_start: expected one of {SUBTASK_STARTS}, got {self.subtask_start!r}")
         if self.reward_batching not in ("rollout", "step"):
             raise ValueError(f"ppo.reward_batching: expected 'rollout' or 'step', got {self.reward_batching!r}")
 
@@ -138,13 +143,34 @@ def make_task_env(task: dict, goal_sequence: Sequence[int], render: bool = True,
     )
 
 
+class DefaultResetOptions(gym.Wrapper):
+    """Every reset gets these ``options`` (vector envs auto-reset without any), the caller's on top."""
+
+    def __init__(self, env: gym.Env, **options):
+        super().__init__(env)
+        self.default_options = options
+
+    def reset(self, *, seed=None, options=None):
+        return self.env.reset(seed=seed, options={**self.default_options, **(options or {})})
+
+
 def subtask_env_factory(task: dict, subtask: int, max_episode_steps: int = 150,
-                        render: bool = True) -> Callable[[], gym.Env]:
-    """A no-argument constructor of subtask ``subtask``'s env (validated now, built later)."""
+                        render: bool = True, start: str = "random") -> Callable[[], gym.Env]:
+    """A no-argument constructor of subtask ``subtask``'s env (validated now, built later).
+
+    ``start``: ``"random"``, the paper's uniform start pose; ``"previous_target"`` (beyond the
+    paper), subtask k > 0 starts at rest within the completion radius of subtask k - 1's target,
+    where its clips start and where the chained whole task hands over (subtask 0 starts at random)."""
+    if start not in SUBTASK_STARTS:
+        raise ValueError(f"ppo.subtask_start: expected one of {SUBTASK_STARTS}, got {start!r}")
     target = subtask_target(task, subtask)
+    options = {}
+    if start == "previous_target" and subtask > 0:
+        options["start_near_target"] = subtask_target(task, subtask - 1)
 
     def make() -> gym.Env:
-        return TimeLimit(make_task_env(task, (target,), render=render), max_episode_steps)
+        env = make_task_env(task, (target,), render=render)
+        return TimeLimit(DefaultResetOptions(env, **options) if options else env, max_episode_steps)
 
     return make
 
