@@ -6,6 +6,8 @@ The localizers label every snippet of a target video independently, so their pre
 
 - `viterbi_decode`: the label sequence maximising sum_t log p_t(y_t) - switch_penalty * #switches.
 - `median_filter_probs`: a running median of each class's probability track, then argmax.
+- `segment_decode`: every label exactly once, as one contiguous run, in the best order: the
+  structure of a target video that performs each of the demo's steps once (the reacher's tasks).
 - `decode`: picks one of them (or plain argmax) from primitive options, with the optional
   "none of the above" rule (`none_threshold`) applied consistently (see `with_none_column`).
 
@@ -19,12 +21,14 @@ the input's device). The label -1 means "none of the above".
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import torch
 
 from lfo.metrics import NONE_LABEL, snippet_accuracy, snippet_miou
 
-DECODING_METHODS = ("argmax", "viterbi", "median")
+DECODING_METHODS = ("argmax", "viterbi", "median", "segments")
 # log(0) would make a class unreachable for Viterbi; clip probabilities to this floor first
 _PROB_FLOOR = 1e-12
 
@@ -100,6 +104,49 @@ def median_filter_probs(probs, window: int):
     return _like_input(np.argmax(smoothed, axis=1), probs)
 
 
+def segment_decode(probs):
+    """The labelling of most log-likelihood in which each of the K labels occupies exactly one
+    contiguous run (K runs, any order). Exact: for each of the K! orders, a dynamic programme over
+    the K - 1 boundaries (O(K · N) with running maxima). Needs N >= K snippets."""
+    values = _as_numpy(probs)
+    n_steps, n_labels = values.shape
+    if n_steps < n_labels:
+        raise ValueError(f"segment decoding needs at least one snippet per label: {n_steps} snippets, {n_labels} labels")
+    if n_labels > 6:
+        raise ValueError(f"segment decoding tries every order of the labels; {n_labels} labels are too many (at most 6)")
+    # cumulative[t, k]: log-likelihood of label k on snippets [0, t)
+    cumulative = np.vstack([np.zeros(n_labels), np.cumsum(np.log(np.clip(values, _PROB_FLOOR, None)), axis=0)])
+    best_score, best_labels = -np.inf, None
+    for order in itertools.permutations(range(n_labels)):
+        # score[t]: runs order[0..j] covering snippets [0, t), each run non-empty
+        score = cumulative[:, order[0]].copy()
+        score[0] = -np.inf
+        starts = []  # per later run: its best start for each end t
+        for label in order[1:]:
+            opened = score - cumulative[:, label]  # run of `label` starting at s, after score[s]
+            best_start = np.zeros(n_steps + 1, dtype=np.int64)
+            running = np.full(n_steps + 1, -np.inf)
+            for t in range(1, n_steps + 1):  # the run covers [start, t) with start <= t - 1
+                previous = running[t - 1] if t > 1 else -np.inf
+                if opened[t - 1] > previous:
+                    running[t], best_start[t] = opened[t - 1], t - 1
+                else:
+                    running[t], best_start[t] = previous, best_start[t - 1]
+            score = running + cumulative[:, label]
+            score[0] = -np.inf
+            starts.append(best_start)
+        if score[n_steps] > best_score:
+            best_score = score[n_steps]
+            labels, end = np.empty(n_steps, dtype=np.int64), n_steps
+            for label, best_start in zip(reversed(order[1:]), reversed(starts)):
+                start = best_start[end]
+                labels[start:end] = label
+                end = start
+            labels[:end] = order[0]
+            best_labels = labels
+    return _like_input(best_labels, probs)
+
+
 def decode(
     probs,
     method: str = "argmax",
@@ -110,6 +157,13 @@ def decode(
     """Labels `(N,)` for the `(N, K)` probabilities of one video; -1 = none of the above."""
     if method not in DECODING_METHODS:
         raise ValueError(f"decoding method must be one of {DECODING_METHODS}, got {method!r}")
+    if method == "segments":
+        # "none" cannot be one more run: runs of the K labels first, then the paper's rule on top
+        values = _as_numpy(probs)
+        labels = np.asarray(segment_decode(values), dtype=np.int64)
+        if none_threshold is not None:
+            labels = np.where(values.max(axis=1) < none_threshold, NONE_LABEL, labels)
+        return _like_input(labels, probs)
     values = with_none_column(_as_numpy(probs), none_threshold)
     if method == "viterbi":
         labels = viterbi_decode(values, switch_penalty)

@@ -13,6 +13,7 @@ from lfo.decoding import (
     none_sweep_totals,
     none_threshold_sweep,
     precision_recall,
+    segment_decode,
     sweep_rows,
     viterbi_decode,
 )
@@ -57,6 +58,48 @@ def test_viterbi_finds_the_optimum_of_its_objective_by_brute_force():
     grid = np.stack(np.meshgrid(*[np.arange(3)] * 7, indexing="ij"), -1).reshape(-1, 7)
     best = max(grid, key=score)
     assert score(viterbi_decode(probs, penalty)) == pytest.approx(score(best))
+
+
+def _runs(labels):
+    """Labels of the maximal runs, in order."""
+    labels = np.asarray(labels)
+    return labels[np.r_[True, labels[1:] != labels[:-1]]].tolist()
+
+
+def test_segment_decoding_finds_its_optimum_by_brute_force():
+    for seed in range(5):
+        probs = np.random.default_rng(seed).dirichlet(np.ones(3), size=8)
+
+        def score(seq):
+            return np.log(probs[np.arange(8), seq]).sum()
+
+        grid = np.stack(np.meshgrid(*[np.arange(3)] * 8, indexing="ij"), -1).reshape(-1, 8)
+        feasible = [seq for seq in grid if sorted(_runs(seq)) == [0, 1, 2]]
+        best = max(feasible, key=score)
+        labels = segment_decode(probs)
+        assert sorted(_runs(labels)) == [0, 1, 2]
+        assert score(labels) == pytest.approx(score(best))
+
+
+def test_segment_decoding_keeps_every_label_once_where_viterbi_drops_or_repeats_one():
+    # label 1 has a long run, a flicker inside label 0's run, and label 2 only a weak short run
+    noisy = _probs_from_labels([0] * 6 + [1] + [0] * 5 + [1] * 10 + [2] * 2 + [0] * 3, n_classes=3, confidence=0.6)
+    labels = segment_decode(noisy)
+    assert sorted(_runs(labels)) == [0, 1, 2]
+    np.testing.assert_array_equal(labels[:12], 0)  # the flicker is gone
+    assert len(_runs(viterbi_decode(noisy, switch_penalty=0.0))) > 3
+
+
+def test_segments_through_decode_with_none_and_in_torch():
+    probs = _probs_from_labels(CLEAN)
+    probs[3] = [0.3, 0.3]  # below the threshold
+    labels = decode(torch.as_tensor(probs), "segments", none_threshold=0.5)
+    assert isinstance(labels, torch.Tensor) and labels.dtype == torch.long
+    expected = np.array(CLEAN)
+    expected[3] = -1
+    np.testing.assert_array_equal(labels.numpy(), expected)
+    with pytest.raises(ValueError, match="at least one snippet per label"):
+        segment_decode(np.full((2, 3), 1 / 3))
 
 
 def test_median_filter_removes_an_isolated_flip_and_keeps_a_long_segment():

@@ -404,8 +404,14 @@ def test_localizer_checkpoint_labels_every_target_snippet(tmp_path):
                         "lfo.models.meta_localizer_module.MetaLocalizer")
     rng = np.random.default_rng(7)
     demo, target = moving_square_video(rng), moving_square_video(rng, lengths=(50, 70))
-    (labels,) = localize_videos(ckpt, demo, [target], subtask_colors=[10, 11])
-    assert labels.shape == ((120 - 16) // 8 + 1,) and set(labels.tolist()) <= {-1, 0, 1}
+    n_snippets = (120 - 16) // 8 + 1
+    for decoding in ("argmax", "model", "segments"):
+        (localized,) = localize_videos(ckpt, demo, [target], subtask_colors=[10, 11], decoding=decoding)
+        assert localized.labels.shape == (n_snippets,) and set(localized.labels.tolist()) <= {-1, 0, 1}
+        assert np.log(0.5) - 1e-6 <= localized.confidence <= 0.0  # mean log-probability of the best of 2 or more
+    assert sorted(set(localized.labels.tolist())) == [0, 1]  # segments: each subtask once
+    with pytest.raises(ValueError, match="localizer_decoding"):
+        localize_videos(ckpt, demo, [target], subtask_colors=[10, 11], decoding="beam")
 
 
 def test_wrong_localizer_checkpoints_are_clear_errors_before_training(tmp_path):
@@ -431,9 +437,11 @@ def test_localizer_source_uses_the_demo_segments_and_the_predicted_snippets(monk
     rng = np.random.default_rng(9)
     videos = [moving_square_video(rng) for _ in range(10)]
 
-    def perfect_localizer(ckpt, demo, targets, subtask_colors, smoothed=False):
-        # every snippet of frames 0..63 -> subtask 0, every later one -> subtask 1
-        return [np.where(np.arange((len(v.frames) - 16) // 8 + 1) * 8 + 16 <= 64, 0, 1) for v in targets]
+    def perfect_localizer(ckpt, demo, targets, subtask_colors, decoding="argmax"):
+        # every snippet of frames 0..63 -> subtask 0, every later one -> subtask 1; the confidence
+        # falls with the video's length, so the shortest videos are the surest
+        return [reward_data.Localization(np.where(np.arange((len(v.frames) - 16) // 8 + 1) * 8 + 16 <= 64, 0, 1),
+                                         confidence=-float(len(v.frames))) for v in targets]
 
     monkeypatch.setattr(reward_data, "localize_videos", perfect_localizer)
     datamodule = _datamodule(videos, clip_source="localizer", localizer_ckpt="unused.ckpt", demo_index=2)
@@ -442,6 +450,17 @@ def test_localizer_source_uses_the_demo_segments_and_the_predicted_snippets(monk
     assert [(c.start, c.end) for c in demo_clips] == [(0, 60), (60, 120)]  # the demo's own segments
     others = [c for c in datamodule.train_clips[0] if c.video != 2]
     assert others and all((c.start, c.end) == (0, 64) for c in others)
+
+    # keep half: the clips of the shorter half of the localized training videos, and the demo's
+    videos = [moving_square_video(rng, lengths=(60, 60 + 4 * i)) for i in range(10)]
+    halved = _datamodule(videos, clip_source="localizer", localizer_ckpt="unused.ckpt", demo_index=2,
+                         localizer_keep_fraction=0.5)
+    halved.setup()
+    localized = sorted(v for v in halved.train_videos if v != 2)
+    kept = {c.video for group in halved.train_clips for c in group} - {2}
+    assert kept == set(localized[: -(-len(localized) // 2)])
+    with pytest.raises(ValueError, match="localizer_keep_fraction"):
+        _datamodule(videos, clip_source="localizer", localizer_ckpt="unused.ckpt", localizer_keep_fraction=0.0)
 
 
 def test_end_of_training_writes_the_cumulative_reward_figure_and_logs_it_to_wandb(tmp_path, monkeypatch):

@@ -19,8 +19,13 @@ max_videos: null
 clip_source: gt
 # clip_source=localizer: a MetaLocalizer checkpoint trained for n_subtasks steps
 localizer_ckpt: null
-# label snippets with the localizer's temporal decoding (Viterbi) instead of per-snippet argmax
-localizer_decoding: false
+# how the localizer's snippet probabilities become labels: argmax (per snippet, the paper) | model
+# (the checkpoint's own temporal decoding) | viterbi | median | segments (beyond the paper: each
+# subtask exactly one contiguous run, in the best order)
+localizer_decoding: argmax
+# beyond the paper: clips only from this share of the localized videos, those the localizer is
+# most confident about (mean log-probability of its labels); the demo's segments always stay
+localizer_keep_fraction: 1.0
 # clips of <= 32 frames are dropped (REFERENCE §4)
 min_clip_length: 33
 # fewer usable clips than this for any subtask is an error before training

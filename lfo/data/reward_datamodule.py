@@ -17,6 +17,9 @@ Loaders:
   ``single_demo``, which has only the demo), (1) the held-out videos' ground-truth segments, one
   at a time, for the reward-quality metrics (Spearman); test: the same as val.
 
+With ``clip_source=localizer``, ``data.localizer_decoding`` says how the snippet probabilities
+become labels (:data:`LOCALIZER_DECODINGS`) and, beyond the paper, ``data.localizer_keep_fraction``
+keeps the clips of only the videos the localizer is most confident about.
 Beyond the paper, ``data.off_demo_frames=N`` renders N frames of the task's scene at random poses
 (:func:`render_off_demo_frames`) and makes ``data.off_demo_fraction`` of the training pairs "an
 off-demo frame before a clip's end" (:class:`lfo.data.clips.FramePairDataset`);
@@ -31,7 +34,9 @@ each subtask, for the potential form of the reward).
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import lightning as L
@@ -83,11 +88,27 @@ def load_localizer(ckpt_path: str | Path, n_subtasks: int, device: torch.device)
     return localizer
 
 
+# data.localizer_decoding: "argmax" (per snippet, the paper), "model" (the checkpoint's own
+# temporal decoding) or a method of lfo.decoding; "segments" labels each subtask one contiguous run
+LOCALIZER_DECODINGS = ("argmax", "model", "viterbi", "median", "segments")
+
+
+@dataclass
+class Localization:
+    """One target video's snippet labels (subtask ids, -1 = none of the above) and the localizer's
+    confidence in them: the mean log-probability of the decoded labels (the best class for -1)."""
+
+    labels: np.ndarray
+    confidence: float
+
+
 def localize_videos(ckpt_path: str | Path, demo, targets: Sequence, subtask_colors: Sequence[int],
-                    smoothed: bool = False) -> list[np.ndarray]:
+                    decoding: str = "argmax") -> list[Localization]:
     """One-shot localization: adapt the checkpoint's localizer on the demo (labels = subtask index),
-    then label every 16-frame snippet (stride 8) of each target video: ``(n_snippets,)`` subtask
-    ids per target, -1 = none of the above. ``smoothed``: the localizer's temporal decoding."""
+    then label every 16-frame snippet (stride 8) of each target video with ``decoding``
+    (:data:`LOCALIZER_DECODINGS`)."""
+    if decoding not in LOCALIZER_DECODINGS:
+        raise ValueError(f"data.localizer_decoding: expected one of {LOCALIZER_DECODINGS}, got {decoding!r}")
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     localizer = load_localizer(ckpt_path, len(subtask_colors), device)
     local = np.full(len(demo.labels), -1, dtype=np.int64)
@@ -103,7 +124,11 @@ def localize_videos(ckpt_path: str | Path, demo, targets: Sequence, subtask_colo
         starts = np.arange(0, len(video.frames) - SNIPPET_LENGTH + 1, SNIPPET_STRIDE)
         query_x = to_unit_float(extract_snippets(np.asarray(video.frames), starts, SNIPPET_LENGTH)).to(device)
         probs = localizer.class_probabilities(adapted, query_x)
-        predictions.append(localizer.label(probs, smoothed=smoothed).cpu().numpy())
+        labels = localizer.label(probs, smoothed=decoding == "model",
+                                 method=None if decoding in ("argmax", "model") else decoding)
+        chosen = torch.where(labels >= 0, labels, probs.argmax(dim=1))
+        confidence = probs.gather(1, chosen[:, None]).clamp_min(1e-12).log().mean()
+        predictions.append(Localization(labels.cpu().numpy(), float(confidence)))
     return predictions
 
 
@@ -151,7 +176,8 @@ class RewardClipDataModule(L.LightningDataModule):
         max_videos: int | None = None,
         clip_source: str = "gt",
         localizer_ckpt: str | None = None,
-        localizer_decoding: bool = False,
+        localizer_decoding: str | bool = "argmax",
+        localizer_keep_fraction: float = 1.0,
         min_clip_length: int = C.DEFAULT_MIN_CLIP_LENGTH,
         min_clips: int = 1,
         val_fraction: float = 0.2,
@@ -171,6 +197,12 @@ class RewardClipDataModule(L.LightningDataModule):
             raise ValueError(f"data.clip_source: expected one of {C.CLIP_SOURCES}, got {clip_source!r}")
         if clip_source == "localizer" and not localizer_ckpt:
             raise ValueError("data.clip_source=localizer needs data.localizer_ckpt=<a MetaLocalizer checkpoint>")
+        if isinstance(localizer_decoding, bool):  # the earlier switch: false = argmax, true = the model's decoding
+            localizer_decoding = "model" if localizer_decoding else "argmax"
+        if localizer_decoding not in LOCALIZER_DECODINGS:
+            raise ValueError(f"data.localizer_decoding: expected one of {LOCALIZER_DECODINGS}, got {localizer_decoding!r}")
+        if not 0.0 < localizer_keep_fraction <= 1.0:
+            raise ValueError(f"data.localizer_keep_fraction: expected a number in (0, 1], got {localizer_keep_fraction!r}")
         for key, value, minimum in [("n_subtasks", n_subtasks, 1), ("min_clip_length", min_clip_length, 2),
                                     ("min_clips", min_clips, 1), ("batch_size", batch_size, 1),
                                     ("train_pairs_per_epoch", train_pairs_per_epoch, 1), ("val_pairs", val_pairs, 0),
@@ -276,14 +308,20 @@ class RewardClipDataModule(L.LightningDataModule):
         return clips + self._localized_clips(targets)
 
     def _localized_clips(self, targets: list[int]) -> list[C.Clip]:
+        """Clips of the videos the localizer labels most confidently (``localizer_keep_fraction``)."""
         hp = self.hparams
         predictions = localize_videos(
             hp.localizer_ckpt, self.videos[hp.demo_index], [self.videos[v] for v in targets],
-            self.task_info["subtask_colors"], smoothed=hp.localizer_decoding,
+            self.task_info["subtask_colors"], decoding=hp.localizer_decoding,
         )
+        n_keep = max(1, math.ceil(hp.localizer_keep_fraction * len(targets))) if targets else 0
+        kept = sorted(range(len(targets)), key=lambda i: -predictions[i].confidence)[:n_keep]
+        if n_keep < len(targets):
+            log.info("localized clips: kept the %d of %d videos the localizer is most confident about", n_keep, len(targets))
         clips = []
-        for v, snippet_labels in zip(targets, predictions):
-            clips += C.snippet_clips(v, snippet_labels, len(self.videos[v].frames), hp.n_subtasks,
+        for i in sorted(kept):
+            v = targets[i]
+            clips += C.snippet_clips(v, predictions[i].labels, len(self.videos[v].frames), hp.n_subtasks,
                                      SNIPPET_LENGTH, SNIPPET_STRIDE)
         return clips
 

@@ -268,9 +268,10 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         shown[support_y[support_y >= 0]] = True
         return probs * shown
 
-    def label(self, probs: torch.Tensor, smoothed: bool = False) -> torch.Tensor:
-        """Target labels from probabilities: argmax (or the decoding), -1 below `none_threshold`."""
-        method = self.hparams.decoding if smoothed else "argmax"
+    def label(self, probs: torch.Tensor, smoothed: bool = False, method: str | None = None) -> torch.Tensor:
+        """Target labels from probabilities: argmax (or the decoding; `method` names another of
+        `lfo.decoding.DECODING_METHODS`), -1 below `none_threshold`."""
+        method = method or (self.hparams.decoding if smoothed else "argmax")
         return temporal.decode(
             probs,
             method,

@@ -390,7 +390,7 @@ def behavior_clone(model: PPO, observations: np.ndarray, actions: np.ndarray, ep
             loss.backward()
             optimizer.step()
     policy.set_training_mode(False)
-    return float(loss)
+    return float(loss.detach())
 
 
 def demo_subtask_pairs(task: dict, subtask: int) -> tuple[np.ndarray, np.ndarray]:
