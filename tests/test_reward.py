@@ -230,6 +230,10 @@ def test_true_ranges_and_snippet_clips():
     # snippets 16 frames every 8: snippets 0,1 -> subtask 0 (frames 0..23), 3 -> subtask 1 (24..39), 2 -> none
     clips = C.snippet_clips(7, np.array([0, 0, -1, 1]), n_frames=40, n_subtasks=2)
     assert clips == [C.Clip(7, 0, 0, 24), C.Clip(7, 1, 24, 40)]
+    # only the end at a predicted boundary moves; the video's last frame stays; emptied clips go
+    assert C.trim_boundary_ends(clips, n_frames=40, trim=10) == [C.Clip(7, 0, 0, 14), C.Clip(7, 1, 24, 40)]
+    assert C.trim_boundary_ends(clips, n_frames=40, trim=24) == [C.Clip(7, 1, 24, 40)]
+    assert C.trim_boundary_ends(clips, n_frames=40, trim=0) == clips
 
 
 def test_clip_sources_and_short_clips_dropped():
@@ -459,6 +463,11 @@ def test_localizer_source_uses_the_demo_segments_and_the_predicted_snippets(monk
     localized = sorted(v for v in halved.train_videos if v != 2)
     kept = {c.video for group in halved.train_clips for c in group} - {2}
     assert kept == set(localized[: -(-len(localized) // 2)])
+    trimmed = _datamodule(videos, clip_source="localizer", localizer_ckpt="unused.ckpt", demo_index=2,
+                          localizer_boundary_trim=8)
+    trimmed.setup()
+    assert all((c.start, c.end) == (0, 56) for c in trimmed.train_clips[0] if c.video != 2)  # was (0, 64)
+    assert [(c.start, c.end) for c in trimmed.train_clips[0] if c.video == 2] == [(0, 60)]  # the demo's stays
     with pytest.raises(ValueError, match="localizer_keep_fraction"):
         _datamodule(videos, clip_source="localizer", localizer_ckpt="unused.ckpt", localizer_keep_fraction=0.0)
 

@@ -26,6 +26,9 @@ localizer_decoding: argmax
 # beyond the paper: clips only from this share of the localized videos, those the localizer is
 # most confident about (mean log-probability of its labels); the demo's segments always stay
 localizer_keep_fraction: 1.0
+# beyond the paper: frames cut off the end of each localized clip that ends at a predicted boundary
+# (not at the video's end): localizers end a step late, while the arm lingers at its goal
+localizer_boundary_trim: 0
 # clips of <= 32 frames are dropped (REFERENCE §4)
 min_clip_length: 33
 # fewer usable clips than this for any subtask is an error before training

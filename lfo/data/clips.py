@@ -94,6 +94,17 @@ def snippet_clips(
     return clips
 
 
+def trim_boundary_ends(clips: Sequence[Clip], n_frames: int, trim: int) -> list[Clip]:
+    """Each clip that ends before its video does (at a boundary the localizer predicted) loses its
+    last ``trim`` frames. A localizer tends to end a step late: the arm still lingers at the goal
+    it has just completed, so the frames past the true boundary read as the same step, and they
+    are exactly the frames a time-ordering reward takes as its goal. Clips left empty are dropped."""
+    if trim < 0:
+        raise ValueError(f"trim must be >= 0, got {trim}")
+    trimmed = [Clip(c.video, c.subtask, c.start, c.end - trim if c.end < n_frames else c.end) for c in clips]
+    return [c for c in trimmed if c.length > 0]
+
+
 def drop_short(clips: Sequence[Clip], min_length: int = DEFAULT_MIN_CLIP_LENGTH) -> list[Clip]:
     return [c for c in clips if c.length >= min_length]
 

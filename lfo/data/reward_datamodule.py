@@ -19,7 +19,8 @@ Loaders:
 
 With ``clip_source=localizer``, ``data.localizer_decoding`` says how the snippet probabilities
 become labels (:data:`LOCALIZER_DECODINGS`) and, beyond the paper, ``data.localizer_keep_fraction``
-keeps the clips of only the videos the localizer is most confident about.
+keeps the clips of only the videos the localizer is most confident about, and
+``data.localizer_boundary_trim`` cuts frames off the clip ends the localizer placed at a boundary.
 Beyond the paper, ``data.off_demo_frames=N`` renders N frames of the task's scene at random poses
 (:func:`render_off_demo_frames`) and makes ``data.off_demo_fraction`` of the training pairs "an
 off-demo frame before a clip's end" (:class:`lfo.data.clips.FramePairDataset`);
@@ -178,6 +179,7 @@ class RewardClipDataModule(L.LightningDataModule):
         localizer_ckpt: str | None = None,
         localizer_decoding: str | bool = "argmax",
         localizer_keep_fraction: float = 1.0,
+        localizer_boundary_trim: int = 0,
         min_clip_length: int = C.DEFAULT_MIN_CLIP_LENGTH,
         min_clips: int = 1,
         val_fraction: float = 0.2,
@@ -206,7 +208,8 @@ class RewardClipDataModule(L.LightningDataModule):
         for key, value, minimum in [("n_subtasks", n_subtasks, 1), ("min_clip_length", min_clip_length, 2),
                                     ("min_clips", min_clips, 1), ("batch_size", batch_size, 1),
                                     ("train_pairs_per_epoch", train_pairs_per_epoch, 1), ("val_pairs", val_pairs, 0),
-                                    ("off_demo_frames", off_demo_frames, 0)]:
+                                    ("off_demo_frames", off_demo_frames, 0),
+                                    ("localizer_boundary_trim", localizer_boundary_trim, 0)]:
             if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
                 raise ValueError(f"data.{key}: expected an integer >= {minimum}, got {value!r}")
         # plain containers (not Hydra's DictConfig/ListConfig): checkpoints load with weights_only
@@ -321,8 +324,9 @@ class RewardClipDataModule(L.LightningDataModule):
         clips = []
         for i in sorted(kept):
             v = targets[i]
-            clips += C.snippet_clips(v, predictions[i].labels, len(self.videos[v].frames), hp.n_subtasks,
-                                     SNIPPET_LENGTH, SNIPPET_STRIDE)
+            n_frames = len(self.videos[v].frames)
+            found = C.snippet_clips(v, predictions[i].labels, n_frames, hp.n_subtasks, SNIPPET_LENGTH, SNIPPET_STRIDE)
+            clips += C.trim_boundary_ends(found, n_frames, hp.localizer_boundary_trim)
         return clips
 
     # ---- loaders --------------------------------------------------------------------------------
