@@ -468,6 +468,8 @@ def test_localizer_source_uses_the_demo_segments_and_the_predicted_snippets(monk
     trimmed.setup()
     assert all((c.start, c.end) == (0, 56) for c in trimmed.train_clips[0] if c.video != 2)  # was (0, 64)
     assert [(c.start, c.end) for c in trimmed.train_clips[0] if c.video == 2] == [(0, 60)]  # the demo's stays
+    legacy = _datamodule(videos, clip_source="localizer", localizer_ckpt="unused.ckpt", localizer_decoding=True)
+    assert legacy.hparams.localizer_decoding == "model"  # the earlier boolean switch still reads
     with pytest.raises(ValueError, match="localizer_keep_fraction"):
         _datamodule(videos, clip_source="localizer", localizer_ckpt="unused.ckpt", localizer_keep_fraction=0.0)
 

@@ -31,7 +31,7 @@ least ``completion_count`` of the last ``completion_window`` frames of this subt
 window starts empty at each subtask, so a subtask lasts at least ``completion_count`` steps).
 
 ``reset(options=...)`` accepts (all optional, gymnasium's standard channel for per-episode
-settings): ``colors`` (RGB triples, one per target), ``goal_sequence`` (target indices) and
+settings): ``colors`` (RGB triples, one per target), ``goal_sequence`` (target indices),
 ``min_start_distance`` (resample the start pose until the fingertip is at least this far from
 the first goal; default 0 = the original start distribution) and ``start_near_target`` (a target
 index: the arm starts at rest with the fingertip at a uniform point within ``completion_radius``
