@@ -3,7 +3,7 @@
 For every video of the reward-learning task (data=reward_clips: preset A, seed 1) except the demo,
 the localizer checkpoint is adapted on the demo and labels the snippets with each decoding; the
 clips are cut exactly as ``data.clip_source=localizer`` cuts them (``localize_videos``,
-``snippet_clips``, ``trim_boundary_ends``, ``drop_short``). Per decoding and boundary trim:
+``clips.localized_clips``, ``clips.drop_short``; ``clips.most_confident`` for the keep fraction). Per decoding and boundary trim:
 
 - purity: the share of a clip's frames whose true step is the clip's step (mean over clips), and the
   share of clips less than half pure (a clip of the wrong step);
@@ -23,7 +23,6 @@ import time
 import numpy as np
 
 from lfo.data import clips as C
-from lfo.data.episodes import SNIPPET_LENGTH, SNIPPET_STRIDE
 from lfo.data.reward_datamodule import RewardClipDataModule, localize_videos
 
 END_FRAMES = 10
@@ -41,17 +40,15 @@ def measure(videos, targets, localized, subtask_colors, trim: int, min_length: i
         true_steps = np.full(len(video.frames), -1)
         for k, color in enumerate(subtask_colors):
             true_steps[np.asarray(video.labels) == color] = k
-        clips = C.snippet_clips(v, found.labels, len(video.frames), len(subtask_colors), SNIPPET_LENGTH, SNIPPET_STRIDE)
-        clips = C.drop_short(C.trim_boundary_ends(clips, len(video.frames), trim), min_length)
+        clips = C.drop_short(C.localized_clips(v, found.labels, len(video.frames), len(subtask_colors), trim), min_length)
         scores = [clip_purity(true_steps, c) for c in clips]
         purities += [s[0] for s in scores]
         ends += [s[1] for s in scores]
         per_video.append((found.confidence, [s[0] for s in scores]))
     purities, ends = np.array(purities), np.array(ends)
-    order = sorted(range(len(per_video)), key=lambda i: -per_video[i][0])
     by_confidence = {}
     for keep in (0.25, 0.5, 1.0):
-        kept = [p for i in order[: max(1, int(np.ceil(keep * len(order))))] for p in per_video[i][1]]
+        kept = [p for i in C.most_confident([c for c, _ in per_video], keep) for p in per_video[i][1]]
         by_confidence[str(keep)] = round(float(np.mean(kept)), 4)
     return {
         "clips": int(len(purities)),

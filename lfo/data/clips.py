@@ -21,6 +21,7 @@ Videos are duck-typed: anything with ``frames (T, H, W, 3) uint8`` and ``labels 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -28,7 +29,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from lfo.data.episodes import dihedral
+from lfo.data.episodes import SNIPPET_LENGTH, SNIPPET_STRIDE, dihedral
 
 CLIP_SOURCES = ("gt", "localizer", "single_demo", "unsegmented")
 # REFERENCE §4 drops clips of 32 frames or fewer
@@ -103,6 +104,22 @@ def trim_boundary_ends(clips: Sequence[Clip], n_frames: int, trim: int) -> list[
         raise ValueError(f"trim must be >= 0, got {trim}")
     trimmed = [Clip(c.video, c.subtask, c.start, c.end - trim if c.end < n_frames else c.end) for c in clips]
     return [c for c in trimmed if c.length > 0]
+
+
+def localized_clips(video: int, snippet_labels: np.ndarray, n_frames: int, n_subtasks: int,
+                    boundary_trim: int = 0) -> list[Clip]:
+    """What ``clip_source=localizer`` cuts from one localized video (before :func:`drop_short`):
+    :func:`snippet_clips` at the paper's snippet grid, then :func:`trim_boundary_ends`."""
+    clips = snippet_clips(video, snippet_labels, n_frames, n_subtasks, SNIPPET_LENGTH, SNIPPET_STRIDE)
+    return trim_boundary_ends(clips, n_frames, boundary_trim)
+
+
+def most_confident(confidences: Sequence[float], fraction: float) -> list[int]:
+    """Indices of the ``ceil(fraction * n)`` (at least one) highest confidences, in index order."""
+    if not confidences:
+        return []
+    n_keep = max(1, math.ceil(fraction * len(confidences)))
+    return sorted(sorted(range(len(confidences)), key=lambda i: -confidences[i])[:n_keep])
 
 
 def drop_short(clips: Sequence[Clip], min_length: int = DEFAULT_MIN_CLIP_LENGTH) -> list[Clip]:

@@ -35,7 +35,6 @@ each subtask, for the potential form of the reward).
 from __future__ import annotations
 
 import logging
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -125,8 +124,7 @@ def localize_videos(ckpt_path: str | Path, demo, targets: Sequence, subtask_colo
         starts = np.arange(0, len(video.frames) - SNIPPET_LENGTH + 1, SNIPPET_STRIDE)
         query_x = to_unit_float(extract_snippets(np.asarray(video.frames), starts, SNIPPET_LENGTH)).to(device)
         probs = localizer.class_probabilities(adapted, query_x)
-        labels = localizer.label(probs, smoothed=decoding == "model",
-                                 method=None if decoding in ("argmax", "model") else decoding)
+        labels = localizer.label(probs, method=localizer.hparams.decoding if decoding == "model" else decoding)
         chosen = torch.where(labels >= 0, labels, probs.argmax(dim=1))
         confidence = probs.gather(1, chosen[:, None]).clamp_min(1e-12).log().mean()
         predictions.append(Localization(labels.cpu().numpy(), float(confidence)))
@@ -317,16 +315,13 @@ class RewardClipDataModule(L.LightningDataModule):
             hp.localizer_ckpt, self.videos[hp.demo_index], [self.videos[v] for v in targets],
             self.task_info["subtask_colors"], decoding=hp.localizer_decoding,
         )
-        n_keep = max(1, math.ceil(hp.localizer_keep_fraction * len(targets))) if targets else 0
-        kept = sorted(range(len(targets)), key=lambda i: -predictions[i].confidence)[:n_keep]
-        if n_keep < len(targets):
-            log.info("localized clips: kept the %d of %d videos the localizer is most confident about", n_keep, len(targets))
+        kept = C.most_confident([p.confidence for p in predictions], hp.localizer_keep_fraction)
+        if len(kept) < len(targets):
+            log.info("localized clips: kept the %d of %d videos the localizer is most confident about", len(kept), len(targets))
         clips = []
-        for i in sorted(kept):
-            v = targets[i]
-            n_frames = len(self.videos[v].frames)
-            found = C.snippet_clips(v, predictions[i].labels, n_frames, hp.n_subtasks, SNIPPET_LENGTH, SNIPPET_STRIDE)
-            clips += C.trim_boundary_ends(found, n_frames, hp.localizer_boundary_trim)
+        for i in kept:
+            clips += C.localized_clips(targets[i], predictions[i].labels, len(self.videos[targets[i]].frames),
+                                       hp.n_subtasks, hp.localizer_boundary_trim)
         return clips
 
     # ---- loaders --------------------------------------------------------------------------------

@@ -286,7 +286,7 @@ class MultiReacherEnv(gym.Env):
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.n_joints,), dtype=np.float32)
 
         self._client = None
-        self._ik = None  # built on the first start_near_target reset
+        self._ik = InverseKinematics(self.n_joints)  # for start_near_target
         self._connect()
         self._target_positions = np.zeros((self.n_targets, 2))
         self._subtask = 0
@@ -390,8 +390,6 @@ class MultiReacherEnv(gym.Env):
         radius = self.completion_radius * math.sqrt(self.np_random.uniform())
         angle = self.np_random.uniform(-math.pi, math.pi)
         goal = np.asarray(point) + radius * np.array([math.cos(angle), math.sin(angle)])
-        if self._ik is None:
-            self._ik = InverseKinematics(self.n_joints)
         return self._ik.solve(goal, self._sample_start_pose())
 
     def reset(self, *, seed=None, options=None):
