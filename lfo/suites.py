@@ -13,7 +13,8 @@ each ending in PPO through the ``PPOEvaluation`` callback).
 ``suite.resume=true`` skips a column whose folder already holds its ``metrics.json`` (written last,
 so a finished column) and reads its metrics back: an interrupted experiment continues where it stopped.
 ``suite.only=[a,b]`` runs just those columns (the others are read back when finished), so that
-independent columns can run in parallel processes on the same output folder.
+independent columns can run in parallel processes on the same output folder. A variant experiment
+drops an inherited column or reward source by setting it to null.
 """
 
 from __future__ import annotations
@@ -37,6 +38,11 @@ def _command_line() -> str:
     return "python train.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
 
+def _present(mapping) -> dict:
+    """The entries a variant experiment did not drop (set to null)."""
+    return {name: value for name, value in (mapping or {}).items() if value is not None}
+
+
 def column_configs(cfg: DictConfig, base_overrides: list[str]) -> dict[str, tuple[Path, DictConfig]]:
     """Each column's output folder and composed config: the command line's overrides, then the
     column's own (``{column}`` filled with that column's folder), then ``suite.extra_overrides``
@@ -44,13 +50,14 @@ def column_configs(cfg: DictConfig, base_overrides: list[str]) -> dict[str, tupl
     suite = cfg.suite
     out = Path(cfg.paths.output_dir)
     base = [o for o in base_overrides if not o.startswith("paths.output_dir=")]
-    column_dirs = {name: out / name for name in suite.columns}
-    extras = suite.get("extra_overrides") or {}
-    unknown = sorted(set(extras) - set(suite.columns))
+    columns = _present(suite.columns)
+    column_dirs = {name: out / name for name in columns}
+    extras = _present(suite.get("extra_overrides"))
+    unknown = sorted(set(extras) - set(columns))
     if unknown:
-        raise ValueError(f"suite.extra_overrides: no column(s) {unknown} in experiment {suite.name}; it has {list(suite.columns)}")
+        raise ValueError(f"suite.extra_overrides: no column(s) {unknown} in experiment {suite.name}; it has {list(columns)}")
     configs = {}
-    for name, overrides in suite.columns.items():
+    for name, overrides in columns.items():
         overrides = list(overrides) + list(extras.get(name) or [])
         filled = [str(o).format(**{k: str(v) for k, v in column_dirs.items()}) for o in overrides]
         configs[name] = column_dirs[name], compose(
@@ -78,10 +85,11 @@ def run_columns(cfg: DictConfig) -> tuple[dict[str, dict[str, float]], dict[str,
     """Train the columns in order; returns their metrics, wall times (None: unknown/not run) and
     composed configs."""
     suite = cfg.suite
-    only = list(suite.get("only") or suite.columns)
-    unknown = sorted(set(only) - set(suite.columns))
+    columns = _present(suite.columns)
+    only = list(suite.get("only") or columns)
+    unknown = sorted(set(only) - set(columns))
     if unknown:
-        raise ValueError(f"suite.only: no column(s) {unknown} in experiment {suite.name}; it has {list(suite.columns)}")
+        raise ValueError(f"suite.only: no column(s) {unknown} in experiment {suite.name}; it has {list(columns)}")
     results, walls = {}, {}
     configs = column_configs(cfg, list(HydraConfig.get().overrides.task))
     for name, (column_dir, column_cfg) in configs.items():
@@ -128,7 +136,7 @@ def table2_body(suite: DictConfig, results: dict[str, dict[str, float]], steps: 
     prefix ``ppo/`` (or ``ppo_gt/`` for ``gt_reward``, trained beside a learned reward's PPO);
     ``steps`` maps each column to its PPO budget (columns may be run with different budgets)."""
     body: dict = {}
-    for source, spec in suite.sources.items():
+    for source, spec in _present(suite.sources).items():
         metrics = results.get(spec.column, {})
         row = {f"subtask_{k}": metrics.get(f"{spec.prefix}/success_rate_subtask_{k}") for k in range(suite.n_subtasks)}
         row["steps"] = steps.get(spec.column)
@@ -220,7 +228,7 @@ def run_suite(cfg: DictConfig) -> dict:
         steps = {name: ppo_steps(_saved_config(Path(cfg.paths.output_dir) / name) or column_cfg)
                  for name, column_cfg in configs.items()}
         body = table2_body(suite, results, steps)
-        extra = {f"{column}: {key}": results.get(column, {}).get(key) for column, keys in (suite.get("report") or {}).items()
+        extra = {f"{column}: {key}": results.get(column, {}).get(key) for column, keys in _present(suite.get("report")).items()
                  for key in keys}
         markdown = table2_markdown(suite.name, body, record, extra)
     else:

@@ -62,6 +62,23 @@ def test_table2_beyond_adds_the_reward_recipe_to_the_reward_columns_only(tmp_pat
         _columns(["experiment=table2", "+suite.extra_overrides.nope=[trainer.max_steps]"], tmp_path)
 
 
+def test_table2_localized_drops_columns_and_sources_set_to_null(tmp_path):
+    cfg, columns = _columns(["experiment=table2_localized"], tmp_path)
+    assert list(columns) == ["localizer_classifier", "localizer", "localizer_clips", "gt_segmentation_bc"]
+    assert columns["localizer"][1].trainer.max_steps == 1100
+    for name in ("localizer_clips", "gt_segmentation_bc"):
+        column = columns[name][1]
+        assert column.model.order_head == "difference" and column.model.ensemble == 3  # table2_beyond's recipe
+        ppo = column.callbacks.ppo_evaluation
+        assert ppo.behavior_cloning is True and ppo.ppo.bc_epochs == 200 and ppo.chain_trials == 300
+        assert ppo.ppo.subtask_start == "previous_target" and ppo.ppo.total_timesteps == 1_000_000
+    assert columns["localizer_clips"][1].data.localizer_boundary_trim == 24
+    assert columns["gt_segmentation_bc"][1].data.clip_source == "gt"
+    body = table2_body(cfg.suite, {"localizer_clips": {"ppo/success_rate_subtask_0": 0.5}}, {})
+    assert set(body) == {"localizer", "gt_segmentation_bc", "whole_task"}
+    assert body["localizer"]["subtask_0"] == 0.5
+
+
 def test_table2_body_reads_each_source_from_its_column_and_prefix(tmp_path):
     cfg, _ = _columns(["experiment=table2", "suite.ppo_steps=500"], tmp_path)
     results = {
