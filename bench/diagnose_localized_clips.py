@@ -3,13 +3,16 @@
 For every video of the reward-learning task (data=reward_clips: preset A, seed 1) except the demo,
 the localizer checkpoint is adapted on the demo and labels the snippets with each decoding; the
 clips are cut exactly as ``data.clip_source=localizer`` cuts them (``localize_videos``,
-``clips.localized_clips``, ``clips.drop_short``; ``clips.most_confident`` for the keep fraction). Per decoding and boundary trim:
+``clips.localized_clips``, ``clips.drop_short``; ``clips.most_confident`` for the keep fraction). Per decoding,
+boundary snap window and boundary trim:
 
 - purity: the share of a clip's frames whose true step is the clip's step (mean over clips), and the
   share of clips less than half pure (a clip of the wrong step);
 - end purity: the same over each clip's last 10 frames, which a time-ordering reward learns as
   the goal; and the share of clips whose last 10 frames are mostly another step's;
-- purity of the clips of the most confident share of the videos (``data.localizer_keep_fraction``).
+- purity of the clips of the most confident share of the videos (``data.localizer_keep_fraction``);
+- the fingertip's distance to the step's target at the clip's last frame (the goal g learns):
+  median, and the share of clips farther than the env's completion radius.
 
     .venv/bin/python bench/diagnose_localized_clips.py --ckpt CKPT --data-dir data --json OUT.json
 """
@@ -26,6 +29,7 @@ from lfo.data import clips as C
 from lfo.data.reward_datamodule import RewardClipDataModule, localize_videos
 
 END_FRAMES = 10
+COMPLETION_RADIUS = 0.05  # MultiReacherEnv's default
 
 
 def clip_purity(true_steps: np.ndarray, clip: C.Clip) -> tuple[float, float]:
@@ -33,19 +37,30 @@ def clip_purity(true_steps: np.ndarray, clip: C.Clip) -> tuple[float, float]:
     return float(frames.mean()), float(frames[-END_FRAMES:].mean())
 
 
-def measure(videos, targets, localized, subtask_colors, trim: int, min_length: int) -> dict:
-    purities, ends, per_video = [], [], []
+def end_distance(video, clip: C.Clip, subtask_colors) -> float:
+    """Fingertip to the clip's step's target at its last frame (``MultiReacherEnv.get_state`` layout)."""
+    state = np.asarray(video.states[clip.end - 1])
+    n_joints = len(video.actions[0])
+    target = 2 * n_joints + 2 + 2 * list(video.colors).index(subtask_colors[clip.subtask])
+    return float(np.linalg.norm(state[2 * n_joints : 2 * n_joints + 2] - state[target : target + 2]))
+
+
+def measure(videos, targets, localized, subtask_colors, trim: int, snap: int, min_length: int) -> dict:
+    purities, ends, distances, per_video = [], [], [], []
     for v, found in zip(targets, localized):
         video = videos[v]
         true_steps = np.full(len(video.frames), -1)
         for k, color in enumerate(subtask_colors):
             true_steps[np.asarray(video.labels) == color] = k
-        clips = C.drop_short(C.localized_clips(v, found.labels, len(video.frames), len(subtask_colors), trim), min_length)
+        motion = C.frame_motion(video.frames) if snap else None
+        clips = C.drop_short(C.localized_clips(v, found.labels, len(video.frames), len(subtask_colors), trim,
+                                               motion, snap), min_length)
         scores = [clip_purity(true_steps, c) for c in clips]
         purities += [s[0] for s in scores]
         ends += [s[1] for s in scores]
+        distances += [end_distance(video, c, subtask_colors) for c in clips]
         per_video.append((found.confidence, [s[0] for s in scores]))
-    purities, ends = np.array(purities), np.array(ends)
+    purities, ends, distances = np.array(purities), np.array(ends), np.array(distances)
     by_confidence = {}
     for keep in (0.25, 0.5, 1.0):
         kept = [p for i in C.most_confident([c for c, _ in per_video], keep) for p in per_video[i][1]]
@@ -56,6 +71,8 @@ def measure(videos, targets, localized, subtask_colors, trim: int, min_length: i
         "share_wrong_step": round(float((purities < 0.5).mean()), 4),
         "end_purity": round(float(ends.mean()), 4),
         "share_end_mostly_wrong": round(float((ends < 0.5).mean()), 4),
+        "end_distance_median": round(float(np.median(distances)), 4),
+        "share_end_outside_completion_radius": round(float((distances > COMPLETION_RADIUS).mean()), 4),
         "purity_by_keep_fraction": by_confidence,
     }
 
@@ -66,6 +83,7 @@ def main() -> None:
     parser.add_argument("--data-dir", default="data")
     parser.add_argument("--decodings", default="argmax,model,segments")
     parser.add_argument("--trims", default="0,16,24,32")
+    parser.add_argument("--snaps", default="0", help="boundary snap windows (data.localizer_boundary_snap)")
     parser.add_argument("--min-clip-length", type=int, default=C.DEFAULT_MIN_CLIP_LENGTH)
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
@@ -80,10 +98,12 @@ def main() -> None:
     for decoding in args.decodings.split(","):
         localized = localize_videos(args.ckpt, videos[data.hparams.demo_index], [videos[v] for v in targets],
                                     colors, decoding=decoding)
-        for trim in (int(t) for t in args.trims.split(",")):
-            row = measure(videos, targets, localized, colors, trim, args.min_clip_length)
-            results[f"{decoding}/trim_{trim}"] = row
-            print(f"{decoding:>9} trim {trim:>2}: {row}", flush=True)
+        for snap in (int(w) for w in args.snaps.split(",")):
+            for trim in (int(t) for t in args.trims.split(",")):
+                row = measure(videos, targets, localized, colors, trim, snap, args.min_clip_length)
+                name = f"{decoding}/trim_{trim}" if not snap else f"{decoding}/snap_{snap}/trim_{trim}"
+                results[name] = row
+                print(f"{decoding:>9} snap {snap:>2} trim {trim:>2}: {row}", flush=True)
     payload = {"ckpt": args.ckpt, "videos": len(targets), "results": results,
                "wall_s": round(time.perf_counter() - start, 1)}
     if args.json:

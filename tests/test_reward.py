@@ -236,6 +236,28 @@ def test_true_ranges_and_snippet_clips():
     assert C.trim_boundary_ends(clips, n_frames=40, trim=0) == clips
 
 
+def test_boundaries_snap_to_where_the_arm_sets_off_again():
+    # an arm that moves, rests from frame 30 to 49, and moves again from frame 50 on
+    frames = np.zeros((80, 8, 8, 3), np.uint8)
+    for t in range(80):
+        x = min(t, 30) + max(0, t - 49)
+        frames[t, (x // 8) % 8, x % 8] = 255
+    motion = C.frame_motion(frames)
+    assert motion.shape == (80,) and motion[35:50].max() == 0 and motion[50] > 0
+    assert C.motion_onset(motion, 60, window=12) == 50  # a localizer boundary 10 frames late
+    assert C.motion_onset(motion, 44, window=12) == 50  # and one 6 frames early
+    assert C.motion_onset(motion, 60, window=4) != 50  # out of reach
+    clips = [C.Clip(3, 0, 0, 60), C.Clip(3, 1, 60, 80)]
+    assert C.snap_boundaries(clips, motion, window=12) == [C.Clip(3, 0, 0, 50), C.Clip(3, 1, 50, 80)]
+    assert C.snap_boundaries(clips, motion, window=0) == clips
+    # snap, then trim: snippets 0-5 labelled 0 cover frames 0-55 (6 late), snippets 6-7 labelled 1 from 48
+    labels = np.array([0] * 6 + [1] * 2)
+    snapped = C.localized_clips(3, labels, 80, 2, boundary_trim=4, motion=motion, boundary_snap=16)
+    assert snapped[0] == C.Clip(3, 0, 0, 46) and snapped[1].start == 50
+    with pytest.raises(ValueError, match="frame motion"):
+        C.localized_clips(3, labels, 80, 2, boundary_snap=16)
+
+
 def test_clip_sources_and_short_clips_dropped():
     rng = np.random.default_rng(4)
     videos = [moving_square_video(rng, lengths=(60, 30)) for _ in range(3)]
@@ -468,6 +490,11 @@ def test_localizer_source_uses_the_demo_segments_and_the_predicted_snippets(monk
     trimmed.setup()
     assert all((c.start, c.end) == (0, 56) for c in trimmed.train_clips[0] if c.video != 2)  # was (0, 64)
     assert [(c.start, c.end) for c in trimmed.train_clips[0] if c.video == 2] == [(0, 60)]  # the demo's stays
+    snapped = _datamodule(videos, clip_source="localizer", localizer_ckpt="unused.ckpt", demo_index=2,
+                          localizer_boundary_snap=8)
+    snapped.setup()  # the squares never rest, so every boundary moves somewhere within 8 frames of 64
+    ends = {c.end for c in snapped.train_clips[0] if c.video != 2}
+    assert ends and all(56 <= e <= 72 for e in ends)
     legacy = _datamodule(videos, clip_source="localizer", localizer_ckpt="unused.ckpt", localizer_decoding=True)
     assert legacy.hparams.localizer_decoding == "model"  # the earlier boolean switch still reads
     with pytest.raises(ValueError, match="localizer_keep_fraction"):

@@ -29,6 +29,9 @@ localizer_keep_fraction: 1.0
 # beyond the paper: frames cut off the end of each localized clip that ends at a predicted boundary
 # (not at the video's end): localizers end a step late, while the arm lingers at its goal
 localizer_boundary_trim: 0
+# beyond the paper: each clip end and start at a predicted boundary first moves to where the arm
+# sets off again (frame motion), within this many frames (0: off); the trim then applies
+localizer_boundary_snap: 0
 # clips of <= 32 frames are dropped (REFERENCE §4)
 min_clip_length: 33
 # fewer usable clips than this for any subtask is an error before training

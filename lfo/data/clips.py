@@ -106,11 +106,60 @@ def trim_boundary_ends(clips: Sequence[Clip], n_frames: int, trim: int) -> list[
     return [c for c in trimmed if c.length > 0]
 
 
+# frames on each side of a candidate frame when looking for where motion starts
+MOTION_ONSET_HALF = 8
+
+
+def frame_motion(frames: np.ndarray) -> np.ndarray:
+    """``(T,)`` mean absolute pixel change into each frame (the first: that of the second): how much
+    moves on screen. In a reacher video only the arm moves, so it is ~0 while the arm rests."""
+    frames = np.asarray(frames)
+    if len(frames) < 2:
+        return np.zeros(len(frames), dtype=np.float32)
+    change = np.abs(np.diff(frames.astype(np.float32), axis=0)).mean(axis=tuple(range(1, frames.ndim)))
+    return np.concatenate([change[:1], change]).astype(np.float32)
+
+
+def motion_onset(motion: np.ndarray, frame: int, window: int, half: int = MOTION_ONSET_HALF) -> int:
+    """The frame within ``window`` of ``frame`` where motion rises most: the most motion in the
+    ``half`` frames from it on against the ``half`` frames before it. ``frame`` itself when the
+    video is too short to look."""
+    lo, hi = max(half, frame - window), min(len(motion) - half, frame + window)
+    if hi < lo:
+        return frame
+    total = np.concatenate([[0.0], np.cumsum(motion, dtype=np.float64)])
+    candidates = np.arange(lo, hi + 1)
+    rise = (total[candidates + half] - total[candidates]) - (total[candidates] - total[candidates - half])
+    return int(candidates[np.argmax(rise)])
+
+
+def snap_boundaries(clips: Sequence[Clip], motion: np.ndarray, window: int) -> list[Clip]:
+    """Each clip end and start at a predicted boundary (not at the video's ends) moves to the
+    :func:`motion_onset` within ``window`` frames of it. A reacher step ends when the arm has rested
+    at its goal, and the next begins as the arm sets off, so the true boundary is where motion
+    starts again; the localizer's, on a 16-frame snippet grid, is often a dozen frames off."""
+    if window < 0:
+        raise ValueError(f"window must be >= 0, got {window}")
+    n_frames = len(motion)
+    snapped = []
+    for c in clips:
+        start = motion_onset(motion, c.start, window) if c.start > 0 and window else c.start
+        end = motion_onset(motion, c.end, window) if c.end < n_frames and window else c.end
+        if end > start:
+            snapped.append(Clip(c.video, c.subtask, start, end))
+    return snapped
+
+
 def localized_clips(video: int, snippet_labels: np.ndarray, n_frames: int, n_subtasks: int,
-                    boundary_trim: int = 0) -> list[Clip]:
+                    boundary_trim: int = 0, motion: np.ndarray | None = None, boundary_snap: int = 0) -> list[Clip]:
     """What ``clip_source=localizer`` cuts from one localized video (before :func:`drop_short`):
-    :func:`snippet_clips` at the paper's snippet grid, then :func:`trim_boundary_ends`."""
+    :func:`snippet_clips` at the paper's snippet grid, then (``boundary_snap > 0``, with the video's
+    :func:`frame_motion`) :func:`snap_boundaries`, then :func:`trim_boundary_ends`."""
     clips = snippet_clips(video, snippet_labels, n_frames, n_subtasks, SNIPPET_LENGTH, SNIPPET_STRIDE)
+    if boundary_snap:
+        if motion is None or len(motion) != n_frames:
+            raise ValueError(f"boundary_snap needs the video's frame motion, {n_frames} values")
+        clips = snap_boundaries(clips, motion, boundary_snap)
     return trim_boundary_ends(clips, n_frames, boundary_trim)
 
 

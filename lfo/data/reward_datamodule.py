@@ -20,7 +20,8 @@ Loaders:
 With ``clip_source=localizer``, ``data.localizer_decoding`` says how the snippet probabilities
 become labels (:data:`LOCALIZER_DECODINGS`) and, beyond the paper, ``data.localizer_keep_fraction``
 keeps the clips of only the videos the localizer is most confident about, and
-``data.localizer_boundary_trim`` cuts frames off the clip ends the localizer placed at a boundary.
+``data.localizer_boundary_trim`` cuts frames off the clip ends the localizer placed at a boundary,
+after ``data.localizer_boundary_snap`` has moved those boundaries to where the arm sets off again.
 Beyond the paper, ``data.off_demo_frames=N`` renders N frames of the task's scene at random poses
 (:func:`render_off_demo_frames`) and makes ``data.off_demo_fraction`` of the training pairs "an
 off-demo frame before a clip's end" (:class:`lfo.data.clips.FramePairDataset`);
@@ -178,6 +179,7 @@ class RewardClipDataModule(L.LightningDataModule):
         localizer_decoding: str | bool = "argmax",
         localizer_keep_fraction: float = 1.0,
         localizer_boundary_trim: int = 0,
+        localizer_boundary_snap: int = 0,
         min_clip_length: int = C.DEFAULT_MIN_CLIP_LENGTH,
         min_clips: int = 1,
         val_fraction: float = 0.2,
@@ -207,7 +209,8 @@ class RewardClipDataModule(L.LightningDataModule):
                                     ("min_clips", min_clips, 1), ("batch_size", batch_size, 1),
                                     ("train_pairs_per_epoch", train_pairs_per_epoch, 1), ("val_pairs", val_pairs, 0),
                                     ("off_demo_frames", off_demo_frames, 0),
-                                    ("localizer_boundary_trim", localizer_boundary_trim, 0)]:
+                                    ("localizer_boundary_trim", localizer_boundary_trim, 0),
+                                    ("localizer_boundary_snap", localizer_boundary_snap, 0)]:
             if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
                 raise ValueError(f"data.{key}: expected an integer >= {minimum}, got {value!r}")
         # plain containers (not Hydra's DictConfig/ListConfig): checkpoints load with weights_only
@@ -320,8 +323,10 @@ class RewardClipDataModule(L.LightningDataModule):
             log.info("localized clips: kept the %d of %d videos the localizer is most confident about", len(kept), len(targets))
         clips = []
         for i in kept:
-            clips += C.localized_clips(targets[i], predictions[i].labels, len(self.videos[targets[i]].frames),
-                                       hp.n_subtasks, hp.localizer_boundary_trim)
+            frames = self.videos[targets[i]].frames
+            motion = C.frame_motion(frames) if hp.localizer_boundary_snap else None
+            clips += C.localized_clips(targets[i], predictions[i].labels, len(frames), hp.n_subtasks,
+                                       hp.localizer_boundary_trim, motion, hp.localizer_boundary_snap)
         return clips
 
     # ---- loaders --------------------------------------------------------------------------------
