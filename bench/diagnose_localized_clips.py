@@ -84,13 +84,14 @@ def main() -> None:
     parser.add_argument("--decodings", default="argmax,model,segments")
     parser.add_argument("--trims", default="0,16,24,32")
     parser.add_argument("--snaps", default="0", help="boundary snap windows (data.localizer_boundary_snap)")
+    parser.add_argument("--task", default="0,1", help="colour ids of the reward task (data.task)")
     parser.add_argument("--min-clip-length", type=int, default=C.DEFAULT_MIN_CLIP_LENGTH)
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
 
     start = time.perf_counter()
     data = RewardClipDataModule(data_dir=args.data_dir, dataset={"preset": "A", "seed": 1, "unseen_videos_per_task": 0},
-                                clip_source="gt", seed=0)
+                                task=[int(c) for c in args.task.split(",")], clip_source="gt", seed=0)
     data.setup("fit")
     videos, colors = data.videos, data.task_info["subtask_colors"]
     targets = [v for v in range(len(videos)) if v != data.hparams.demo_index]

@@ -72,8 +72,7 @@ def test_table2_localized_drops_columns_and_sources_set_to_null(tmp_path):
         ppo = column.callbacks.ppo_evaluation
         assert ppo.behavior_cloning is True and ppo.ppo.bc_epochs == 200 and ppo.chain_trials == 300
         assert ppo.ppo.subtask_start == "previous_target" and ppo.ppo.total_timesteps == 1_000_000
-    assert columns["localizer_clips"][1].data.localizer_boundary_snap == 32
-    assert columns["localizer_clips"][1].data.localizer_boundary_trim == 16
+    assert columns["localizer_clips"][1].data.localizer_boundary_trim == 24
     assert columns["gt_segmentation_bc"][1].data.clip_source == "gt"
     body = table2_body(cfg.suite, {"localizer_clips": {"ppo/success_rate_subtask_0": 0.5}}, {})
     assert set(body) == {"localizer", "gt_segmentation_bc", "whole_task"}

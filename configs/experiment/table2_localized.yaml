@@ -3,10 +3,10 @@
 # ground-truth clips with the same help, at the paper's PPO budget (beyond the paper):
 #   python train.py experiment=table2_localized
 # On top of experiment=table2_beyond's reward recipe: a longer localizer (1 100 first-order MAML
-# iterations, Table I's best), localized clips whose boundaries first snap to where the arm sets off
-# again (within 32 frames) and then lose 16 frames at a clip end there (the localizer ends steps
-# late, while the arm rests at its goal), the behavioural-cloning warm start, and subtask 1's
-# episodes starting at rest on subtask 0's target, where its clips and the chained task start.
+# iterations, Table I's best), localized clips cut 24 frames short where they end at a predicted
+# boundary (the localizer ends steps late, while the arm rests at its goal), the behavioural-cloning
+# warm start, and subtask 1's episodes starting at rest on subtask 0's target, where its clips and
+# the chained task start.
 # docs/results.md (Table II, fourth and fifth sessions) measures each piece.
 defaults:
   - table2_beyond
@@ -42,7 +42,7 @@ suite:
     single_demo: null
     unsegmented: null
     localizer_clips: [model.order_head=difference, model.ensemble=3, data.off_demo_frames=4000,
-                      data.near_pair_fraction=0.5, data.localizer_boundary_snap=32, data.localizer_boundary_trim=16,
+                      data.near_pair_fraction=0.5, data.localizer_boundary_trim=24,
                       callbacks.ppo_evaluation.behavior_cloning=true, callbacks.ppo_evaluation.ppo.bc_epochs=200,
                       callbacks.ppo_evaluation.ppo.subtask_start=previous_target]
     gt_segmentation_bc: [model.order_head=difference, model.ensemble=3, data.off_demo_frames=4000,
