@@ -27,6 +27,7 @@ import numpy as np
 
 from lfo.data import clips as C
 from lfo.data.reward_datamodule import RewardClipDataModule, localize_videos
+from lfo.rl.ppo import observations_from_states
 
 END_FRAMES = 10
 COMPLETION_RADIUS = 0.05  # MultiReacherEnv's default
@@ -38,11 +39,10 @@ def clip_purity(true_steps: np.ndarray, clip: C.Clip) -> tuple[float, float]:
 
 
 def end_distance(video, clip: C.Clip, subtask_colors) -> float:
-    """Fingertip to the clip's step's target at its last frame (``MultiReacherEnv.get_state`` layout)."""
-    state = np.asarray(video.states[clip.end - 1])
-    n_joints = len(video.actions[0])
-    target = 2 * n_joints + 2 + 2 * list(video.colors).index(subtask_colors[clip.subtask])
-    return float(np.linalg.norm(state[2 * n_joints : 2 * n_joints + 2] - state[target : target + 2]))
+    """Fingertip to the clip's step's target at its last frame (the policy observation's offset)."""
+    target = list(video.colors).index(subtask_colors[clip.subtask])
+    observation = observations_from_states(video.states[clip.end - 1 : clip.end], target, len(video.actions[0]))
+    return float(np.linalg.norm(observation[0, 2:4]))
 
 
 def measure(videos, targets, localized, subtask_colors, trim: int, snap: int, min_length: int) -> dict:
@@ -52,9 +52,8 @@ def measure(videos, targets, localized, subtask_colors, trim: int, snap: int, mi
         true_steps = np.full(len(video.frames), -1)
         for k, color in enumerate(subtask_colors):
             true_steps[np.asarray(video.labels) == color] = k
-        motion = C.frame_motion(video.frames) if snap else None
         clips = C.drop_short(C.localized_clips(v, found.labels, len(video.frames), len(subtask_colors), trim,
-                                               motion, snap), min_length)
+                                               snap, video.frames), min_length)
         scores = [clip_purity(true_steps, c) for c in clips]
         purities += [s[0] for s in scores]
         ends += [s[1] for s in scores]

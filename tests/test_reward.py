@@ -252,7 +252,7 @@ def test_boundaries_snap_to_where_the_arm_sets_off_again():
     assert C.snap_boundaries(clips, motion, window=0) == clips
     # snap, then trim: snippets 0-5 labelled 0 cover frames 0-55 (6 late), snippets 6-7 labelled 1 from 48
     labels = np.array([0] * 6 + [1] * 2)
-    snapped = C.localized_clips(3, labels, 80, 2, boundary_trim=4, motion=motion, boundary_snap=16)
+    snapped = C.localized_clips(3, labels, 80, 2, boundary_trim=4, boundary_snap=16, frames=frames)
     assert snapped[0] == C.Clip(3, 0, 0, 46) and snapped[1].start == 50
     with pytest.raises(ValueError, match="frame motion"):
         C.localized_clips(3, labels, 80, 2, boundary_snap=16)

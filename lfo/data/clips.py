@@ -140,26 +140,29 @@ def snap_boundaries(clips: Sequence[Clip], motion: np.ndarray, window: int) -> l
     starts again; the localizer's, on a 16-frame snippet grid, is often a dozen frames off."""
     if window < 0:
         raise ValueError(f"window must be >= 0, got {window}")
+    if window == 0:
+        return list(clips)
     n_frames = len(motion)
     snapped = []
     for c in clips:
-        start = motion_onset(motion, c.start, window) if c.start > 0 and window else c.start
-        end = motion_onset(motion, c.end, window) if c.end < n_frames and window else c.end
+        start = motion_onset(motion, c.start, window) if c.start > 0 else c.start
+        end = motion_onset(motion, c.end, window) if c.end < n_frames else c.end
         if end > start:
             snapped.append(Clip(c.video, c.subtask, start, end))
     return snapped
 
 
 def localized_clips(video: int, snippet_labels: np.ndarray, n_frames: int, n_subtasks: int,
-                    boundary_trim: int = 0, motion: np.ndarray | None = None, boundary_snap: int = 0) -> list[Clip]:
+                    boundary_trim: int = 0, boundary_snap: int = 0, frames: np.ndarray | None = None) -> list[Clip]:
     """What ``clip_source=localizer`` cuts from one localized video (before :func:`drop_short`):
-    :func:`snippet_clips` at the paper's snippet grid, then (``boundary_snap > 0``, with the video's
-    :func:`frame_motion`) :func:`snap_boundaries`, then :func:`trim_boundary_ends`."""
+    :func:`snippet_clips` at the paper's snippet grid, then (``boundary_snap > 0``, which needs the
+    video's ``frames``) :func:`snap_boundaries` on their :func:`frame_motion`, then
+    :func:`trim_boundary_ends`."""
     clips = snippet_clips(video, snippet_labels, n_frames, n_subtasks, SNIPPET_LENGTH, SNIPPET_STRIDE)
     if boundary_snap:
-        if motion is None or len(motion) != n_frames:
-            raise ValueError(f"boundary_snap needs the video's frame motion, {n_frames} values")
-        clips = snap_boundaries(clips, motion, boundary_snap)
+        if frames is None or len(frames) != n_frames:
+            raise ValueError(f"boundary_snap needs the video's {n_frames} frames, for their frame motion")
+        clips = snap_boundaries(clips, frame_motion(frames), boundary_snap)
     return trim_boundary_ends(clips, n_frames, boundary_trim)
 
 

@@ -324,9 +324,8 @@ class RewardClipDataModule(L.LightningDataModule):
         clips = []
         for i in kept:
             frames = self.videos[targets[i]].frames
-            motion = C.frame_motion(frames) if hp.localizer_boundary_snap else None
             clips += C.localized_clips(targets[i], predictions[i].labels, len(frames), hp.n_subtasks,
-                                       hp.localizer_boundary_trim, motion, hp.localizer_boundary_snap)
+                                       hp.localizer_boundary_trim, hp.localizer_boundary_snap, frames)
         return clips
 
     # ---- loaders --------------------------------------------------------------------------------
