@@ -79,3 +79,25 @@ def test_foreign_checkpoint_names_the_missing_key(tmp_path):
     torch.save({"state_dict": {}}, path)
     with pytest.raises(ValueError, match="lfo_module_class"):
         runs.load_module(path)
+
+
+class _ValidatedModule(_TinyModule):
+    def validation_step(self, batch, batch_idx):
+        self.log("val/loss", self.layer(batch[0]).pow(2).mean())
+
+
+@pytest.mark.parametrize(("monitor", "tests_a_checkpoint"), [(None, False), ("val/loss", True)])
+def test_the_final_weights_are_tested_when_no_key_is_monitored(tmp_path, monitor, tests_a_checkpoint):
+    from lfo.training import checkpoint_to_test
+
+    data = torch.utils.data.DataLoader(torch.utils.data.TensorDataset(torch.randn(8, 3)), batch_size=4)
+    checkpoint = L.pytorch.callbacks.ModelCheckpoint(dirpath=tmp_path, monitor=monitor, save_last=True)
+    # validation (and so a checkpoint save) at step 2 of 3: the end of the fit is newer than any save
+    trainer = L.Trainer(
+        max_steps=3, val_check_interval=2, logger=False, enable_progress_bar=False, enable_model_summary=False,
+        callbacks=[checkpoint], default_root_dir=tmp_path,
+    )
+    trainer.fit(_ValidatedModule(), data, data)
+    assert checkpoint.best_model_path  # ModelCheckpoint names a "best" either way
+    chosen = checkpoint_to_test(trainer)
+    assert (chosen == checkpoint.best_model_path) if tests_a_checkpoint else chosen is None
