@@ -68,6 +68,18 @@ def write_metrics(metrics: dict[str, Any], output_dir: str | Path) -> Path:
     return path
 
 
+def best_checkpoint(trainer: L.Trainer) -> str | None:
+    """The fit's best checkpoint on its monitored key; None (the final weights) when nothing is monitored.
+
+    Without a monitor ModelCheckpoint's "best" is merely its last save at a validation, which can be
+    steps older than the end of the fit.
+    """
+    checkpoint = trainer.checkpoint_callback
+    if checkpoint is None or checkpoint.monitor is None or not checkpoint.best_model_path:
+        return None
+    return checkpoint.best_model_path
+
+
 class RecordModuleClass(L.Callback):
     """Stores the LightningModule's import path in each checkpoint, so ``eval.py`` and the reward
     pipeline can rebuild the right module (and refuse a checkpoint of the wrong kind)."""

@@ -32,18 +32,6 @@ def _start_run(cfg: DictConfig) -> None:
     L.seed_everything(cfg.seed, workers=True)
 
 
-def checkpoint_to_test(trainer: L.Trainer) -> str | None:
-    """The best checkpoint on the monitored key; None (the weights in memory) when nothing is monitored.
-
-    Without a monitor ModelCheckpoint's "best" is merely its last save at a validation, which can be
-    steps older than the end of the fit.
-    """
-    checkpoint = trainer.checkpoint_callback
-    if checkpoint is None or checkpoint.monitor is None:
-        return None
-    return checkpoint.best_model_path or None
-
-
 def train(cfg: DictConfig) -> dict[str, float]:
     _start_run(cfg)
 
@@ -66,7 +54,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
             # which later runs start from (model.init_from=.../last.ckpt)
             trainer.save_checkpoint(Path(cfg.paths.output_dir) / "checkpoints" / "last.ckpt")
         if cfg.get("test"):
-            trainer.test(model, datamodule=datamodule, ckpt_path=checkpoint_to_test(trainer), weights_only=True)
+            trainer.test(model, datamodule=datamodule, ckpt_path=runs.best_checkpoint(trainer), weights_only=True)
             metrics.update(trainer.callback_metrics)
     finally:
         _finish_wandb(loggers)

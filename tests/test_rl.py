@@ -344,7 +344,7 @@ def test_configs_compose_and_run_reward_training_with_ppo_evaluation(expert_vide
     datamodule = instantiate(cfg.data, videos=expert_videos[:6])
     module = instantiate(cfg.model)
     callbacks = runs.instantiate_group(cfg.callbacks)
-    trainer = L.Trainer(max_steps=2, limit_val_batches=1, logger=False, enable_progress_bar=False,
+    trainer = L.Trainer(max_steps=2, limit_val_batches=1, val_check_interval=1, logger=False, enable_progress_bar=False,
                         enable_model_summary=False, default_root_dir=tmp_path,
                         callbacks=[c for c in callbacks if not isinstance(c, L.pytorch.callbacks.ProgressBar)])
     trainer.fit(module, datamodule=datamodule)
@@ -357,6 +357,7 @@ def test_configs_compose_and_run_reward_training_with_ppo_evaluation(expert_vide
 
     best = Path(json.loads((tmp_path / "ppo" / "final" / "results.json").read_text())["reward_weights"])
     checkpoint = next(c for c in trainer.callbacks if isinstance(c, L.pytorch.callbacks.ModelCheckpoint))
+    assert checkpoint.monitor == "val/pair_acc"
     assert best == Path(checkpoint.best_model_path) and best.parent == tmp_path / "checkpoints" and best.is_file()
 
 

@@ -88,8 +88,6 @@ class _ValidatedModule(_TinyModule):
 
 @pytest.mark.parametrize(("monitor", "tests_a_checkpoint"), [(None, False), ("val/loss", True)])
 def test_the_final_weights_are_tested_when_no_key_is_monitored(tmp_path, monitor, tests_a_checkpoint):
-    from lfo.training import checkpoint_to_test
-
     data = torch.utils.data.DataLoader(torch.utils.data.TensorDataset(torch.randn(8, 3)), batch_size=4)
     checkpoint = L.pytorch.callbacks.ModelCheckpoint(dirpath=tmp_path, monitor=monitor, save_last=True)
     # validation (and so a checkpoint save) at step 2 of 3: the end of the fit is newer than any save
@@ -99,5 +97,5 @@ def test_the_final_weights_are_tested_when_no_key_is_monitored(tmp_path, monitor
     )
     trainer.fit(_ValidatedModule(), data, data)
     assert checkpoint.best_model_path  # ModelCheckpoint names a "best" either way
-    chosen = checkpoint_to_test(trainer)
+    chosen = runs.best_checkpoint(trainer)
     assert (chosen == checkpoint.best_model_path) if tests_a_checkpoint else chosen is None

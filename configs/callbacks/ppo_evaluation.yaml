@@ -53,7 +53,3 @@ ppo_evaluation:
     # SB3's rich progress bar over the PPO steps
     progress_bar: true
     seed: ${seed}
-
-# the reward model trains for a fixed number of steps and logs no val/miou: keep the last weights
-model_checkpoint:
-  monitor: null

@@ -33,6 +33,7 @@ from pathlib import Path
 import lightning as L
 import torch
 
+from lfo import runs
 from lfo.rl.chain import SubtaskPolicy, run_chained
 from lfo.rl.ppo import PPOSettings, demo_subtask_pairs, settings_dict, subtask_env_factory, subtask_target, train_ppo
 from lfo.rl.rollouts import log_rollouts, record_chained, record_episodes, write_rollouts
@@ -117,9 +118,8 @@ class PPOEvaluation(L.Callback):
     def _final_reward_model(self, trainer: L.Trainer, pl_module: L.LightningModule) -> tuple[L.LightningModule, str]:
         """The reward model PPO trains on at the end (the best checkpoint's or the final weights)
         and where its weights come from."""
-        checkpoint = trainer.checkpoint_callback
-        best = getattr(checkpoint, "best_model_path", "") if checkpoint is not None else ""
-        if self.reward_weights == "last" or not best or not Path(best).is_file():
+        best = runs.best_checkpoint(trainer)
+        if self.reward_weights == "last" or best is None or not Path(best).is_file():
             return pl_module, "last"
         best_model = type(pl_module).load_from_checkpoint(best, map_location=pl_module.device, weights_only=True)
         return best_model, best
