@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 from dataclasses import dataclass
@@ -244,6 +245,26 @@ def test_tiny_ppo_learned_and_true_reward_leave_no_sb3_temp_folders(tmp_path):
     assert after == before
 
 
+def test_restarts_keep_the_policy_with_the_highest_training_return(tmp_path):
+    settings = PPOSettings(total_timesteps=128, n_steps=64, n_minibatches=4, n_epochs=1, n_envs=2,
+                           eval_episodes=2, max_episode_steps=20, restarts=3, seed=5, progress_bar=False)
+    run = train_ppo(settings, subtask_env_factory(TASK, 0, settings.max_episode_steps), _random_reward(),
+                    output_dir=tmp_path)
+    record = json.loads((tmp_path / "restarts.json").read_text())
+    assert [r["seed"] for r in record] == [5, 6, 7] and record == run.restarts
+    returns = [r["training_return"] for r in record]
+    assert len(set(returns)) == 3  # the seeds differ, so the choice is a real one
+    assert [r["kept"] for r in record] == [r == max(returns) for r in returns]
+    assert run.training_return == max(returns) and run.evaluation["episodes"] == 2
+    # every restart keeps its log; the kept policy is the one saved at the top
+    assert all((tmp_path / f"restart_{i}" / "progress.csv").is_file() for i in range(3))
+    model, _ = load_policy(tmp_path)
+    obs = np.zeros((1, 9), np.float32)
+    assert np.allclose(model.predict(obs, deterministic=True)[0], run.model.predict(obs, deterministic=True)[0])
+    with pytest.raises(ValueError, match="restarts"):
+        PPOSettings(restarts=0)
+
+
 # ---- chained execution -------------------------------------------------------------------------------
 class RecordingExpert:
     """SB3-style predict() around the scripted expert; counts its calls."""
@@ -353,8 +374,6 @@ def test_configs_compose_and_run_reward_training_with_ppo_evaluation(expert_vide
     assert list((tmp_path / "checkpoints").glob("*.ckpt"))
     assert (tmp_path / "plots" / "reward_cumulative.png").is_file()
     # the final PPO trained on g's best checkpoint (by val/pair_acc), not on whatever the last step left
-    import json
-
     best = Path(json.loads((tmp_path / "ppo" / "final" / "results.json").read_text())["reward_weights"])
     checkpoint = next(c for c in trainer.callbacks if isinstance(c, L.pytorch.callbacks.ModelCheckpoint))
     assert checkpoint.monitor == "val/pair_acc"

@@ -53,3 +53,6 @@ ppo_evaluation:
     # SB3's rich progress bar over the PPO steps
     progress_bar: true
     seed: ${seed}
+    # beyond the paper: train this many policies per subtask (seeds seed, seed + 1, ...) and keep the one
+    # whose last training episodes earned the most learned reward (restarts.json in its folder)
+    restarts: 1

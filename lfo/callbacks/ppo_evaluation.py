@@ -154,6 +154,7 @@ class PPOEvaluation(L.Callback):
                     results["subtasks"][name] = {
                         **run.evaluation, "wall_s": run.wall_s, "steps_per_s": run.steps_per_s,
                         "steps": int(run.model.num_timesteps),
+                        **({"restarts": run.restarts} if run.restarts else {}),
                     }
                     policy = SubtaskPolicy(run.model, run.obs_rms)
                     if self.rollout_videos:

@@ -18,10 +18,11 @@ from __future__ import annotations
 
 import copy
 import csv
+import json
 import pickle
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import gymnasium as gym
@@ -36,6 +37,7 @@ from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import (DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor, VecNormalize,
                                               unwrap_vec_wrapper)
 
+from lfo import runs
 from lfo.envs.colors import color_rgb
 from lfo.envs.reacher import MultiReacherEnv
 from lfo.models.components.reward_net import LearnedReward
@@ -86,6 +88,9 @@ class PPOSettings:
     # SB3's rich progress bar over the PPO steps
     progress_bar: bool = True
     seed: int = 0
+    # beyond the paper: train this many policies (seeds seed, seed + 1, ...) and keep the one whose
+    # last training episodes earned the most of the reward it trains on (no ground truth is used)
+    restarts: int = 1
 
     @classmethod
     def from_dict(cls, values: dict | None) -> "PPOSettings":
@@ -103,6 +108,8 @@ class PPOSettings:
             raise ValueError(f"ppo.vec_env: expected one of {sorted(VEC_ENVS)}, got {self.vec_env!r}")
         if self.subtask_start not in SUBTASK_STARTS:
             raise ValueError(f"ppo.subtask_start: expected one of {SUBTASK_STARTS}, got {self.subtask_start!r}")
+        if self.restarts < 1:
+            raise ValueError(f"ppo.restarts: expected at least 1, got {self.restarts}")
         if self.reward_batching not in ("rollout", "step"):
             raise ValueError(f"ppo.reward_batching: expected 'rollout' or 'step', got {self.reward_batching!r}")
 
@@ -417,6 +424,14 @@ class PPORun:
     wall_s: float
     steps_per_s: float
     evaluation: dict = field(default_factory=dict)
+    # with restarts: each restart's seed and training return, and which one was kept
+    restarts: list[dict] = field(default_factory=list)
+
+    @property
+    def training_return(self) -> float:
+        """Mean return of the last (up to 100) training episodes under the reward PPO trains on."""
+        episodes = list(self.model.ep_info_buffer)
+        return float(np.mean([e["r"] for e in episodes])) if episodes else float("-inf")
 
 
 def sb3_logger(output_dir: str | Path | None) -> Logger:
@@ -430,14 +445,40 @@ def train_ppo(settings: PPOSettings, make_env: Callable[[], gym.Env], reward: Le
               output_dir: str | Path | None = None, bc_pairs: tuple[np.ndarray, np.ndarray] | None = None,
               evaluate: bool = True) -> PPORun:
     """Train one policy; ``reward=None`` is the ground-truth-reward condition. Evaluates
-    ``settings.eval_episodes`` episodes at the end (when ``evaluate``) and writes ``curve.csv``."""
+    ``settings.eval_episodes`` episodes at the end (when ``evaluate``) and writes ``curve.csv``.
+
+    With ``settings.restarts`` > 1, each restart trains in ``output_dir/restart_<i>`` with seed
+    ``settings.seed + i``; the one with the highest :attr:`PPORun.training_return` is kept,
+    evaluated and saved in ``output_dir``, and ``restarts.json`` there lists them all."""
     threads = torch.get_num_threads()
     if settings.torch_threads > 0:
         torch.set_num_threads(settings.torch_threads)
     try:
-        return _train_ppo(settings, make_env, reward, output_dir, bc_pairs, evaluate)
+        if settings.restarts == 1:
+            return _train_ppo(settings, make_env, reward, output_dir, bc_pairs, evaluate)
+        return _best_of_restarts(settings, make_env, reward, output_dir, bc_pairs, evaluate)
     finally:
         torch.set_num_threads(threads)
+
+
+def _best_of_restarts(settings, make_env, reward, output_dir, bc_pairs, evaluate) -> PPORun:
+    trained = []
+    for i in range(settings.restarts):
+        restart = replace(settings, seed=settings.seed + i, restarts=1)
+        folder = Path(output_dir) / f"restart_{i}" if output_dir is not None else None
+        trained.append(_train_ppo(restart, make_env, reward, folder, bc_pairs, evaluate=False))
+    kept = max(range(len(trained)), key=lambda i: trained[i].training_return)
+    best = trained[kept]
+    best.restarts = [{"seed": settings.seed + i, "training_return": run.training_return, "kept": i == kept}
+                     for i, run in enumerate(trained)]
+    if evaluate and settings.eval_episodes > 0:
+        best.evaluation = evaluate_success(best.model, make_env, best.obs_rms, settings.eval_episodes,
+                                           seed=settings.seed + 1_000_000)
+    if output_dir is not None:
+        write_curve(best.curve, Path(output_dir) / "curve.csv")
+        save_policy(best, Path(output_dir))
+        runs.atomic_write_text(Path(output_dir) / "restarts.json", json.dumps(best.restarts, indent=2) + "\n")
+    return best
 
 
 def _train_ppo(settings, make_env, reward, output_dir, bc_pairs, evaluate) -> PPORun:
