@@ -471,14 +471,9 @@ def _best_of_restarts(settings, make_env, reward, output_dir, bc_pairs, evaluate
     best = trained[kept]
     best.restarts = [{"seed": settings.seed + i, "training_return": run.training_return, "kept": i == kept}
                      for i, run in enumerate(trained)]
-    if evaluate and settings.eval_episodes > 0:
-        best.evaluation = evaluate_success(best.model, make_env, best.obs_rms, settings.eval_episodes,
-                                           seed=settings.seed + 1_000_000)
     if output_dir is not None:
-        write_curve(best.curve, Path(output_dir) / "curve.csv")
-        save_policy(best, Path(output_dir))
         runs.atomic_write_text(Path(output_dir) / "restarts.json", json.dumps(best.restarts, indent=2) + "\n")
-    return best
+    return _evaluate_and_save(best, settings, make_env, output_dir, evaluate)
 
 
 def _train_ppo(settings, make_env, reward, output_dir, bc_pairs, evaluate) -> PPORun:
@@ -520,8 +515,14 @@ def _train_ppo(settings, make_env, reward, output_dir, bc_pairs, evaluate) -> PP
     wall_s = time.perf_counter() - start
     run = PPORun(model, observation_normalizer(venv), progress.curve, wall_s, model.num_timesteps / wall_s)
     venv.close()
+    return _evaluate_and_save(run, settings, make_env, output_dir, evaluate)
+
+
+def _evaluate_and_save(run: PPORun, settings: PPOSettings, make_env, output_dir, evaluate: bool) -> PPORun:
+    """The end of a training: ``settings.eval_episodes`` evaluation episodes (when ``evaluate``),
+    then ``curve.csv`` and the policy in ``output_dir``."""
     if evaluate and settings.eval_episodes > 0:
-        run.evaluation = evaluate_success(model, make_env, run.obs_rms, settings.eval_episodes,
+        run.evaluation = evaluate_success(run.model, make_env, run.obs_rms, settings.eval_episodes,
                                           seed=settings.seed + 1_000_000)
     if output_dir is not None:
         write_curve(run.curve, Path(output_dir) / "curve.csv")
