@@ -3,7 +3,9 @@
 
 from __future__ import annotations
 
+import csv
 import importlib
+import io
 import json
 import math
 import os
@@ -66,6 +68,25 @@ def write_metrics(metrics: dict[str, Any], output_dir: str | Path) -> Path:
     path = Path(output_dir) / "metrics.json"
     atomic_write_text(path, json.dumps(flat, indent=2) + "\n")
     return path
+
+
+def keep_csv_history(loggers) -> None:
+    """A resumed run (``ckpt_path=``) keeps the rows its CSV logs already hold.
+
+    Lightning's CSVLogger deletes an existing ``metrics.csv`` when its writer starts; this starts
+    the writer, puts the old rows back and makes the writer know their columns, so that its later
+    saves append to them (or rewrite them under a wider header)."""
+    for logger in loggers:
+        if not isinstance(logger, L.pytorch.loggers.CSVLogger):
+            continue
+        path = Path(logger.log_dir) / "metrics.csv"
+        if not path.is_file():
+            continue
+        history = path.read_text()
+        writer = logger.experiment  # deletes the file
+        path.write_text(history)
+        header = next(csv.reader(io.StringIO(history)), [])
+        writer.metrics_keys = sorted(set(writer.metrics_keys) | set(header))
 
 
 def best_checkpoint(trainer: L.Trainer) -> str | None:

@@ -11,7 +11,9 @@ sources x subtasks: a localizer is trained first, then one reward-learning colum
 each ending in PPO through the ``PPOEvaluation`` callback).
 
 ``suite.resume=true`` skips a column whose folder already holds its ``metrics.json`` (written last,
-so a finished column) and reads its metrics back: an interrupted experiment continues where it stopped.
+so a finished column) and reads its metrics back; a column that was stopped mid-training (no
+``metrics.json``, a ``checkpoints/last.ckpt``) continues from that checkpoint (``ckpt_path=``): an
+interrupted experiment continues where it stopped.
 ``suite.only=[a,b]`` runs just those columns (the others are read back when finished), so that
 independent columns can run in parallel processes on the same output folder. A variant experiment
 drops an inherited column or reward source by setting it to null.
@@ -103,10 +105,17 @@ def run_columns(cfg: DictConfig) -> tuple[dict[str, dict[str, float]], dict[str,
                 results[name], walls[name] = {}, None
             continue
         print(f"\n=== {suite.name}: column '{name}' -> {column_dir} ===")
+        record = {}
+        interrupted = column_dir / "checkpoints" / "last.ckpt"
+        if suite.get("resume") and interrupted.is_file() and column_cfg.get("ckpt_path") is None:
+            print(f"=== {suite.name}: column '{name}' was stopped mid-training, resuming from {interrupted} ===")
+            column_cfg.ckpt_path = record["resumed_from"] = str(interrupted)
         started = time.time()
         results[name] = train(column_cfg)
         walls[name] = time.time() - started
-        runs.atomic_write_text(column_dir / COLUMN_RECORD, json.dumps({"wall_s": walls[name]}) + "\n")
+        # a resumed column's wall time is this process's part only (the stopped one left no record)
+        record["wall_s"] = walls[name]
+        runs.atomic_write_text(column_dir / COLUMN_RECORD, json.dumps(record) + "\n")
     return results, walls, {name: column_cfg for name, (_, column_cfg) in configs.items()}
 
 

@@ -42,6 +42,8 @@ def train(cfg: DictConfig) -> dict[str, float]:
     callbacks = runs.instantiate_group(cfg.get("callbacks")) + [runs.RecordModuleClass(), results_table]
     loggers = runs.instantiate_group(cfg.get("logger"))
     trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+    if cfg.get("train") and cfg.get("ckpt_path"):
+        runs.keep_csv_history(loggers)
     for logger in loggers:
         logger.log_hyperparams(OmegaConf.to_container(cfg, resolve=True))
 

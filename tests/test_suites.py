@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import csv
 import json
 
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 
-from cli import ROOT, run_script
+from cli import ROOT, TINY_REACHER, run_script
 from lfo import paper
 from lfo.suites import column_configs, ppo_steps, table2_body, table2_markdown
 
@@ -125,6 +127,35 @@ def test_resume_reads_finished_columns_instead_of_training(tmp_path):
                                    "smoothed": pytest.approx(0.6)}
     assert record["unseen_task"]["meta_learning"] == 0.25
     assert not (tmp_path / "no_data").exists()  # nothing was generated or trained
+
+
+def test_resume_continues_a_column_stopped_mid_training_from_its_last_checkpoint(tmp_path):
+    """A column with a last.ckpt but no metrics.json (the process was stopped) continues from the
+    checkpoint's step instead of starting over."""
+    out = tmp_path / "demo"
+    tiny = [o.replace("+data.dataset_overrides", "data.dataset_overrides") for o in TINY_REACHER]  # demo has the key
+    base = tiny + ["experiment=demo", "suite.only=[classifier]", f"paths.output_dir={out}",
+                   f"paths.data_dir={tmp_path}/data", "hydra.run.dir=" + str(tmp_path / "h"), "test=false"]
+
+    def classifier_steps(steps):
+        return [f'suite.columns.classifier=["model=classifier","trainer.max_steps={steps}","trainer.val_check_interval=2"]']
+
+    first = run_script("train.py", base + classifier_steps(2), tmp_path, timeout=600)
+    assert first.returncode == 0, first.stderr[-3000:]
+    column = out / "classifier"
+    (column / "metrics.json").unlink()  # as if stopped after the checkpoint at step 2
+    second = run_script("train.py", base + classifier_steps(4) + ["suite.resume=true"], tmp_path, timeout=600)
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert "resuming from" in second.stdout
+    last = column / "checkpoints" / "last.ckpt"
+    assert f"Restoring states from the checkpoint path at {last}" in second.stdout + second.stderr
+    assert json.loads((column / "suite_column.json").read_text())["resumed_from"] == str(last)
+    assert torch.load(last, weights_only=False)["global_step"] == 4
+    # the first process's rows are kept; the second logged only its own two training steps
+    with open(column / "csv" / "metrics.csv", newline="") as f:
+        trained = [int(row["step"]) for row in csv.DictReader(f) if row["train/loss"]]
+    assert trained[:2] == [0, 1] and len(trained) == 4 and min(trained[2:]) >= 2, trained
+    assert (column / "metrics.json").is_file()
 
 
 @pytest.mark.parametrize("experiment", ["demo", "table1_a", "table1_b", "table1_c"])
