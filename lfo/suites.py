@@ -17,6 +17,11 @@ interrupted experiment continues where it stopped.
 ``suite.only=[a,b]`` runs just those columns (the others are read back when finished), so that
 independent columns can run in parallel processes on the same output folder. A variant experiment
 drops an inherited column or reward source by setting it to null.
+
+``suite.seeds=[0,1,2,3]`` runs every column once per seed (``seed=<s>``, in ``seed_<s>/<column>``),
+except ``suite.shared_columns`` (Table II's localizer), trained once with the command line's seed
+in ``<column>`` and used by every seed. The record then holds each cell's mean over the seeds,
+with ``<cell>_seed_std`` and ``<cell>_per_seed`` beside it, and the markdown shows mean ± std.
 """
 
 from __future__ import annotations
@@ -27,7 +32,9 @@ import shlex
 import sys
 import time
 from pathlib import Path
+from typing import Collection
 
+import numpy as np
 from hydra import compose
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
@@ -45,15 +52,30 @@ def _present(mapping) -> dict:
     return {name: value for name, value in (mapping or {}).items() if value is not None}
 
 
-def column_configs(cfg: DictConfig, base_overrides: list[str]) -> dict[str, tuple[Path, DictConfig]]:
+def shared_columns(suite: DictConfig) -> list[str]:
+    """The columns that ``suite.seeds`` trains once for all seeds (must name existing columns)."""
+    columns = _present(suite.columns)
+    shared = list(suite.get("shared_columns") or [])
+    unknown = sorted(set(shared) - set(columns))
+    if unknown:
+        raise ValueError(f"suite.shared_columns: no column(s) {unknown} in experiment {suite.name}; it has {list(columns)}")
+    return shared
+
+
+def column_configs(cfg: DictConfig, base_overrides: list[str], seed: int | None = None) -> dict[str, tuple[Path, DictConfig]]:
     """Each column's output folder and composed config: the command line's overrides, then the
     column's own (``{column}`` filled with that column's folder), then ``suite.extra_overrides``
-    of that column (a variant experiment's additions), then its ``paths.output_dir``."""
+    of that column (a variant experiment's additions), then its ``paths.output_dir``.
+
+    With ``seed`` (one of ``suite.seeds``), a column that is not shared runs in
+    ``seed_<seed>/<column>`` with ``seed=<seed>`` after the command line's overrides."""
     suite = cfg.suite
     out = Path(cfg.paths.output_dir)
     base = [o for o in base_overrides if not o.startswith("paths.output_dir=")]
     columns = _present(suite.columns)
-    column_dirs = {name: out / name for name in columns}
+    shared = shared_columns(suite)
+    per_seed = {name for name in columns if seed is not None and name not in shared}
+    column_dirs = {name: out / f"seed_{seed}" / name if name in per_seed else out / name for name in columns}
     extras = _present(suite.get("extra_overrides"))
     unknown = sorted(set(extras) - set(columns))
     if unknown:
@@ -62,9 +84,10 @@ def column_configs(cfg: DictConfig, base_overrides: list[str]) -> dict[str, tupl
     for name, overrides in columns.items():
         overrides = list(overrides) + list(extras.get(name) or [])
         filled = [str(o).format(**{k: str(v) for k, v in column_dirs.items()}) for o in overrides]
+        seeded = [f"seed={seed}"] if name in per_seed else []
         configs[name] = column_dirs[name], compose(
             config_name="train",
-            overrides=base + filled + [f"paths.output_dir={column_dirs[name]}", "~suite"],
+            overrides=base + seeded + filled + [f"paths.output_dir={column_dirs[name]}", "~suite"],
         )
     return configs
 
@@ -83,9 +106,11 @@ def _saved_config(column_dir: Path) -> DictConfig | None:
     return OmegaConf.load(path) if (column_dir / "metrics.json").is_file() and path.is_file() else None
 
 
-def run_columns(cfg: DictConfig) -> tuple[dict[str, dict[str, float]], dict[str, float | None], dict[str, DictConfig]]:
-    """Train the columns in order; returns their metrics, wall times (None: unknown/not run) and
-    composed configs."""
+def run_columns(cfg: DictConfig, seed: int | None = None, done: Collection[str] = ()
+                ) -> tuple[dict[str, dict[str, float]], dict[str, float | None], dict[str, DictConfig]]:
+    """Train the columns in order (for one of ``suite.seeds``, or the run's seed when None);
+    ``done``: columns an earlier seed already ran (the shared ones), read back. Returns their
+    metrics, wall times (None: unknown/not run) and composed configs."""
     suite = cfg.suite
     columns = _present(suite.columns)
     only = list(suite.get("only") or columns)
@@ -93,10 +118,10 @@ def run_columns(cfg: DictConfig) -> tuple[dict[str, dict[str, float]], dict[str,
     if unknown:
         raise ValueError(f"suite.only: no column(s) {unknown} in experiment {suite.name}; it has {list(columns)}")
     results, walls = {}, {}
-    configs = column_configs(cfg, list(HydraConfig.get().overrides.task))
+    configs = column_configs(cfg, list(HydraConfig.get().overrides.task), seed)
     for name, (column_dir, column_cfg) in configs.items():
         finished = column_dir / "metrics.json"
-        if name not in only or (suite.get("resume") and finished.is_file()):
+        if name not in only or name in done or (suite.get("resume") and finished.is_file()):
             # run earlier or elsewhere (another process or machine, same output folder): read it back
             if finished.is_file():
                 print(f"\n=== {suite.name}: column '{name}' already finished, reading {finished} ===")
@@ -163,17 +188,17 @@ def table2_markdown(name: str, body: dict, record: dict, extra: dict[str, float 
         "| reward source | subtask 0 (ours) | subtask 1 (ours) | subtask 0 (paper) | subtask 1 (paper) | PPO steps per policy |",
         "|---|---|---|---|---|---|",
     ]
-    for source, row in ((s, r) for s, r in body.items() if s != "whole_task"):
+    for source, row in ((s, body[s]) for s in _cells(body) if s != "whole_task"):
         p0, p1 = (f"{v:.4f}" for v in paper.TABLE2[source]) if source in paper.TABLE2 else ("–", "–")
-        lines.append(f"| {source} | {_fmt(row.get('subtask_0'))} | {_fmt(row.get('subtask_1'))} | {p0} | {p1} | "
+        lines.append(f"| {source} | {_cell(row, 'subtask_0')} | {_cell(row, 'subtask_1')} | {p0} | {p1} | "
                      f"{row.get('steps', '–')} |")
-    lines += ["", f"Whole two-step task, chained subtask policies: **{_fmt(body.get('whole_task'))}** (not in the paper)."]
+    lines += ["", f"Whole two-step task, chained subtask policies: **{_cell(body, 'whole_task')}** (not in the paper)."]
     walls = record.get("column_wall_s") or {}
     if walls:
         lines += ["", "Wall time per column: " + ", ".join(
             f"{name} {'–' if wall is None else f'{wall:.0f} s'}" for name, wall in walls.items()) + "."]
     if extra:
-        lines += [""] + [f"- {key}: {_fmt(value)}" for key, value in extra.items()]
+        lines += [""] + [f"- {key}: {_cell(extra, key)}" for key in _cells(extra)]
     return "\n".join(lines) + "\n"
 
 
@@ -192,6 +217,17 @@ def _fmt(value) -> str:
     return "–" if value is None else f"{value:.4f}"
 
 
+def _cell(values: dict, key: str) -> str:
+    """A value, as mean ± std over the seeds where ``suite.seeds`` gave several."""
+    spread = values.get(f"{key}_seed_std")
+    return _fmt(values.get(key)) + ("" if spread is None else f" ± {spread:.4f}")
+
+
+def _cells(values: dict) -> list[str]:
+    """The keys of ``values`` that are cells, not the seeds' spread or list beside one."""
+    return [k for k in values if not k.endswith(("_seed_std", "_per_seed"))]
+
+
 def table1_markdown(name: str, panel: str, rows: dict, record: dict) -> str:
     lines = [
         *_heading(name, record),
@@ -201,8 +237,8 @@ def table1_markdown(name: str, panel: str, rows: dict, record: dict) -> str:
     for row, ours in rows.items():
         p_cls, p_meta = paper.TABLE1[panel][row]
         lines.append(
-            f"| {row} | {_fmt(ours['classifier'])} | {p_cls:.4f} | {_fmt(ours['meta_learning'])} | "
-            f"{_fmt(ours['meta_learning_std'])} | {p_meta:.4f} | {_fmt(ours['smoothed'])} |"
+            f"| {row} | {_cell(ours, 'classifier')} | {p_cls:.4f} | {_cell(ours, 'meta_learning')} | "
+            f"{_fmt(ours['meta_learning_std'])} | {p_meta:.4f} | {_cell(ours, 'smoothed')} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -217,31 +253,69 @@ def update_results_doc(doc: Path, name: str, markdown: str) -> None:
     runs.atomic_write_text(doc, text)
 
 
+def _tabulate(cfg: DictConfig, results: dict, configs: dict[str, DictConfig]) -> tuple[dict, dict]:
+    """One seed's record body (Table I rows or Table II cells) and the metrics printed under it."""
+    suite = cfg.suite
+    if suite.kind == "table1":
+        return table1_rows(suite.panel, results), {}
+    if suite.kind == "table2":
+        # a column read back reports the budget it was run with (its saved config), not today's
+        steps = {name: ppo_steps(_saved_config(Path(column_cfg.paths.output_dir)) or column_cfg)
+                 for name, column_cfg in configs.items()}
+        extra = {f"{column}: {key}": results.get(column, {}).get(key)
+                 for column, keys in _present(suite.get("report")).items() for key in keys}
+        return table2_body(suite, results, steps), extra
+    raise ValueError(f"suite.kind: unknown kind '{suite.kind}' (expected: table1 or table2)")
+
+
+def mean_over_seeds(records: list):
+    """The seeds' records merged: a value equal in all is kept (PPO steps, names); other numbers
+    become their mean over the seeds that have one, with ``<key>_seed_std`` and ``<key>_per_seed``
+    beside them (the std where two or more seeds have one; not for keys that are already a spread,
+    ``*_std``, which are only averaged)."""
+    if all(isinstance(r, dict) for r in records):
+        merged = {}
+        for key in records[0]:
+            values = [r.get(key) for r in records]
+            merged[key] = mean_over_seeds(values)
+            numbers = [v for v in values if isinstance(v, (int, float)) and not isinstance(v, bool)]
+            if numbers and len(set(values)) > 1 and not key.endswith("_std"):
+                merged[f"{key}_per_seed"] = values
+                if len(numbers) > 1:
+                    merged[f"{key}_seed_std"] = float(np.std(numbers))
+        return merged
+    if len(set(map(repr, records))) == 1:
+        return records[0]
+    numbers = [v for v in records if isinstance(v, (int, float)) and not isinstance(v, bool)]
+    return float(np.mean(numbers)) if numbers else None
+
+
 def run_suite(cfg: DictConfig) -> dict:
     suite = cfg.suite
     started = time.time()
-    results, walls, configs = run_columns(cfg)
+    seeds = [int(s) for s in suite.get("seeds") or []]
+    shared = shared_columns(suite)
+    bodies, extras, walls = [], [], {}
+    for i, seed in enumerate(seeds or [None]):
+        results, seed_walls, configs = run_columns(cfg, seed, done=shared if i else ())
+        body, extra = _tabulate(cfg, results, configs)
+        bodies.append(body)
+        extras.append(extra)
+        walls.update({name if seed is None or name in shared else f"seed_{seed}/{name}": wall
+                      for name, wall in seed_walls.items() if not (i and name in shared)})
     record = {
         "command": _command_line(),
-        "seeds": [int(cfg.seed)],
+        "seeds": seeds or [int(cfg.seed)],
         # the columns' own times (read back for resumed ones), so a resumed run reports the whole cost
         "wall_s": sum(w for w in walls.values() if w is not None) if walls else time.time() - started,
         "column_wall_s": walls,
         "machine": suite.get("machine", "2-core CPU"),
     }
+    body, extra = mean_over_seeds(bodies), mean_over_seeds(extras)
     if suite.kind == "table1":
-        body = table1_rows(suite.panel, results)
         markdown = table1_markdown(suite.name, suite.panel, body, record)
-    elif suite.kind == "table2":
-        # a column read back reports the budget it was run with (its saved config), not today's
-        steps = {name: ppo_steps(_saved_config(Path(cfg.paths.output_dir) / name) or column_cfg)
-                 for name, column_cfg in configs.items()}
-        body = table2_body(suite, results, steps)
-        extra = {f"{column}: {key}": results.get(column, {}).get(key) for column, keys in _present(suite.get("report")).items()
-                 for key in keys}
-        markdown = table2_markdown(suite.name, body, record, extra)
     else:
-        raise ValueError(f"suite.kind: unknown kind '{suite.kind}' (expected: table1 or table2)")
+        markdown = table2_markdown(suite.name, body, record, extra)
     payload = {**body, **record}
     results_dir = Path(suite.get("results_dir") or Path(cfg.paths.root_dir) / "results")
     runs.atomic_write_text(results_dir / f"{suite.name}.json", json.dumps(payload, indent=2) + "\n")

@@ -11,7 +11,7 @@ from hydra import compose, initialize_config_dir
 
 from cli import ROOT, TINY_REACHER, run_script
 from lfo import paper
-from lfo.suites import column_configs, ppo_steps, table2_body, table2_markdown
+from lfo.suites import column_configs, mean_over_seeds, ppo_steps, table2_body, table2_markdown
 
 
 
@@ -156,6 +156,62 @@ def test_resume_continues_a_column_stopped_mid_training_from_its_last_checkpoint
         trained = [int(row["step"]) for row in csv.DictReader(f) if row["train/loss"]]
     assert trained[:2] == [0, 1] and len(trained) == 4 and min(trained[2:]) >= 2, trained
     assert (column / "metrics.json").is_file()
+
+
+def test_seeds_run_each_column_per_seed_except_the_shared_localizer(tmp_path):
+    cfg, columns = _columns(["experiment=table2_localized"], tmp_path)
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        seeded = column_configs(cfg, ["experiment=table2_localized", "seed=0"], seed=3)
+    assert seeded["localizer"][0] == tmp_path / "localizer" and seeded["localizer"][1].seed == 0
+    clips_dir, clips = seeded["localizer_clips"]
+    assert clips_dir == tmp_path / "seed_3" / "localizer_clips" and clips.seed == 3
+    assert clips.paths.output_dir == str(clips_dir)
+    assert clips.data.localizer_ckpt == str(tmp_path / "localizer/checkpoints/last.ckpt")  # the shared one
+    assert seeded["gt_segmentation_bc"][1].callbacks.ppo_evaluation.ppo.seed == 3
+    assert columns["localizer_clips"][0] == tmp_path / "localizer_clips"  # no seeds: as before
+    with pytest.raises(ValueError, match="shared_columns"):
+        _columns(["experiment=table2", "suite.shared_columns=[nope]"], tmp_path)
+
+
+def test_mean_over_seeds_keeps_equal_values_and_spreads_the_rest():
+    bodies = [{"localizer": {"subtask_0": 0.2, "subtask_1": None, "steps": 300}, "whole_task": 0.1},
+              {"localizer": {"subtask_0": 0.6, "subtask_1": 0.5, "steps": 300}, "whole_task": 0.3}]
+    merged = mean_over_seeds(bodies)
+    cell = merged["localizer"]
+    assert cell["subtask_0"] == pytest.approx(0.4) and cell["subtask_0_seed_std"] == pytest.approx(0.2)
+    assert cell["subtask_0_per_seed"] == [0.2, 0.6]
+    assert cell["subtask_1"] == 0.5 and cell["subtask_1_per_seed"] == [None, 0.5]  # a missing seed is skipped
+    assert "subtask_1_seed_std" not in cell  # one seed has it: no spread to show
+    assert cell["steps"] == 300 and "steps_seed_std" not in cell
+    assert merged["whole_task"] == pytest.approx(0.2) and merged["whole_task_per_seed"] == [0.1, 0.3]
+    assert mean_over_seeds([{"x_std": 0.1}, {"x_std": 0.3}]) == {"x_std": pytest.approx(0.2)}
+    assert mean_over_seeds(bodies[:1]) == bodies[0]  # one seed: unchanged
+    record = {"command": "python train.py experiment=table2 suite.seeds=[0,1]", "seeds": [0, 1], "wall_s": 1.0,
+              "machine": "2-core CPU"}
+    markdown = table2_markdown("table2", merged, record, {})
+    assert "| localizer | 0.4000 ± 0.2000 | 0.5000 | 0.8533 | 0.6800 | 300 |" in markdown
+    assert "**0.2000 ± 0.1000**" in markdown and "whole_task_per_seed" not in markdown
+
+
+def test_seeds_read_back_give_the_mean_and_spread_in_json_and_markdown(tmp_path):
+    """`suite.seeds=[0,1]` with both seeds' columns finished: the record is their mean ± std."""
+    out = tmp_path / "demo"
+    for seed, value in ((0, 0.2), (1, 0.4)):
+        for column in ("classifier", "meta_learning"):
+            (out / f"seed_{seed}" / column).mkdir(parents=True)
+            metrics = {"test/miou_same_task": value, "test/miou_unseen_task": value / 2, "test/miou_same_task_std": 0.01}
+            (out / f"seed_{seed}" / column / "metrics.json").write_text(json.dumps(metrics))
+    proc = run_script("train.py", ["experiment=demo", "suite.resume=true", "suite.seeds=[0,1]", f"paths.output_dir={out}",
+                                   f"paths.data_dir={tmp_path}/no_data", "hydra.run.dir=" + str(tmp_path / "h")],
+                      tmp_path, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    record = json.loads((out / "demo.json").read_text())
+    assert record["seeds"] == [0, 1]
+    row = record["same_task"]
+    assert row["meta_learning"] == pytest.approx(0.3) and row["meta_learning_seed_std"] == pytest.approx(0.1)
+    assert row["meta_learning_per_seed"] == [0.2, 0.4] and row["meta_learning_std"] == 0.01
+    assert "| same_task | 0.3000 ± 0.1000 |" in proc.stdout
+    assert not (tmp_path / "no_data").exists()
 
 
 @pytest.mark.parametrize("experiment", ["demo", "table1_a", "table1_b", "table1_c"])

@@ -24,6 +24,8 @@ suite:
   resume: false
   # run only these columns (null: all); the others are read back when finished
   only: null
+  # several seeds, e.g. [0,1,2]: both columns once per seed (seed_<s>/), and the means ± std
+  seeds: null
   panel: a
   results_dir: ${paths.output_dir}
   columns:

@@ -19,6 +19,8 @@ suite:
   resume: false
   # run only these columns (null: all); the others are read back when finished
   only: null
+  # several seeds, e.g. [0,1,2]: both columns once per seed (seed_<s>/), and the means ± std
+  seeds: null
   panel: b
   results_doc: ${paths.root_dir}/docs/results.md
   columns:

@@ -17,6 +17,11 @@ suite:
   resume: false
   # run only these columns (null: all); the others are read back when finished
   only: null
+  # several seeds, e.g. [0,1,2,3]: every column but the shared ones once per seed (seed_<s>/), and
+  # the table of means ± std over the seeds (null: the run's seed)
+  seeds: null
+  # trained once (the command line's seed) and used by every seed: the localizer is Table I's
+  shared_columns: [localizer_classifier, localizer]
   # column -> overrides appended to its own (variants such as experiment=table2_beyond)
   extra_overrides: {}
   n_subtasks: 2
