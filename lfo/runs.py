@@ -16,6 +16,7 @@ from typing import Any
 import hydra
 import lightning as L
 import torch
+from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, OmegaConf
 
 MODULE_CLASS_KEY = "lfo_module_class"
@@ -70,6 +71,7 @@ def write_metrics(metrics: dict[str, Any], output_dir: str | Path) -> Path:
     return path
 
 
+@rank_zero_only  # other ranks log nothing (their experiment is a dummy)
 def keep_csv_history(loggers) -> None:
     """A resumed run (``ckpt_path=``) keeps the rows its CSV logs already hold.
 
@@ -82,10 +84,10 @@ def keep_csv_history(loggers) -> None:
         path = Path(logger.log_dir) / "metrics.csv"
         if not path.is_file():
             continue
-        history = path.read_text()
+        history = path.read_bytes()  # bytes: the csv module's line endings stay as they were
         writer = logger.experiment  # deletes the file
-        path.write_text(history)
-        header = next(csv.reader(io.StringIO(history)), [])
+        path.write_bytes(history)
+        header = next(csv.reader(io.StringIO(history.decode())), [])
         writer.metrics_keys = sorted(set(writer.metrics_keys) | set(header))
 
 

@@ -53,13 +53,14 @@ def _present(mapping) -> dict:
 
 
 def shared_columns(suite: DictConfig) -> list[str]:
-    """The columns that ``suite.seeds`` trains once for all seeds (must name existing columns)."""
-    columns = _present(suite.columns)
+    """The columns that ``suite.seeds`` trains once for all seeds. A name must be a column of the
+    experiment; one a variant dropped (set to null) is ignored."""
     shared = list(suite.get("shared_columns") or [])
-    unknown = sorted(set(shared) - set(columns))
+    unknown = sorted(set(shared) - set(suite.columns or {}))
     if unknown:
-        raise ValueError(f"suite.shared_columns: no column(s) {unknown} in experiment {suite.name}; it has {list(columns)}")
-    return shared
+        raise ValueError(f"suite.shared_columns: no column(s) {unknown} in experiment {suite.name}; "
+                         f"it has {list(_present(suite.columns))}")
+    return [name for name in shared if name in _present(suite.columns)]
 
 
 def column_configs(cfg: DictConfig, base_overrides: list[str], seed: int | None = None) -> dict[str, tuple[Path, DictConfig]]:
@@ -106,10 +107,10 @@ def _saved_config(column_dir: Path) -> DictConfig | None:
     return OmegaConf.load(path) if (column_dir / "metrics.json").is_file() and path.is_file() else None
 
 
-def run_columns(cfg: DictConfig, seed: int | None = None, done: Collection[str] = ()
+def run_columns(cfg: DictConfig, seed: int | None = None, read_back: Collection[str] = ()
                 ) -> tuple[dict[str, dict[str, float]], dict[str, float | None], dict[str, DictConfig]]:
     """Train the columns in order (for one of ``suite.seeds``, or the run's seed when None);
-    ``done``: columns an earlier seed already ran (the shared ones), read back. Returns their
+    ``read_back``: columns an earlier seed already ran (the shared ones). Returns their
     metrics, wall times (None: unknown/not run) and composed configs."""
     suite = cfg.suite
     columns = _present(suite.columns)
@@ -121,7 +122,7 @@ def run_columns(cfg: DictConfig, seed: int | None = None, done: Collection[str] 
     configs = column_configs(cfg, list(HydraConfig.get().overrides.task), seed)
     for name, (column_dir, column_cfg) in configs.items():
         finished = column_dir / "metrics.json"
-        if name not in only or name in done or (suite.get("resume") and finished.is_file()):
+        if name not in only or name in read_back or (suite.get("resume") and finished.is_file()):
             # run earlier or elsewhere (another process or machine, same output folder): read it back
             if finished.is_file():
                 print(f"\n=== {suite.name}: column '{name}' already finished, reading {finished} ===")
@@ -131,10 +132,10 @@ def run_columns(cfg: DictConfig, seed: int | None = None, done: Collection[str] 
             continue
         print(f"\n=== {suite.name}: column '{name}' -> {column_dir} ===")
         record = {}
-        interrupted = column_dir / "checkpoints" / "last.ckpt"
-        if suite.get("resume") and interrupted.is_file() and column_cfg.get("ckpt_path") is None:
-            print(f"=== {suite.name}: column '{name}' was stopped mid-training, resuming from {interrupted} ===")
-            column_cfg.ckpt_path = record["resumed_from"] = str(interrupted)
+        last_ckpt = column_dir / "checkpoints" / "last.ckpt"
+        if suite.get("resume") and last_ckpt.is_file() and column_cfg.get("ckpt_path") is None:
+            print(f"=== {suite.name}: column '{name}' was stopped mid-training, resuming from {last_ckpt} ===")
+            column_cfg.ckpt_path = record["resumed_from"] = str(last_ckpt)
         started = time.time()
         results[name] = train(column_cfg)
         walls[name] = time.time() - started
@@ -188,7 +189,7 @@ def table2_markdown(name: str, body: dict, record: dict, extra: dict[str, float 
         "| reward source | subtask 0 (ours) | subtask 1 (ours) | subtask 0 (paper) | subtask 1 (paper) | PPO steps per policy |",
         "|---|---|---|---|---|---|",
     ]
-    for source, row in ((s, body[s]) for s in _cells(body) if s != "whole_task"):
+    for source, row in ((s, body[s]) for s in _value_keys(body) if s != "whole_task"):
         p0, p1 = (f"{v:.4f}" for v in paper.TABLE2[source]) if source in paper.TABLE2 else ("–", "–")
         lines.append(f"| {source} | {_cell(row, 'subtask_0')} | {_cell(row, 'subtask_1')} | {p0} | {p1} | "
                      f"{row.get('steps', '–')} |")
@@ -198,7 +199,7 @@ def table2_markdown(name: str, body: dict, record: dict, extra: dict[str, float 
         lines += ["", "Wall time per column: " + ", ".join(
             f"{name} {'–' if wall is None else f'{wall:.0f} s'}" for name, wall in walls.items()) + "."]
     if extra:
-        lines += [""] + [f"- {key}: {_cell(extra, key)}" for key in _cells(extra)]
+        lines += [""] + [f"- {key}: {_cell(extra, key)}" for key in _value_keys(extra)]
     return "\n".join(lines) + "\n"
 
 
@@ -218,12 +219,15 @@ def _fmt(value) -> str:
 
 
 def _cell(values: dict, key: str) -> str:
-    """A value, as mean ± std over the seeds where ``suite.seeds`` gave several."""
-    spread = values.get(f"{key}_seed_std")
-    return _fmt(values.get(key)) + ("" if spread is None else f" ± {spread:.4f}")
+    """A value, as mean ± std over the seeds where ``suite.seeds`` gave several, and how many
+    seeds had it where some did not."""
+    spread, per_seed = values.get(f"{key}_seed_std"), values.get(f"{key}_per_seed") or []
+    text = _fmt(values.get(key)) + ("" if spread is None else f" ± {spread:.4f}")
+    missing = sum(v is None for v in per_seed)
+    return text + (f" (n={len(per_seed) - missing})" if missing and values.get(key) is not None else "")
 
 
-def _cells(values: dict) -> list[str]:
+def _value_keys(values: dict) -> list[str]:
     """The keys of ``values`` that are cells, not the seeds' spread or list beside one."""
     return [k for k in values if not k.endswith(("_seed_std", "_per_seed"))]
 
@@ -268,36 +272,47 @@ def _tabulate(cfg: DictConfig, results: dict, configs: dict[str, DictConfig]) ->
     raise ValueError(f"suite.kind: unknown kind '{suite.kind}' (expected: table1 or table2)")
 
 
+def _is_measured(values: list) -> bool:
+    """A measured number (float) in some seed, not a setting (an int such as the PPO steps, the
+    same in all seeds, or None everywhere)."""
+    present = [v for v in values if v is not None]
+    if not present or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in present):
+        return False
+    return any(isinstance(v, float) for v in present) or len(set(present)) > 1
+
+
 def mean_over_seeds(records: list):
-    """The seeds' records merged: a value equal in all is kept (PPO steps, names); other numbers
-    become their mean over the seeds that have one, with ``<key>_seed_std`` and ``<key>_per_seed``
-    beside them (the std where two or more seeds have one; not for keys that are already a spread,
-    ``*_std``, which are only averaged)."""
-    if all(isinstance(r, dict) for r in records):
-        merged = {}
-        for key in records[0]:
-            values = [r.get(key) for r in records]
+    """The seeds' records (dicts of the same shape) merged, key by key. A measured number becomes
+    its mean over the seeds that have it, with ``<key>_per_seed`` (None where a seed lacks it) and,
+    where two or more seeds have it, ``<key>_seed_std`` (sample std, ddof 1) beside it; keys that
+    are already a spread (``*_std``) are only averaged. Anything else is kept from the first seed."""
+    merged = {}
+    for key in dict.fromkeys(k for r in records for k in r):
+        values = [r.get(key) for r in records]
+        if all(isinstance(v, dict) for v in values):
             merged[key] = mean_over_seeds(values)
-            numbers = [v for v in values if isinstance(v, (int, float)) and not isinstance(v, bool)]
-            if numbers and len(set(values)) > 1 and not key.endswith("_std"):
+        elif len(records) > 1 and _is_measured(values):
+            numbers = [float(v) for v in values if v is not None]
+            merged[key] = float(np.mean(numbers))
+            if not key.endswith("_std"):
                 merged[f"{key}_per_seed"] = values
                 if len(numbers) > 1:
-                    merged[f"{key}_seed_std"] = float(np.std(numbers))
-        return merged
-    if len(set(map(repr, records))) == 1:
-        return records[0]
-    numbers = [v for v in records if isinstance(v, (int, float)) and not isinstance(v, bool)]
-    return float(np.mean(numbers)) if numbers else None
+                    merged[f"{key}_seed_std"] = float(np.std(numbers, ddof=1))
+        else:
+            merged[key] = values[0]
+    return merged
 
 
 def run_suite(cfg: DictConfig) -> dict:
     suite = cfg.suite
     started = time.time()
     seeds = [int(s) for s in suite.get("seeds") or []]
+    if len(set(seeds)) < len(seeds):
+        raise ValueError(f"suite.seeds: each seed once, got {seeds}")
     shared = shared_columns(suite)
     bodies, extras, walls = [], [], {}
     for i, seed in enumerate(seeds or [None]):
-        results, seed_walls, configs = run_columns(cfg, seed, done=shared if i else ())
+        results, seed_walls, configs = run_columns(cfg, seed, read_back=shared if i else ())
         body, extra = _tabulate(cfg, results, configs)
         bodies.append(body)
         extras.append(extra)
@@ -306,6 +321,8 @@ def run_suite(cfg: DictConfig) -> dict:
     record = {
         "command": _command_line(),
         "seeds": seeds or [int(cfg.seed)],
+        # the seed of the columns every seed shares (Table II's localizer)
+        **({"shared_seed": int(cfg.seed)} if seeds and shared else {}),
         # the columns' own times (read back for resumed ones), so a resumed run reports the whole cost
         "wall_s": sum(w for w in walls.values() if w is not None) if walls else time.time() - started,
         "column_wall_s": walls,

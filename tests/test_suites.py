@@ -144,7 +144,8 @@ def test_resume_continues_a_column_stopped_mid_training_from_its_last_checkpoint
     assert first.returncode == 0, first.stderr[-3000:]
     column = out / "classifier"
     (column / "metrics.json").unlink()  # as if stopped after the checkpoint at step 2
-    second = run_script("train.py", base + classifier_steps(4) + ["suite.resume=true"], tmp_path, timeout=600)
+    # tested this time: its new test/* keys make Lightning rewrite the restored file under a wider header
+    second = run_script("train.py", base + classifier_steps(4) + ["suite.resume=true", "test=true"], tmp_path, timeout=600)
     assert second.returncode == 0, second.stderr[-3000:]
     assert "resuming from" in second.stdout
     last = column / "checkpoints" / "last.ckpt"
@@ -156,6 +157,8 @@ def test_resume_continues_a_column_stopped_mid_training_from_its_last_checkpoint
         trained = [int(row["step"]) for row in csv.DictReader(f) if row["train/loss"]]
     assert trained[:2] == [0, 1] and len(trained) == 4 and min(trained[2:]) >= 2, trained
     assert (column / "metrics.json").is_file()
+    with open(column / "csv" / "metrics.csv", newline="") as f:
+        assert any(k.startswith("test/") for k in csv.DictReader(f).fieldnames)
 
 
 def test_seeds_run_each_column_per_seed_except_the_shared_localizer(tmp_path):
@@ -178,40 +181,51 @@ def test_mean_over_seeds_keeps_equal_values_and_spreads_the_rest():
               {"localizer": {"subtask_0": 0.6, "subtask_1": 0.5, "steps": 300}, "whole_task": 0.3}]
     merged = mean_over_seeds(bodies)
     cell = merged["localizer"]
-    assert cell["subtask_0"] == pytest.approx(0.4) and cell["subtask_0_seed_std"] == pytest.approx(0.2)
+    assert cell["subtask_0"] == pytest.approx(0.4) and cell["subtask_0_seed_std"] == pytest.approx(0.2 * 2**0.5)  # ddof 1
     assert cell["subtask_0_per_seed"] == [0.2, 0.6]
     assert cell["subtask_1"] == 0.5 and cell["subtask_1_per_seed"] == [None, 0.5]  # a missing seed is skipped
     assert "subtask_1_seed_std" not in cell  # one seed has it: no spread to show
     assert cell["steps"] == 300 and "steps_seed_std" not in cell
     assert merged["whole_task"] == pytest.approx(0.2) and merged["whole_task_per_seed"] == [0.1, 0.3]
     assert mean_over_seeds([{"x_std": 0.1}, {"x_std": 0.3}]) == {"x_std": pytest.approx(0.2)}
+    # a rate equal in every seed is still measured: it gets its spread (0) like the others
+    assert mean_over_seeds([{"rate": 0.0}, {"rate": 0.0}])["rate_seed_std"] == 0.0
     assert mean_over_seeds(bodies[:1]) == bodies[0]  # one seed: unchanged
     record = {"command": "python train.py experiment=table2 suite.seeds=[0,1]", "seeds": [0, 1], "wall_s": 1.0,
               "machine": "2-core CPU"}
     markdown = table2_markdown("table2", merged, record, {})
-    assert "| localizer | 0.4000 ± 0.2000 | 0.5000 | 0.8533 | 0.6800 | 300 |" in markdown
-    assert "**0.2000 ± 0.1000**" in markdown and "whole_task_per_seed" not in markdown
+    assert "| localizer | 0.4000 ± 0.2828 | 0.5000 (n=1) | 0.8533 | 0.6800 | 300 |" in markdown
+    assert "**0.2000 ± 0.1414**" in markdown and "whole_task_per_seed" not in markdown
 
 
 def test_seeds_read_back_give_the_mean_and_spread_in_json_and_markdown(tmp_path):
-    """`suite.seeds=[0,1]` with both seeds' columns finished: the record is their mean ± std."""
+    """`suite.seeds=[0,1]` with a shared classifier and both seeds' meta-learning columns finished:
+    the record is their mean ± std, and the shared column's time counts once."""
     out = tmp_path / "demo"
+
+    def finished(folder, value, wall_s):
+        folder.mkdir(parents=True)
+        metrics = {"test/miou_same_task": value, "test/miou_unseen_task": value / 2, "test/miou_same_task_std": 0.01}
+        (folder / "metrics.json").write_text(json.dumps(metrics))
+        (folder / "suite_column.json").write_text(json.dumps({"wall_s": wall_s}))
+
+    finished(out / "classifier", 0.25, 10.0)
     for seed, value in ((0, 0.2), (1, 0.4)):
-        for column in ("classifier", "meta_learning"):
-            (out / f"seed_{seed}" / column).mkdir(parents=True)
-            metrics = {"test/miou_same_task": value, "test/miou_unseen_task": value / 2, "test/miou_same_task_std": 0.01}
-            (out / f"seed_{seed}" / column / "metrics.json").write_text(json.dumps(metrics))
-    proc = run_script("train.py", ["experiment=demo", "suite.resume=true", "suite.seeds=[0,1]", f"paths.output_dir={out}",
-                                   f"paths.data_dir={tmp_path}/no_data", "hydra.run.dir=" + str(tmp_path / "h")],
-                      tmp_path, timeout=300)
+        finished(out / f"seed_{seed}" / "meta_learning", value, 1.0 + seed)
+    proc = run_script("train.py", ["experiment=demo", "suite.resume=true", "suite.seeds=[0,1]", "+suite.shared_columns=[classifier]",
+                                   f"paths.output_dir={out}", f"paths.data_dir={tmp_path}/no_data",
+                                   "hydra.run.dir=" + str(tmp_path / "h")], tmp_path, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     record = json.loads((out / "demo.json").read_text())
-    assert record["seeds"] == [0, 1]
+    assert record["seeds"] == [0, 1] and record["shared_seed"] == 0
     row = record["same_task"]
-    assert row["meta_learning"] == pytest.approx(0.3) and row["meta_learning_seed_std"] == pytest.approx(0.1)
+    assert row["meta_learning"] == pytest.approx(0.3) and row["meta_learning_seed_std"] == pytest.approx(0.1 * 2**0.5)
     assert row["meta_learning_per_seed"] == [0.2, 0.4] and row["meta_learning_std"] == 0.01
-    assert "| same_task | 0.3000 ± 0.1000 |" in proc.stdout
-    assert not (tmp_path / "no_data").exists()
+    assert row["classifier"] == 0.25 and row["classifier_seed_std"] == 0.0  # both seeds read the shared one
+    assert record["column_wall_s"] == {"classifier": 10.0, "seed_0/meta_learning": 1.0, "seed_1/meta_learning": 2.0}
+    assert record["wall_s"] == 13.0
+    assert "| same_task | 0.2500 ± 0.0000 | 0.4820 | 0.3000 ± 0.1414 |" in proc.stdout
+    assert not (out / "seed_0" / "classifier").exists() and not (tmp_path / "no_data").exists()
 
 
 @pytest.mark.parametrize("experiment", ["demo", "table1_a", "table1_b", "table1_c"])
