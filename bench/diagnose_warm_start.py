@@ -15,9 +15,9 @@ import argparse
 import json
 
 import numpy as np
-import torch
 
-from lfo.models.reward_module import TASK_INFO_KEY
+from lfo import runs
+from lfo.models.reward_module import RewardPairwiseModule
 from lfo.rl.ppo import SUBTASK_STARTS, PPOSettings, demo_subtask_pairs, subtask_env_factory, train_ppo
 
 
@@ -30,9 +30,8 @@ def main() -> None:
     parser.add_argument("--json", help="write the results here")
     args = parser.parse_args()
 
-    task = torch.load(args.ckpt, map_location="cpu", weights_only=False).get(TASK_INFO_KEY)
-    if not task:
-        raise SystemExit(f"{args.ckpt}: no '{TASK_INFO_KEY}' in the checkpoint; expected a model=reward_pairwise checkpoint")
+    # the reward module restores its task (demo states, actions, labels) from the checkpoint
+    task = runs.load_module(args.ckpt, expected=RewardPairwiseModule).task_info
     results = {}
     for subtask in range(len(task["subtask_colors"])):
         bc_pairs = demo_subtask_pairs(task, subtask)
