@@ -24,9 +24,9 @@ suite:
   panel: a
   results_doc: ${paths.root_dir}/docs/results.md
   columns:
-    # 6 000 steps: validation mIoU still rose there (0.415 at 1 500, 0.679 at 6 000), and MAML
-    # from a better classifier ends better (docs/results.md, Table I panel A, eighth session)
-    classifier: [model=classifier, trainer.max_steps=6000, trainer.val_check_interval=500]
+    # the original's 10 000 steps: validation mIoU rose all the way (0.415 at 1 500, 0.679 at 6 000,
+    # 0.725 at 10 000; docs/results.md, Table I panel A, eighth session)
+    classifier: [model=classifier, trainer.max_steps=10000, trainer.val_check_interval=500]
     meta_learning:
       - model=maml_cnn3d
       - "model.init_from={classifier}/checkpoints/last.ckpt"
