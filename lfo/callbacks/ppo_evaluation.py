@@ -35,7 +35,16 @@ import torch
 
 from lfo import runs
 from lfo.rl.chain import SubtaskPolicy, run_chained
-from lfo.rl.ppo import PPOSettings, demo_subtask_pairs, settings_dict, subtask_env_factory, subtask_target, train_ppo
+from lfo.rl.ppo import (
+    CHAINED_SEED_OFFSET,
+    ROLLOUT_SEED_OFFSET,
+    PPOSettings,
+    demo_subtask_pairs,
+    settings_dict,
+    subtask_env_factory,
+    subtask_target,
+    train_ppo,
+)
 from lfo.rl.rollouts import log_rollouts, record_chained, record_episodes, write_rollouts
 
 
@@ -159,7 +168,7 @@ class PPOEvaluation(L.Callback):
                     policy = SubtaskPolicy(run.model, run.obs_rms)
                     if self.rollout_videos:
                         rollouts = record_episodes(policy, make_env, self.rollout_videos,
-                                                   seed=self.settings.seed + 3_000_000)
+                                                   seed=self.settings.seed + ROLLOUT_SEED_OFFSET)
                         published = self._publish_rollouts(trainer, tag, name, root, rollouts)
                         results["subtasks"][name]["rollouts"] = published
                     if learned:
@@ -168,12 +177,12 @@ class PPOEvaluation(L.Callback):
                 metrics[f"{prefix}/true_return"] = sum(returns) / len(returns)
                 metrics[f"{prefix}/steps_per_s"] = sum(speeds) / len(speeds)
             if self.chain_trials:
-                chained = run_chained(policies, task, self.chain_trials, seed=self.settings.seed + 2_000_000,
+                chained = run_chained(policies, task, self.chain_trials, seed=self.settings.seed + CHAINED_SEED_OFFSET,
                                       max_steps_per_subtask=self.settings.max_episode_steps)
                 metrics["ppo/whole_task_success"] = chained["success_rate"]
                 results["whole_task"] = chained
                 if self.rollout_videos:  # the first of the measured trials, filmed
-                    rollout = record_chained(policies, task, seed=self.settings.seed + 2_000_000,
+                    rollout = record_chained(policies, task, seed=self.settings.seed + CHAINED_SEED_OFFSET,
                                              max_steps_per_subtask=self.settings.max_episode_steps)
                     chained["rollouts"] = self._publish_rollouts(trainer, tag, "whole_task", root, [rollout])
         finally:

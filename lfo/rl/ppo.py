@@ -46,6 +46,9 @@ from lfo.rl.wrappers import LearnedRewardVecEnv, RenderFrame
 
 VEC_ENVS = {"dummy": DummyVecEnv, "subproc": SubprocVecEnv}
 SUBTASK_STARTS = ("random", "previous_target")
+# the random streams of a run's measurements, offset from its PPO seed so that they never meet
+# the training episodes: evaluation episodes, chained whole-task trials, filmed rollouts
+EVALUATION_SEED_OFFSET, CHAINED_SEED_OFFSET, ROLLOUT_SEED_OFFSET = 1_000_000, 2_000_000, 3_000_000
 
 
 @dataclass
@@ -523,7 +526,7 @@ def _evaluate_and_save(run: PPORun, settings: PPOSettings, make_env, output_dir,
     then ``curve.csv`` and the policy in ``output_dir``."""
     if evaluate and settings.eval_episodes > 0:
         run.evaluation = evaluate_success(run.model, make_env, run.obs_rms, settings.eval_episodes,
-                                          seed=settings.seed + 1_000_000)
+                                          seed=settings.seed + EVALUATION_SEED_OFFSET)
     if output_dir is not None:
         write_curve(run.curve, Path(output_dir) / "curve.csv")
         save_policy(run, Path(output_dir))
