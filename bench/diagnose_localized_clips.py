@@ -78,7 +78,7 @@ def measure(videos, targets, localized, subtask_colors, trim: int, snap: int, mi
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--ckpt", required=True, help="a MetaLocalizer checkpoint for 2-step tasks")
+    parser.add_argument("--ckpt", required=True, help="a MetaLocalizer checkpoint for 2-step tasks, or a classifier checkpoint")
     parser.add_argument("--data-dir", default="data")
     parser.add_argument("--decodings", default="argmax,model,segments")
     parser.add_argument("--trims", default="0,16,24,32")

@@ -198,15 +198,20 @@ def check_within(segments: Segments, video: VideoFrames) -> None:
             )
 
 
-def load_localizer(ckpt_path: str | Path, device: torch.device):
-    """The meta-trained module of ``ckpt_path``, with its snippet length and frame size."""
+def load_localizer(ckpt_path: str | Path, device: torch.device, with_classifier: bool = False):
+    """The meta-trained module of ``ckpt_path`` (or, ``with_classifier``, a classifier baseline:
+    nearest demo snippet), with its snippet length and frame size."""
+    from lfo.models.classifier_module import ClassifierLocalizer
     from lfo.models.components.cnn3d import SNIPPET_SHAPE
     from lfo.models.meta_localizer_module import MetaLocalizer
 
+    kinds = (MetaLocalizer, ClassifierLocalizer) if with_classifier else MetaLocalizer
     try:
-        module = runs.load_module(ckpt_path, expected=MetaLocalizer)
+        module = runs.load_module(ckpt_path, expected=kinds)
     except (TypeError, ValueError) as error:
-        raise LocalizeError(f"ckpt_path: {error} (lfo.localize needs a meta-trained localizer: model=meta_localizer)") from None
+        wanted = "a localizer (model=maml_cnn3d, reptile_cnn3d or classifier)" if with_classifier else \
+            "a meta-trained localizer (model=maml_cnn3d or reptile_cnn3d)"
+        raise LocalizeError(f"ckpt_path: {error} (this needs {wanted})") from None
     net_name = module.hparams.net.get("name")
     if net_name != "cnn3d":
         raise LocalizeError(

@@ -440,6 +440,26 @@ def test_localizer_checkpoint_labels_every_target_snippet(tmp_path):
         localize_videos(ckpt, demo, [target], subtask_colors=[10, 11], decoding="beam")
 
 
+def test_classifier_checkpoint_localizes_by_the_nearest_demo_snippet(tmp_path):
+    """A classifier baseline serves as data.localizer_ckpt whatever its head's size: every target
+    snippet takes the label of its nearest demo snippet, so the demo's own snippets get their labels
+    back (the demo's adaptation set leaves out the snippets that straddle a step boundary)."""
+    from lfo.data.episodes import SnippetVideo
+    from lfo.data.reward_datamodule import localize_videos
+    from lfo.models.classifier_module import ClassifierLocalizer
+
+    torch.manual_seed(0)
+    ckpt = _save_module(ClassifierLocalizer({"name": "cnn3d", "n_way": 5}), tmp_path / "classifier.ckpt",
+                        "lfo.models.classifier_module.ClassifierLocalizer")
+    rng = np.random.default_rng(3)
+    demo, target = moving_square_video(rng), moving_square_video(rng, lengths=(40, 80))
+    own, other = localize_videos(ckpt, demo, [demo, target], subtask_colors=[10, 11])
+    support = SnippetVideo.from_frames(demo.frames, np.where(demo.labels == 10, 0, 1), task_id=0)
+    np.testing.assert_array_equal(own.labels[support.starts // 8], support.labels)
+    assert other.labels.shape == ((120 - 16) // 8 + 1,) and set(other.labels.tolist()) <= {0, 1}
+    assert own.confidence > other.confidence  # distance 0 to itself: the surest possible
+
+
 def test_wrong_localizer_checkpoints_are_clear_errors_before_training(tmp_path):
     from lfo.models.meta_localizer_module import MetaLocalizer
 
@@ -451,7 +471,7 @@ def test_wrong_localizer_checkpoints_are_clear_errors_before_training(tmp_path):
                           "lfo.models.reward_module.RewardPairwiseModule")
     with pytest.raises(ValueError, match="a localizer for 3-step tasks, but the task has 2 subtasks"):
         _datamodule(videos, clip_source="localizer", localizer_ckpt=str(three_steps)).setup()
-    with pytest.raises(ValueError, match="RewardPairwiseModule checkpoint, expected MetaLocalizer"):
+    with pytest.raises(ValueError, match="RewardPairwiseModule checkpoint, expected MetaLocalizer or ClassifierLocalizer"):
         _datamodule(videos, clip_source="localizer", localizer_ckpt=str(reward)).setup()
     with pytest.raises((ValueError, FileNotFoundError), match="missing.ckpt"):
         _datamodule(videos, clip_source="localizer", localizer_ckpt=str(tmp_path / "missing.ckpt")).setup()

@@ -17,7 +17,8 @@ demo_index: 0
 max_videos: null
 # gt | localizer | single_demo | unsegmented
 clip_source: gt
-# clip_source=localizer: a MetaLocalizer checkpoint trained for n_subtasks steps
+# clip_source=localizer: a MetaLocalizer checkpoint trained for n_subtasks steps, or a classifier
+# checkpoint (model=classifier: each target snippet takes the label of the nearest demo snippet)
 localizer_ckpt: null
 # how the localizer's snippet probabilities become labels: argmax (per snippet, the paper) | model
 # (the checkpoint's own temporal decoding) | viterbi | median | segments (beyond the paper: each

@@ -73,15 +73,17 @@ class _IndexRange(torch.utils.data.Dataset):
 
 
 def load_localizer(ckpt_path: str | Path, n_subtasks: int, device: torch.device):
-    """The MetaLocalizer of ``ckpt_path`` on ``device``; clear errors for a missing file, a checkpoint
-    of another kind, or one trained for another number of steps than the task has."""
+    """The localizer of ``ckpt_path`` on ``device``: a MetaLocalizer, or a ClassifierLocalizer
+    (nearest demo snippet, any number of steps). Clear errors for a missing file, a checkpoint of
+    another kind, or a meta-trained one for another number of steps than the task has."""
     from lfo.localize import load_localizer as load_video_localizer
+    from lfo.models.meta_localizer_module import MetaLocalizer
 
     try:
-        localizer, _, _ = load_video_localizer(ckpt_path, device)
+        localizer, _, _ = load_video_localizer(ckpt_path, device, with_classifier=True)
     except (FileNotFoundError, ValueError) as error:
         raise ValueError(f"data.localizer_ckpt: {error}") from error
-    if localizer.n_way != n_subtasks:
+    if isinstance(localizer, MetaLocalizer) and localizer.n_way != n_subtasks:
         raise ValueError(
             f"data.localizer_ckpt={ckpt_path}: a localizer for {localizer.n_way}-step tasks, but the task has "
             f"{n_subtasks} subtasks (data.n_subtasks); train one with model.net.n_way={n_subtasks}"
@@ -105,8 +107,8 @@ class Localization:
 
 def localize_videos(ckpt_path: str | Path, demo, targets: Sequence, subtask_colors: Sequence[int],
                     decoding: str = "argmax") -> list[Localization]:
-    """One-shot localization: adapt the checkpoint's localizer on the demo (labels = subtask index),
-    then label every 16-frame snippet (stride 8) of each target video with ``decoding``
+    """One-shot localization: adapt the checkpoint's localizer on the demo (labels = subtask index;
+    a classifier keeps the demo's snippet features), then label every 16-frame snippet (stride 8) of each target video with ``decoding``
     (:data:`LOCALIZER_DECODINGS`)."""
     if decoding not in LOCALIZER_DECODINGS:
         raise ValueError(f"data.localizer_decoding: expected one of {LOCALIZER_DECODINGS}, got {decoding!r}")
@@ -198,7 +200,7 @@ class RewardClipDataModule(L.LightningDataModule):
         if clip_source not in C.CLIP_SOURCES:
             raise ValueError(f"data.clip_source: expected one of {C.CLIP_SOURCES}, got {clip_source!r}")
         if clip_source == "localizer" and not localizer_ckpt:
-            raise ValueError("data.clip_source=localizer needs data.localizer_ckpt=<a MetaLocalizer checkpoint>")
+            raise ValueError("data.clip_source=localizer needs data.localizer_ckpt=<a MetaLocalizer or classifier checkpoint>")
         if isinstance(localizer_decoding, bool):  # the earlier switch: false = argmax, true = the model's decoding
             localizer_decoding = "model" if localizer_decoding else "argmax"
         if localizer_decoding not in LOCALIZER_DECODINGS:

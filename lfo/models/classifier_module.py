@@ -8,10 +8,13 @@ space (Euclidean), per episode of the batch contract in docs/architecture.md.
 Generic over the net (``build_net`` spec): the 3D CNN on reacher snippets, or the GRU on
 ActivityNet feature sequences (the "RNN classifier"), which reads one batch as one sequence.
 
-Localizer interface (docs/architecture.md): ``localize`` gives class probabilities
-``softmax(-distance to the nearest demo snippet of each class)``, whose argmax is the nearest
-snippet's label; ``label(probs, smoothed=True)`` decodes them over time (``lfo.decoding``), the
-"smoothed" metrics. The switch penalty is then in units of feature distance.
+Localizer interface (docs/architecture.md), as MetaLocalizer's: ``adapt(demo snippets, labels)``
+keeps the demo's features (:class:`NearestDemoSnippet`; nothing is trained), and
+``class_probabilities(adapted, target snippets)`` gives ``softmax(-distance to the nearest demo
+snippet of each class)``, whose argmax is the nearest snippet's label; ``localize`` does both.
+``label(probs, smoothed=True)`` decodes them over time (``lfo.decoding``), the "smoothed" metrics;
+the switch penalty is then in units of feature distance. So a classifier checkpoint serves
+wherever a localizer is asked for (``data.localizer_ckpt`` of reward learning).
 """
 
 from __future__ import annotations
@@ -46,6 +49,22 @@ def nearest_snippet_labels(
     per_class = distances.unsqueeze(1).masked_fill(~of_class.unsqueeze(0), float("inf"))  # (Nq, K, Ns)
     scores = -per_class.amin(dim=-1)
     return scores.argmax(dim=1), scores
+
+
+class NearestDemoSnippet(torch.nn.Module):
+    """The classifier "adapted" to one demo: ``forward(target snippets)`` gives the ``(Nq, n_way)``
+    scores of :func:`nearest_snippet_labels` against the demo's snippet features."""
+
+    def __init__(self, net: torch.nn.Module, support_features: torch.Tensor, support_labels: torch.Tensor, n_way: int):
+        super().__init__()
+        self.net = net
+        self.register_buffer("support_features", support_features)
+        self.register_buffer("support_labels", support_labels)
+        self.n_way = n_way
+
+    def forward(self, query_x: torch.Tensor) -> torch.Tensor:
+        _, scores = nearest_snippet_labels(self.support_features, self.support_labels, self.net.features(query_x), self.n_way)
+        return scores
 
 
 def to_primitive(value: Any) -> Any:
@@ -115,19 +134,27 @@ class ClassifierLocalizer(NetFromSpec, L.LightningModule):
     # localization by nearest demo snippet
 
     @torch.no_grad()
-    def localize(self, support_x, support_y, query_x, n_way: int | None = None) -> torch.Tensor:
-        """One unpadded episode -> the target's ``(Nq, K)`` class probabilities (K = ``n_way``,
-        default: the demo's largest label + 1)."""
+    def adapt(self, support_x: torch.Tensor, support_y: torch.Tensor, n_way: int | None = None) -> NearestDemoSnippet:
+        """The demo's snippet features, for nearest-snippet labelling of ``n_way`` classes (default:
+        the demo's largest label + 1). The demo is one batch, as in evaluation."""
         n_way = int(support_y.max()) + 1 if n_way is None else int(n_way)
-        _, scores = nearest_snippet_labels(self.net.features(support_x), support_y, self.net.features(query_x), n_way)
-        return scores.softmax(dim=1)
+        return NearestDemoSnippet(self.net, self.net.features(support_x), support_y, n_way)
 
-    def label(self, probs: torch.Tensor, smoothed: bool = False) -> torch.Tensor:
-        """``(Nq,)`` labels: argmax (the nearest demo snippet's label) or the temporal decoding."""
-        if not smoothed:
-            return probs.argmax(dim=1)
+    @torch.no_grad()
+    def class_probabilities(self, adapted: NearestDemoSnippet, query_x: torch.Tensor) -> torch.Tensor:
+        """``(Nq, K)`` softmax of minus the distance to the nearest demo snippet of each class."""
+        return adapted(query_x).softmax(dim=1)
+
+    def localize(self, support_x, support_y, query_x, n_way: int | None = None) -> torch.Tensor:
+        """One unpadded episode -> the target's ``(Nq, K)`` class probabilities."""
+        return self.class_probabilities(self.adapt(support_x, support_y, n_way), query_x)
+
+    def label(self, probs: torch.Tensor, smoothed: bool = False, method: str | None = None) -> torch.Tensor:
+        """``(Nq,)`` labels: argmax (the nearest demo snippet's label) or the temporal decoding
+        (``model.decoding``; ``method`` names another of ``lfo.decoding.DECODING_METHODS``)."""
+        method = method or (self.hparams.decoding if smoothed else "argmax")
         hp = self.hparams
-        return temporal.decode(probs, hp.decoding, switch_penalty=hp.switch_penalty, median_window=hp.median_window)
+        return temporal.decode(probs, method, switch_penalty=hp.switch_penalty, median_window=hp.median_window)
 
     def _video_features(self, x: torch.Tensor, video: int, dataloader_idx: int) -> torch.Tensor:
         """Features of one video's real items, computed once per evaluation epoch: they do not
