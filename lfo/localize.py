@@ -4,10 +4,12 @@
         demo=demo.mp4 boundaries=demo.json targets=[a.mp4,b.mp4] out_dir=localized
 
 The demo is one video of the task with its steps marked; every target is another video of the
-same task. The model adapts on the demo's snippets (MAML or Reptile, as it was meta-trained),
-then labels each target snippet with one of the demo's steps. Options (key=value, Hydra style):
+same task. The model adapts on the demo's snippets (MAML or Reptile, as it was meta-trained; a
+classifier keeps their features), then labels each target snippet with one of the demo's steps. Options (key=value, Hydra style):
 
-    ckpt_path           a MetaLocalizer checkpoint written by train.py (required)
+    ckpt_path           a localizer checkpoint written by train.py (required): meta-trained
+                        (model=maml_cnn3d, reptile_cnn3d) or the classifier baseline
+                        (model=classifier: each snippet takes the nearest demo snippet's label)
     demo                the demo video, any file opencv reads (mp4, avi) (required)
     boundaries          the demo's steps, JSON or CSV, in frames, end exclusive (required):
                         JSON  [{"start": 0, "end": 120, "label": "reach orange"}, ...]
@@ -198,20 +200,19 @@ def check_within(segments: Segments, video: VideoFrames) -> None:
             )
 
 
-def load_localizer(ckpt_path: str | Path, device: torch.device, with_classifier: bool = False):
-    """The meta-trained module of ``ckpt_path`` (or, ``with_classifier``, a classifier baseline:
-    nearest demo snippet), with its snippet length and frame size."""
+def load_localizer(ckpt_path: str | Path, device: torch.device):
+    """The localizer of ``ckpt_path`` (a meta-trained MetaLocalizer, or a ClassifierLocalizer that
+    labels by the nearest demo snippet), with its snippet length and frame size."""
     from lfo.models.classifier_module import ClassifierLocalizer
     from lfo.models.components.cnn3d import SNIPPET_SHAPE
     from lfo.models.meta_localizer_module import MetaLocalizer
 
-    kinds = (MetaLocalizer, ClassifierLocalizer) if with_classifier else MetaLocalizer
     try:
-        module = runs.load_module(ckpt_path, expected=kinds)
+        module = runs.load_module(ckpt_path, expected=(MetaLocalizer, ClassifierLocalizer))
     except (TypeError, ValueError) as error:
-        wanted = "a localizer (model=maml_cnn3d, reptile_cnn3d or classifier)" if with_classifier else \
-            "a meta-trained localizer (model=maml_cnn3d or reptile_cnn3d)"
-        raise LocalizeError(f"ckpt_path: {error} (this needs {wanted})") from None
+        raise LocalizeError(
+            f"ckpt_path: {error} (this needs a localizer: model=maml_cnn3d, reptile_cnn3d or classifier)"
+        ) from None
     net_name = module.hparams.net.get("name")
     if net_name != "cnn3d":
         raise LocalizeError(
@@ -299,13 +300,14 @@ class Demo:
     labels: np.ndarray  # its label id
 
 
-def prepare_demo(cfg: LocalizeConfig, n_way: int, length: int, size: tuple[int, int]) -> Demo:
-    """The demo video and its steps, checked against each other and the checkpoint; its labelled snippets."""
+def prepare_demo(cfg: LocalizeConfig, n_way: int | None, length: int, size: tuple[int, int]) -> Demo:
+    """The demo video and its steps, checked against each other and the checkpoint (``n_way``: the
+    most steps it can tell apart, None: any); its labelled snippets."""
     video = read_video(cfg.demo, size)
     steps = read_boundaries(cfg.boundaries)
     check_within(steps, video)
     names = steps.names
-    if len(names) > n_way:
+    if n_way is not None and len(names) > n_way:
         raise LocalizeError(
             f"{steps.path}: {len(names)} distinct labels {names}, but the checkpoint was meta-trained for "
             f"{n_way}-way episodes (at most {n_way} steps per demo)"
@@ -346,11 +348,15 @@ def localize(cfg: LocalizeConfig) -> dict:
             f"target_boundaries: expected one entry per target ({len(targets)}), got {len(target_boundaries)}"
         )
     device = _device(cfg.device)
+    from lfo.models.meta_localizer_module import MetaLocalizer
+
     module, length, size = load_localizer(cfg.ckpt_path, device)
-    demo = prepare_demo(cfg, module.n_way, length, size)
+    # a meta-trained head has n_way classes; nearest-snippet labelling takes the demo's steps, however many
+    n_way = module.n_way if isinstance(module, MetaLocalizer) else None
+    demo = prepare_demo(cfg, n_way, length, size)
     names = demo.names
     notes = _resize_notes(demo.video)
-    if len(names) < module.n_way:
+    if n_way is not None and len(names) < n_way:
         notes.append(f"the demo has {len(names)} steps, the checkpoint {module.n_way}-way episodes: "
                      f"only the demo's {len(names)} classes are predicted")
     # adapted once, then applied to every target
@@ -397,7 +403,7 @@ def localize(cfg: LocalizeConfig) -> dict:
 
     summary = {
         "ckpt_path": str(cfg.ckpt_path),
-        "algorithm": module.hparams.algorithm,
+        "algorithm": module.hparams.algorithm if n_way is not None else "nearest_demo_snippet",
         "demo": str(demo.video.path),
         "boundaries": str(demo.steps.path),
         "labels": names,

@@ -248,6 +248,32 @@ def test_a_demo_with_fewer_steps_than_the_checkpoint_predicts_only_its_own(works
     assert {r["label"] for r in rows} == {"reach A"} and [k for k in rows[0] if k.startswith("p_")] == ["p_reach A"]
 
 
+def test_a_classifier_checkpoint_localizes_any_number_of_steps(workspace, tmp_path):
+    """The classifier baseline labels by the nearest demo snippet: a demo with more steps than a
+    2-way meta-trained head allows is fine, and the demo's own video gets its steps back."""
+    from lfo.models.classifier_module import ClassifierLocalizer
+
+    torch.manual_seed(0)
+    module = ClassifierLocalizer({"name": "cnn3d", "n_way": 2})
+    ckpt = tmp_path / "classifier.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
+                "pytorch-lightning_version": L.__version__,
+                runs.MODULE_CLASS_KEY: "lfo.models.classifier_module.ClassifierLocalizer"}, ckpt)
+    three = tmp_path / "three.csv"
+    three.write_text("start,end,label\n0,40,a\n40,80,b\n80,120,c\n")
+    summary = loc.localize(_config(workspace, tmp_path, ckpt_path=str(ckpt), boundaries=str(three),
+                                   targets=[str(workspace["demo"])], target_boundaries=[str(three)]))
+    assert summary["algorithm"] == "nearest_demo_snippet" and summary["labels"] == ["a", "b", "c"]
+    (own,) = summary["targets"]
+    with open(tmp_path / "demo_snippets.csv") as f:
+        rows = list(csv.DictReader(f))
+    # windows wholly inside a step match their own copy in the demo (those across a boundary are not in it)
+    windows = [(int(r["start_frame"]), r["label"]) for r in rows]
+    inside = [(label, "abc"[start // 40]) for start, label in windows if start // 40 == (start + 15) // 40 and start + 16 <= 120]
+    assert len(inside) >= 9 and all(label == step for label, step in inside)
+    assert own["miou"] > 0.5
+
+
 class _NotALocalizer(L.LightningModule):
     def __init__(self):
         super().__init__()
@@ -258,7 +284,7 @@ def test_a_checkpoint_of_the_wrong_kind_is_a_clear_error(workspace, tmp_path):
     checkpoint = {"state_dict": _NotALocalizer().state_dict(), "hyper_parameters": {},
                   runs.MODULE_CLASS_KEY: f"{__name__}._NotALocalizer", "pytorch-lightning_version": L.__version__}
     torch.save(checkpoint, tmp_path / "other.ckpt")
-    with pytest.raises(loc.LocalizeError, match="a _NotALocalizer checkpoint, expected MetaLocalizer"):
+    with pytest.raises(loc.LocalizeError, match="a _NotALocalizer checkpoint, expected MetaLocalizer or ClassifierLocalizer"):
         loc.localize(_config(workspace, tmp_path, ckpt_path=str(tmp_path / "other.ckpt")))
     torch.save({"state_dict": {}}, tmp_path / "foreign.ckpt")
     with pytest.raises(loc.LocalizeError, match="no 'lfo_module_class' entry"):

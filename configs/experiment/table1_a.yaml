@@ -27,8 +27,15 @@ suite:
     # the original's 10 000 steps: validation mIoU rose all the way (0.415 at 1 500, 0.679 at 6 000,
     # 0.725 at 10 000; docs/results.md, Table I panel A, eighth session)
     classifier: [model=classifier, trainer.max_steps=10000, trainer.val_check_interval=500]
+    # beyond the original: only the head adapts (second order through its 5 inner steps at 0.05),
+    # on the 10 000-step classifier's features; validation mIoU 0.724 -> 0.81 within 100
+    # iterations, then level to 600 (docs/results.md, Table I panel A, ninth session)
     meta_learning:
       - model=maml_cnn3d
       - "model.init_from={classifier}/checkpoints/last.ckpt"
-      - trainer.max_steps=2000
-      - trainer.val_check_interval=250
+      - model.inner_params=head
+      - model.first_order=false
+      - model.inner_lr=0.05
+      - model.inner_steps=5
+      - trainer.max_steps=300
+      - trainer.val_check_interval=50

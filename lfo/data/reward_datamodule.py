@@ -80,7 +80,7 @@ def load_localizer(ckpt_path: str | Path, n_subtasks: int, device: torch.device)
     from lfo.models.meta_localizer_module import MetaLocalizer
 
     try:
-        localizer, _, _ = load_video_localizer(ckpt_path, device, with_classifier=True)
+        localizer, _, _ = load_video_localizer(ckpt_path, device)
     except (FileNotFoundError, ValueError) as error:
         raise ValueError(f"data.localizer_ckpt: {error}") from error
     if isinstance(localizer, MetaLocalizer) and localizer.n_way != n_subtasks:
