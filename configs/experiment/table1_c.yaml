@@ -26,8 +26,15 @@ suite:
   results_doc: ${paths.root_dir}/docs/results.md
   columns:
     classifier: [model=classifier, trainer.max_steps=2000, trainer.val_check_interval=500]
+    # as table1_a's: only the head adapts, second order (ninth session, from a 1 500-step
+    # classifier: 0.445 / 0.405 / 0.619 / 0.394 against first order's 0.402 / 0.378 / 0.488 /
+    # 0.364 at 300; docs/results.md)
     meta_learning:
       - model=maml_cnn3d
       - "model.init_from={classifier}/checkpoints/last.ckpt"
-      - trainer.max_steps=2000
-      - trainer.val_check_interval=250
+      - model.inner_params=head
+      - model.first_order=false
+      - model.inner_lr=0.05
+      - model.inner_steps=5
+      - trainer.max_steps=300
+      - trainer.val_check_interval=50
