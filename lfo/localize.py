@@ -5,7 +5,8 @@
 
 The demo is one video of the task with its steps marked; every target is another video of the
 same task. The model adapts on the demo's snippets (MAML or Reptile, as it was meta-trained; a
-classifier keeps their features), then labels each target snippet with one of the demo's steps. Options (key=value, Hydra style):
+classifier keeps their features), then labels each target snippet with one of the demo's steps.
+Options (key=value, Hydra style):
 
     ckpt_path           a localizer checkpoint written by train.py (required): meta-trained
                         (model=maml_cnn3d, reptile_cnn3d) or the classifier baseline
@@ -339,6 +340,8 @@ def label_target(module, adapted, frames: np.ndarray, n_labels: int, length: int
 
 def localize(cfg: LocalizeConfig) -> dict:
     """Run the command on a config; returns the summary (also written to ``out_dir/summary.json``)."""
+    from lfo.models.meta_localizer_module import MetaLocalizer
+
     targets = [Path(t) for t in cfg.targets]
     if not targets:
         raise LocalizeError("targets: expected a non-empty list of video files, e.g. targets=[a.mp4,b.mp4]")
@@ -348,8 +351,6 @@ def localize(cfg: LocalizeConfig) -> dict:
             f"target_boundaries: expected one entry per target ({len(targets)}), got {len(target_boundaries)}"
         )
     device = _device(cfg.device)
-    from lfo.models.meta_localizer_module import MetaLocalizer
-
     module, length, size = load_localizer(cfg.ckpt_path, device)
     # a meta-trained head has n_way classes; nearest-snippet labelling takes the demo's steps, however many
     n_way = module.n_way if isinstance(module, MetaLocalizer) else None

@@ -108,8 +108,8 @@ class Localization:
 def localize_videos(ckpt_path: str | Path, demo, targets: Sequence, subtask_colors: Sequence[int],
                     decoding: str = "argmax") -> list[Localization]:
     """One-shot localization: adapt the checkpoint's localizer on the demo (labels = subtask index;
-    a classifier keeps the demo's snippet features), then label every 16-frame snippet (stride 8) of each target video with ``decoding``
-    (:data:`LOCALIZER_DECODINGS`)."""
+    a classifier keeps the demo's snippet features), then label every 16-frame snippet (stride 8)
+    of each target video with ``decoding`` (:data:`LOCALIZER_DECODINGS`)."""
     if decoding not in LOCALIZER_DECODINGS:
         raise ValueError(f"data.localizer_decoding: expected one of {LOCALIZER_DECODINGS}, got {decoding!r}")
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
