@@ -2,8 +2,8 @@
 
 ``PPOEvaluation`` ends a run with 300 evaluation episodes per subtask policy and the chained
 whole task. This repeats that end from the policies a run saved (``policy.zip`` and
-``obs_rms.pkl`` in each ``ppo/<tag>/ppo_subtask_<k>/``), with the callback's seeds (the PPO seed
-plus ``EVALUATION_SEED_OFFSET`` for the episodes, ``CHAINED_SEED_OFFSET`` for the chained trials). The policies may come from
+``obs_rms.pkl`` in each ``ppo/<tag>/ppo_subtask_<k>/``) with the same functions and seeds
+(``lfo.rl.ppo.final_evaluation``, ``lfo.rl.chain.whole_task_trials``). The policies may come from
 different runs of the same task, e.g. subtask 0 from one run and subtask 1 from a run that
 trained only subtask 1. The task (the demo's states and labels) is read from a reward checkpoint.
 
@@ -20,15 +20,8 @@ import torch
 
 from lfo import runs
 from lfo.models.reward_module import RewardPairwiseModule
-from lfo.rl.chain import SubtaskPolicy, run_chained
-from lfo.rl.ppo import (
-    CHAINED_SEED_OFFSET,
-    EVALUATION_SEED_OFFSET,
-    SUBTASK_STARTS,
-    evaluate_success,
-    load_policy,
-    subtask_env_factory,
-)
+from lfo.rl.chain import SubtaskPolicy, whole_task_trials
+from lfo.rl.ppo import SUBTASK_STARTS, final_evaluation, load_policy, subtask_env_factory
 
 
 def main() -> None:
@@ -52,12 +45,12 @@ def main() -> None:
     for subtask, folder in enumerate(args.policies):
         model, obs_rms = load_policy(folder)
         make_env = subtask_env_factory(task, subtask, args.max_episode_steps, start=args.subtask_start)
-        results[f"subtask_{subtask}"] = evaluate_success(model, make_env, obs_rms, args.episodes, seed=args.seed + EVALUATION_SEED_OFFSET)
+        results[f"subtask_{subtask}"] = final_evaluation(model, make_env, obs_rms, args.episodes, args.seed)
         print(f"subtask {subtask}: success {results[f'subtask_{subtask}']['success_rate']:.3f}", flush=True)
         policies.append(SubtaskPolicy(model, obs_rms))
     if args.chain_trials:
-        results["whole_task"] = run_chained(policies, task, args.chain_trials, seed=args.seed + CHAINED_SEED_OFFSET,
-                                            max_steps_per_subtask=args.max_episode_steps)
+        results["whole_task"] = whole_task_trials(policies, task, args.chain_trials, args.seed,
+                                                  max_steps_per_subtask=args.max_episode_steps)
         print(f"whole task: success {results['whole_task']['success_rate']:.3f}", flush=True)
     if args.json:
         with open(args.json, "w") as f:

@@ -340,8 +340,6 @@ def label_target(module, adapted, frames: np.ndarray, n_labels: int, length: int
 
 def localize(cfg: LocalizeConfig) -> dict:
     """Run the command on a config; returns the summary (also written to ``out_dir/summary.json``)."""
-    from lfo.models.meta_localizer_module import MetaLocalizer
-
     targets = [Path(t) for t in cfg.targets]
     if not targets:
         raise LocalizeError("targets: expected a non-empty list of video files, e.g. targets=[a.mp4,b.mp4]")
@@ -352,13 +350,12 @@ def localize(cfg: LocalizeConfig) -> dict:
         )
     device = _device(cfg.device)
     module, length, size = load_localizer(cfg.ckpt_path, device)
-    # a meta-trained head has n_way classes; nearest-snippet labelling takes the demo's steps, however many
-    n_way = module.n_way if isinstance(module, MetaLocalizer) else None
+    n_way = module.max_demo_steps  # None: any number of steps (nearest demo snippet)
     demo = prepare_demo(cfg, n_way, length, size)
     names = demo.names
     notes = _resize_notes(demo.video)
     if n_way is not None and len(names) < n_way:
-        notes.append(f"the demo has {len(names)} steps, the checkpoint {module.n_way}-way episodes: "
+        notes.append(f"the demo has {len(names)} steps, the checkpoint {n_way}-way episodes: "
                      f"only the demo's {len(names)} classes are predicted")
     # adapted once, then applied to every target
     adapted = module.adapt(snippets_of(demo.video.frames, demo.starts, length, device),
@@ -404,7 +401,7 @@ def localize(cfg: LocalizeConfig) -> dict:
 
     summary = {
         "ckpt_path": str(cfg.ckpt_path),
-        "algorithm": module.hparams.algorithm if n_way is not None else "nearest_demo_snippet",
+        "algorithm": module.hparams.get("algorithm", "nearest_demo_snippet"),
         "demo": str(demo.video.path),
         "boundaries": str(demo.steps.path),
         "labels": names,

@@ -34,7 +34,7 @@ import lightning as L
 import torch
 
 from lfo import runs
-from lfo.rl.chain import SubtaskPolicy, run_chained
+from lfo.rl.chain import SubtaskPolicy, whole_task_trials
 from lfo.rl.ppo import (
     CHAINED_SEED_OFFSET,
     ROLLOUT_SEED_OFFSET,
@@ -177,8 +177,8 @@ class PPOEvaluation(L.Callback):
                 metrics[f"{prefix}/true_return"] = sum(returns) / len(returns)
                 metrics[f"{prefix}/steps_per_s"] = sum(speeds) / len(speeds)
             if self.chain_trials:
-                chained = run_chained(policies, task, self.chain_trials, seed=self.settings.seed + CHAINED_SEED_OFFSET,
-                                      max_steps_per_subtask=self.settings.max_episode_steps)
+                chained = whole_task_trials(policies, task, self.chain_trials, self.settings.seed,
+                                            max_steps_per_subtask=self.settings.max_episode_steps)
                 metrics["ppo/whole_task_success"] = chained["success_rate"]
                 results["whole_task"] = chained
                 if self.rollout_videos:  # the first of the measured trials, filmed

@@ -77,15 +77,15 @@ def load_localizer(ckpt_path: str | Path, n_subtasks: int, device: torch.device)
     (nearest demo snippet, any number of steps). Clear errors for a missing file, a checkpoint of
     another kind, or a meta-trained one for another number of steps than the task has."""
     from lfo.localize import load_localizer as load_video_localizer
-    from lfo.models.meta_localizer_module import MetaLocalizer
 
     try:
         localizer, _, _ = load_video_localizer(ckpt_path, device)
     except (FileNotFoundError, ValueError) as error:
         raise ValueError(f"data.localizer_ckpt: {error}") from error
-    if isinstance(localizer, MetaLocalizer) and localizer.n_way != n_subtasks:
+    steps = localizer.max_demo_steps
+    if steps is not None and steps != n_subtasks:
         raise ValueError(
-            f"data.localizer_ckpt={ckpt_path}: a localizer for {localizer.n_way}-step tasks, but the task has "
+            f"data.localizer_ckpt={ckpt_path}: a localizer for {steps}-step tasks, but the task has "
             f"{n_subtasks} subtasks (data.n_subtasks); train one with model.net.n_way={n_subtasks}"
         )
     return localizer

@@ -86,6 +86,8 @@ class ClassifierLocalizer(NetFromSpec, L.LightningModule):
 
     # the datamodule's count that sizes the head when model.net.n_way is null
     n_way_attribute = "n_train_classes"
+    # the localizer interface: nearest-snippet labelling takes a demo of any number of steps
+    max_demo_steps = None
 
     def __init__(
         self,

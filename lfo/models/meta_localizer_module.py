@@ -186,6 +186,11 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         return int(self.hparams.net["n_way"])
 
     @property
+    def max_demo_steps(self) -> int:
+        """The most steps a demo may have (the localizer interface): the head's ``n_way`` classes."""
+        return self.n_way
+
+    @property
     def none_threshold(self) -> float | None:
         """The "none of the above" threshold in use (None: off, or "auto" not chosen yet)."""
         if self.hparams.none_threshold == AUTO:

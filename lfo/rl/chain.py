@@ -17,7 +17,7 @@ import numpy as np
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 
 from lfo.envs.reacher import MultiReacherEnv
-from lfo.rl.ppo import make_task_env, normalize, subtask_target
+from lfo.rl.ppo import CHAINED_SEED_OFFSET, make_task_env, normalize, subtask_target
 
 
 @dataclass
@@ -30,6 +30,14 @@ class SubtaskPolicy:
     def act(self, obs: np.ndarray) -> np.ndarray:
         action, _ = self.model.predict(normalize(obs[None], self.obs_rms), deterministic=True)
         return action[0]
+
+
+def whole_task_trials(policies: Sequence[SubtaskPolicy], task: dict, n_trials: int, ppo_seed: int,
+                      max_steps_per_subtask: int = 150) -> dict:
+    """The chained whole-task measurement that ends a run of PPO seed ``ppo_seed``
+    (:class:`lfo.callbacks.PPOEvaluation`): :func:`run_chained` on the trials of
+    ``ppo_seed + CHAINED_SEED_OFFSET``; the same for policies loaded back."""
+    return run_chained(policies, task, n_trials, ppo_seed + CHAINED_SEED_OFFSET, max_steps_per_subtask)
 
 
 def run_chained(policies: Sequence[SubtaskPolicy], task: dict, n_trials: int, seed: int,

@@ -521,12 +521,18 @@ def _train_ppo(settings, make_env, reward, output_dir, bc_pairs, evaluate) -> PP
     return _evaluate_and_save(run, settings, make_env, output_dir, evaluate)
 
 
+def final_evaluation(policy, make_env: Callable[[], gym.Env], obs_rms: RunningMeanStd | None,
+                     n_episodes: int, ppo_seed: int) -> dict[str, float]:
+    """The evaluation that ends a PPO run of seed ``ppo_seed`` (:func:`evaluate_success` on the
+    episodes of ``ppo_seed + EVALUATION_SEED_OFFSET``); the same for a policy loaded back."""
+    return evaluate_success(policy, make_env, obs_rms, n_episodes, seed=ppo_seed + EVALUATION_SEED_OFFSET)
+
+
 def _evaluate_and_save(run: PPORun, settings: PPOSettings, make_env, output_dir, evaluate: bool) -> PPORun:
     """The end of a training: ``settings.eval_episodes`` evaluation episodes (when ``evaluate``),
     then ``curve.csv`` and the policy in ``output_dir``."""
     if evaluate and settings.eval_episodes > 0:
-        run.evaluation = evaluate_success(run.model, make_env, run.obs_rms, settings.eval_episodes,
-                                          seed=settings.seed + EVALUATION_SEED_OFFSET)
+        run.evaluation = final_evaluation(run.model, make_env, run.obs_rms, settings.eval_episodes, settings.seed)
     if output_dir is not None:
         write_curve(run.curve, Path(output_dir) / "curve.csv")
         save_policy(run, Path(output_dir))
