@@ -159,9 +159,12 @@ def table1_rows(panel: str, results: dict[str, dict[str, float]]) -> dict[str, d
 
 
 def ppo_steps(column_cfg: DictConfig | None) -> int | None:
-    """PPO steps per policy of a column (its PPOEvaluation callback's budget)."""
+    """PPO steps per policy of a column (its PPOEvaluation callback's budget): each of
+    ``ppo.restarts`` policies trains ``ppo.total_timesteps``, and all count against the budget."""
     callback = (column_cfg.get("callbacks") or {}).get("ppo_evaluation") if column_cfg is not None else None
-    return int(callback.ppo.total_timesteps) if callback is not None else None
+    if callback is None:
+        return None
+    return int(callback.ppo.total_timesteps) * int(callback.ppo.get("restarts") or 1)
 
 
 def table2_body(suite: DictConfig, results: dict[str, dict[str, float]], steps: dict[str, int | None]) -> dict:

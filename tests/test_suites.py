@@ -81,6 +81,28 @@ def test_table2_localized_drops_columns_and_sources_set_to_null(tmp_path):
     assert body["localizer"]["subtask_0"] == 0.5
 
 
+def test_table2_classifier_clips_localizes_with_the_classifier_and_counts_every_restart(tmp_path):
+    cfg, columns = _columns(["experiment=table2_classifier_clips"], tmp_path)
+    assert list(columns) == ["localizer_classifier", "localizer_clips", "gt_segmentation_bc"]
+    classifier = columns["localizer_classifier"][1]
+    assert classifier.model._target_.endswith("ClassifierLocalizer")
+    assert classifier.trainer.max_steps == 10000 and classifier.test is True
+    clips = columns["localizer_clips"][1]
+    assert clips.data.localizer_ckpt == str(tmp_path / "localizer_classifier/checkpoints/last.ckpt")
+    assert clips.data.localizer_boundary_trim == 24 and clips.model.ensemble == 3
+    for name in ("localizer_clips", "gt_segmentation_bc"):
+        ppo = columns[name][1].callbacks.ppo_evaluation
+        assert ppo.ppo.restarts == 2 and ppo.ppo.ent_coef == 0.01 and ppo.ppo.total_timesteps == 300_000
+        assert ppo.ppo.subtask_start == "previous_target" and ppo.chain_trials == 300
+        assert ppo_steps(columns[name][1]) == 600_000  # both restarts spend the budget
+    assert list(cfg.suite.seeds) == [0, 1, 2, 3]
+    # the seeds share the classifier, as they share table2_localized's MAML localizer
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        seeded = column_configs(cfg, ["experiment=table2_classifier_clips"], seed=2)
+    assert seeded["localizer_classifier"][0] == tmp_path / "localizer_classifier"
+    assert seeded["localizer_clips"][0] == tmp_path / "seed_2" / "localizer_clips"
+
+
 def test_table2_body_reads_each_source_from_its_column_and_prefix(tmp_path):
     cfg, _ = _columns(["experiment=table2", "suite.ppo_steps=500"], tmp_path)
     results = {

@@ -1,0 +1,50 @@
+# @package _global_
+# Our best recipe for the paper's method so far (beyond the paper), four seeds:
+#   python train.py experiment=table2_classifier_clips
+# On top of experiment=table2_localized: the clips are localized by the 10 000-step classifier
+# (nearest demo snippet; Table I's best localizer on the reward task's panel A before head-only
+# MAML) instead of 1 100 first-order MAML iterations, and each policy is the better of two PPO
+# restarts (by learned return) with an entropy bonus, 3e5 steps each. Ground-truth clips get the
+# same PPO. docs/results.md, Table II, eighth and ninth sessions, measured both columns this way
+# (the ninth session resumed one classifier to 10 000 steps; this runs it in one go).
+defaults:
+  - table2_localized
+  - _self_
+
+task_name: table2_classifier_clips
+
+suite:
+  name: table2_classifier_clips
+  seeds: [0, 1, 2, 3]
+  # per restart: 6e5 PPO steps per policy in all (the paper: 1e6)
+  ppo_steps: 300000
+  columns:
+    localizer: null
+    # table2's column, localized by the classifier
+    localizer_clips:
+      - model=reward_pairwise
+      - data=reward_clips
+      - data.clip_source=localizer
+      - "data.localizer_ckpt={localizer_classifier}/checkpoints/last.ckpt"
+      - "callbacks=[default,ppo_evaluation]"
+      - callbacks.ppo_evaluation.chain_trials=300
+      - trainer.max_steps=1500
+      - callbacks.ppo_evaluation.ppo.total_timesteps=${suite.ppo_steps}
+      - callbacks.ppo_evaluation.ppo.normalize_reward=${suite.ppo_normalize_reward}
+      - callbacks.ppo_evaluation.ppo.curve_every=${suite.ppo_curve_every}
+  report:
+    localizer: null
+    localizer_classifier: [test/miou_same_task, test/miou_unseen_task]
+  extra_overrides:
+    # Table I panel A's classifier column (experiment=table1_a), tested so that its mIoU is reported
+    localizer: null
+    localizer_classifier: [trainer.max_steps=10000, data.max_pairs_per_task=20, test=true]
+    localizer_clips: [model.order_head=difference, model.ensemble=3, data.off_demo_frames=4000,
+                      data.near_pair_fraction=0.5, data.localizer_boundary_trim=24,
+                      callbacks.ppo_evaluation.behavior_cloning=true, callbacks.ppo_evaluation.ppo.bc_epochs=200,
+                      callbacks.ppo_evaluation.ppo.subtask_start=previous_target,
+                      callbacks.ppo_evaluation.ppo.restarts=2, callbacks.ppo_evaluation.ppo.ent_coef=0.01]
+    gt_segmentation_bc: [model.order_head=difference, model.ensemble=3, data.off_demo_frames=4000,
+                         data.near_pair_fraction=0.5, callbacks.ppo_evaluation.chain_trials=300,
+                         callbacks.ppo_evaluation.ppo.subtask_start=previous_target,
+                         callbacks.ppo_evaluation.ppo.restarts=2, callbacks.ppo_evaluation.ppo.ent_coef=0.01]
