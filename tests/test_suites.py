@@ -164,8 +164,12 @@ def test_resume_continues_a_column_stopped_mid_training_from_its_last_checkpoint
 
     first = run_script("train.py", base + classifier_steps(2), tmp_path, timeout=600)
     assert first.returncode == 0, first.stderr[-3000:]
-    column = out / "classifier"
-    (column / "metrics.json").unlink()  # as if stopped after the checkpoint at step 2
+    (out / "classifier" / "metrics.json").unlink()  # as if stopped after the checkpoint at step 2
+    # continued in another folder, as when a column is assembled from another run's checkpoint
+    moved = tmp_path / "moved"
+    out.rename(moved)
+    column = moved / "classifier"
+    base = [o.replace(f"paths.output_dir={out}", f"paths.output_dir={moved}") for o in base]
     # tested this time: its new test/* keys make Lightning rewrite the restored file under a wider header
     second = run_script("train.py", base + classifier_steps(4) + ["suite.resume=true", "test=true"], tmp_path, timeout=600)
     assert second.returncode == 0, second.stderr[-3000:]
@@ -173,7 +177,8 @@ def test_resume_continues_a_column_stopped_mid_training_from_its_last_checkpoint
     last = column / "checkpoints" / "last.ckpt"
     assert f"Restoring states from the checkpoint path at {last}" in second.stdout + second.stderr
     assert json.loads((column / "suite_column.json").read_text())["resumed_from"] == str(last)
-    assert torch.load(last, weights_only=False)["global_step"] == 4
+    assert torch.load(last, weights_only=False)["global_step"] == 4  # overwritten, not beside it as last-v1.ckpt
+    assert not list((column / "checkpoints").glob("last-v*.ckpt"))
     # the first process's rows are kept; the second logged only its own two training steps
     with open(column / "csv" / "metrics.csv", newline="") as f:
         trained = [int(row["step"]) for row in csv.DictReader(f) if row["train/loss"]]

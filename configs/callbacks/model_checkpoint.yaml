@@ -9,3 +9,6 @@ model_checkpoint:
   mode: max
   save_last: true
   save_top_k: 1
+  # last.ckpt is always this run's latest weights, which later columns and fine-tuning read: a run
+  # resumed from a checkpoint saved in another folder would otherwise write last-v1.ckpt beside it
+  enable_version_counter: false
