@@ -235,3 +235,42 @@ def test_augmented_episodes_change_pixels_not_labels():
         changed += not torch.equal(a["query_x"], b["query_x"])
     assert changed >= 5
     assert torch.equal(augmented[2]["support_x"], augmented[2]["support_x"])  # deterministic
+
+
+def test_hue_rotation_turns_colours_about_the_grey_axis():
+    from lfo.data.episodes import hue_rotation
+
+    pixels = torch.tensor([[255, 0, 0], [229, 229, 229], [0, 72, 108]], dtype=torch.uint8).T  # (C=3, 3 pixels)
+    assert torch.equal(hue_rotation(pixels, 120.0, channel_dim=0)[:, 0], torch.tensor([0, 255, 0], dtype=torch.uint8))
+    assert torch.equal(hue_rotation(pixels, 240.0, channel_dim=0)[:, 0], torch.tensor([0, 0, 255], dtype=torch.uint8))
+    turned = hue_rotation(pixels, 77.0, channel_dim=0)
+    assert torch.equal(turned[:, 1], pixels[:, 1])  # grey stays
+    assert not torch.equal(turned[:, 2], pixels[:, 2])
+    assert torch.equal(hue_rotation(pixels, 0.0, channel_dim=0), pixels)
+    assert torch.equal(hue_rotation(pixels, 360.0, channel_dim=0), pixels)
+
+
+def test_hue_shifted_episodes_turn_demo_and_target_alike_and_keep_labels():
+    from lfo.data.episodes import EpisodeDataset, SnippetVideo
+
+    red = np.zeros((40, 8, 8, 3), dtype=np.uint8)
+    red[..., 0] = 255
+    videos = [SnippetVideo.from_frames(red, np.repeat([3, 5], 20), task_id=0) for _ in range(3)]
+    plain = EpisodeDataset(videos, episodes_per_epoch=8, seed=1, augment=True)
+    shifted = EpisodeDataset(videos, episodes_per_epoch=8, seed=1, augment=True, hue_shift=True)
+    colours = set()
+    for i in range(8):
+        a, b = plain[i], shifted[i]
+        assert torch.equal(a["support_y"], b["support_y"]) and torch.equal(a["query_y"], b["query_y"])
+        demo_colour, target_colour = b["support_x"][0, :, 0, 0, 0], b["query_x"][0, :, 0, 0, 0]
+        assert torch.equal(demo_colour, target_colour)  # one angle per episode
+        colours.add(tuple(demo_colour.tolist()))
+    assert len(colours) == 8  # a new angle each episode
+    assert torch.equal(shifted[2]["query_x"], shifted[2]["query_x"])  # deterministic
+
+
+def test_hue_augment_refuses_the_classifier_s_colour_labels():
+    from lfo.data.reacher_datamodule import ReacherDataModule
+
+    with pytest.raises(ValueError, match="data.hue_augment.*train_sampling=episodes"):
+        ReacherDataModule(data_dir="unused", preset="a", train_sampling="snippets", hue_augment=True)

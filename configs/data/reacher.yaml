@@ -34,6 +34,10 @@ dataset_overrides: {}
 # training only: random rotations/mirrors of the top-down view (labels unchanged), against
 # memorising target layouts (docs/diagnosis_localization.md)
 augment: false
+# meta-training only (beyond the paper): each episode's colours turned about the grey axis by one
+# random angle, demo and target alike, so that training sees target colours beyond its own. This
+# covers the unseen-task colours too: report it as what it is, not as generalisation
+hue_augment: false
 # "none of the above" test set (last test set, none_of_the_above): each held-out demo paired with a
 # video of another task that reaches one colour the demo shows but never reaches (its distractor);
 # those target snippets are labelled -1. null: on for preset b only. At most this many pairs per

@@ -84,6 +84,22 @@ def dihedral(x: torch.Tensor, k: int, dims: tuple[int, int] = (-2, -1)) -> torch
     return x.flip(dims[1]) if k >= 4 else x
 
 
+def hue_rotation(x: torch.Tensor, degrees: float, channel_dim: int = 1) -> torch.Tensor:
+    """Rotate every RGB colour of ``x`` (uint8 or float in [0, 255]) about the grey axis by
+    ``degrees``: hues turn, greys (the reacher's floor) and brightness stay. 120 degrees maps
+    red to green exactly. Used on whole episodes (demo and target alike), where labels are the
+    demo's steps, not colours."""
+    theta = math.radians(float(degrees))
+    k = torch.full((3,), 1.0 / math.sqrt(3.0), dtype=torch.float64)
+    cross = torch.tensor([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]], dtype=torch.float64)
+    # Rodrigues: the rotation by theta about the unit axis k
+    rotation = math.cos(theta) * torch.eye(3, dtype=torch.float64) + math.sin(theta) * cross \
+        + (1.0 - math.cos(theta)) * torch.outer(k, k)
+    moved = torch.movedim(x, channel_dim, -1).to(torch.float32) @ rotation.T.to(torch.float32)
+    moved = torch.movedim(moved, -1, channel_dim).clamp_(0.0, 255.0)
+    return moved.round_().to(torch.uint8) if x.dtype == torch.uint8 else moved.to(x.dtype)
+
+
 class LabelledSequence(Protocol):
     """What episodes are built from: a time-ordered sequence of items with a global label each."""
 
@@ -209,6 +225,7 @@ class EpisodeDataset(Dataset):
         seed: int = 0,
         task_classes: Mapping[int, Sequence[int]] | None = None,
         augment: bool = False,
+        hue_shift: bool = False,
     ):
         if episodes_per_epoch < 1:
             raise ValueError(f"episodes_per_epoch must be >= 1, got {episodes_per_epoch}")
@@ -222,6 +239,9 @@ class EpisodeDataset(Dataset):
         self.seed = int(seed)
         # image sequences only: a random symmetry of the image plane per video
         self.augment = bool(augment)
+        # RGB image sequences only: one random hue rotation per episode, the same for demo and
+        # target, so that the backbone sees target colours beyond the training ones
+        self.hue_shift = bool(hue_shift)
 
     def __len__(self) -> int:
         return self.episodes_per_epoch
@@ -235,6 +255,10 @@ class EpisodeDataset(Dataset):
         if self.augment:
             for side in ("support_x", "query_x"):
                 episode[side] = dihedral(episode[side], int(rng.integers(8)))
+        if self.hue_shift:
+            degrees = rng.uniform(0.0, 360.0)
+            for side in ("support_x", "query_x"):
+                episode[side] = hue_rotation(episode[side], degrees)
         return episode
 
 

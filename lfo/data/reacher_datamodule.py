@@ -182,6 +182,7 @@ class ReacherDataModule(L.LightningDataModule):
         num_workers: int = 0,
         dataset_overrides: dict | None = None,
         augment: bool = False,
+        hue_augment: bool = False,
         none_test: bool | None = None,
         none_max_pairs_per_task: int = 25,
     ):
@@ -227,6 +228,10 @@ class ReacherDataModule(L.LightningDataModule):
             raise ValueError(f"data.videos_per_task: expected null or an integer >= 2, got {hp.videos_per_task!r}")
         if hp.none_test is not None and not isinstance(hp.none_test, bool):
             raise ValueError(f"data.none_test: expected true, false or null (on for preset b), got {hp.none_test!r}")
+        if hp.hue_augment and hp.train_sampling != "episodes":
+            raise ValueError("data.hue_augment: turns the colours of whole episodes, which keeps the demo's step labels "
+                             f"but not a classifier's colour labels; it needs data.train_sampling=episodes, got "
+                             f"{hp.train_sampling!r}")
         if not 0.0 <= hp.heldout_fraction < 1.0:
             raise ValueError(f"data.heldout_fraction: expected a number in [0, 1), got {hp.heldout_fraction!r}")
 
@@ -389,7 +394,8 @@ class ReacherDataModule(L.LightningDataModule):
                 collate_fn=partial(collate_snippets, as_float=False),
             )
         dataset = EpisodeDataset(
-            self.train_videos, hp.episodes_per_epoch, hp.seed, self.train_task_classes, augment=hp.augment
+            self.train_videos, hp.episodes_per_epoch, hp.seed, self.train_task_classes, augment=hp.augment,
+            hue_shift=hp.hue_augment,
         )
         sampler = EpochSampler(len(dataset), start=self._episodes_done_this_epoch())
         return self._loader(dataset, batch_size=hp.meta_batch_size, sampler=sampler, collate_fn=partial(collate_episodes, as_float=False))
