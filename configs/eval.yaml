@@ -12,6 +12,9 @@ task_name: eval
 tags: []
 seed: 0
 ckpt_path: ???
+# test: the evaluation protocol (test sets); val: the validation episodes (val/* metrics), to choose
+# model_overrides such as the decoding or the inner steps without looking at the test sets
+split: test
 # settings of the checkpoint's module to change for this evaluation (its weights are kept), e.g.
 # +model_overrides.none_threshold=auto +model_overrides.switch_penalty=1.0; empty: as trained
 model_overrides: {}

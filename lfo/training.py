@@ -14,6 +14,7 @@ import lightning as L
 from omegaconf import DictConfig, OmegaConf
 
 from lfo import runs
+from lfo.errors import LfoInputError
 from lfo.callbacks.results_table import ResultsTable
 
 
@@ -66,6 +67,10 @@ def train(cfg: DictConfig) -> dict[str, float]:
 
 
 def evaluate(cfg: DictConfig) -> dict[str, float]:
+    split = cfg.get("split", "test")
+    if split not in ("test", "val"):
+        raise LfoInputError(f"split: expected 'test' (the evaluation protocol) or 'val' (the validation episodes, "
+                            f"for choosing settings such as model_overrides), got {split!r}")
     _start_run(cfg)
 
     datamodule: L.LightningDataModule = hydra.utils.instantiate(cfg.data)
@@ -75,7 +80,7 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
     results_table = ResultsTable(Path(cfg.paths.output_dir) / "results")
     trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=[results_table], logger=loggers or False)
     try:
-        trainer.test(model, datamodule=datamodule)
+        (trainer.test if split == "test" else trainer.validate)(model, datamodule=datamodule)
     finally:
         _finish_wandb(loggers)
     path = runs.write_metrics(dict(trainer.callback_metrics), cfg.paths.output_dir)

@@ -89,3 +89,17 @@ def test_eval_overrides_settings_of_the_checkpoint_module(trained_run):
     # "smoothed" with argmax decoding is the raw prediction
     for row in ("same_task", "unseen_task"):
         assert metrics[f"test/miou_smoothed_{row}"] == metrics[f"test/miou_{row}"]
+
+
+def test_eval_on_the_validation_split_touches_no_test_set(trained_run):
+    tmp, out = trained_run
+    eval_out = tmp / "eval_val"
+    args = [f"ckpt_path={out}/checkpoints/last.ckpt", "data.videos_per_task=3",
+            "+data.dataset_overrides.unseen_videos_per_task=3", f"paths.data_dir={tmp}/data"]
+    proc = run_script("eval.py", args + ["split=val", f"paths.output_dir={eval_out}"], tmp)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    metrics = json.loads((eval_out / "metrics.json").read_text())
+    assert 0.0 <= metrics["val/miou"] <= 1.0 and "val/miou_smoothed" in metrics
+    assert not any(key.startswith("test/") for key in metrics)
+    bad = run_script("eval.py", args + ["split=train", f"paths.output_dir={tmp / 'eval_bad'}"], tmp)
+    assert bad.returncode != 0 and "split: expected 'test'" in bad.stderr and "'train'" in bad.stderr
