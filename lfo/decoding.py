@@ -285,6 +285,24 @@ def best_switch_penalty(pairs, penalties, none_threshold: float | None = None) -
     return best["switch_penalty"], rows
 
 
+def best_decoding(pairs, methods, switch_penalty: float, median_window: int = 5,
+                  none_threshold: float | None = None) -> tuple[str, list[dict]]:
+    """The decoding of highest mean snippet mIoU over `pairs` ((probs, target) of validation
+    episodes; ties: the earlier in `methods`), and one row per method."""
+    pairs = list(pairs)
+    if not pairs:
+        raise ValueError("best_decoding needs at least one (probs, target) pair")
+    rows = []
+    for method in methods:
+        mious = [
+            snippet_miou(np.asarray(decode(_as_numpy(probs), method, switch_penalty, median_window, none_threshold)), target)
+            for probs, target in pairs
+        ]
+        rows.append({"decoding": method, "miou_smoothed": float(np.mean(mious))})
+    best = max(enumerate(rows), key=lambda item: (item[1]["miou_smoothed"], -item[0]))[1]
+    return best["decoding"], rows
+
+
 def hold_out_class(episode: dict, held_out: int) -> dict:
     """An episode whose demo never shows local class `held_out`: its demo snippets are removed and
     its target snippets labelled -1, so "none of the above" has something to find.

@@ -207,6 +207,24 @@ def test_the_switch_penalty_follows_the_validation_episodes_unless_set(tmp_path)
     assert "test/none_threshold" not in fixed  # none_threshold null: off
 
 
+def test_the_decoding_is_chosen_on_validation_when_auto(tmp_path):
+    grid = {"decoding": "auto", "decoding_grid": ["argmax", "median"]}
+    model, filtering_helps = _test(tmp_path, HandMadeEpisodes(FLIP, [], TEST_NONE), **grid)
+    assert model.chosen_decoding == "median" and model.decoding == "median"
+    assert filtering_helps["test/val_miou_smoothed_median"] == 1.0
+    assert filtering_helps["test/val_miou_smoothed_argmax"] == pytest.approx(0.45)
+    # the same test episodes (a flip, then a short real segment), decoded with the choice
+    assert filtering_helps["test/miou_smoothed_same_task"] == pytest.approx((1.0 + 0.45) / 2)
+    assert "test/viterbi_penalty" not in filtering_helps  # Viterbi is not in use
+    model, filtering_hurts = _test(tmp_path, HandMadeEpisodes(SHORT_SEGMENT, [], TEST_NONE), **grid)
+    assert model.chosen_decoding == "argmax"
+    assert filtering_hurts["test/miou_smoothed_same_task"] == filtering_hurts["test/miou_same_task"]
+    # with Viterbi among the candidates, its penalty is chosen first and it is scored with it
+    model, _ = _test(tmp_path, HandMadeEpisodes(FLIP, [], TEST_NONE), decoding="auto", decoding_grid=["viterbi", "median"])
+    assert model.chosen_switch_penalty == 4.0
+    assert [row["miou_smoothed"] for row in model.decoding_scores] == [1.0, 1.0] and model.chosen_decoding == "viterbi"
+
+
 def test_auto_threshold_without_validation_none_episodes_is_a_clear_error(tmp_path):
     with pytest.raises(ValueError, match="none_val_dataloader"):
         _test(tmp_path, HandMadeEpisodes(FLIP, [], TEST_NONE), none_threshold="auto")
@@ -220,6 +238,8 @@ def test_auto_threshold_without_validation_none_episodes_is_a_clear_error(tmp_pa
         ({"none_threshold_grid": [0.5, 1.5]}, "model.none_threshold_grid"),
         ({"none_threshold_grid": [0.5, 0.501]}, "model.none_threshold_grid"),
         ({"switch_penalty_grid": []}, "model.switch_penalty_grid"),
+        ({"decoding": "best"}, "model.decoding"),
+        ({"decoding_grid": ["viterbi", "mode"]}, "model.decoding_grid"),
     ],
 )
 def test_bad_choices_name_the_key(bad, match):

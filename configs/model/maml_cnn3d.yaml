@@ -31,8 +31,11 @@ none_threshold: null
 none_threshold_grid: [0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99]
 init_from: null
 # temporal decoding behind the *_smoothed metrics: viterbi | median | argmax | segments (each step
-# one contiguous run: what a reacher target video is; not for "none" stretches or repeated steps)
+# one contiguous run: what a reacher target video is; not for "none" stretches or repeated steps);
+# auto: the one of decoding_grid with the best smoothed mIoU on the validation episodes, chosen at
+# test start (test/val_miou_smoothed_<decoding> shows the scores; Viterbi until then)
 decoding: viterbi
+decoding_grid: [viterbi, median, segments]
 # Viterbi switch penalty (log units); auto: the grid value of best smoothed mIoU on the validation
 # episodes, chosen at test start (test/viterbi_penalty; 2.0 until then, e.g. for val/miou_smoothed)
 switch_penalty: auto

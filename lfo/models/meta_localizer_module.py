@@ -27,8 +27,9 @@ Target labels: argmax, or -1 where every class probability is below `none_thresh
 Chosen on validation, never on a test set (`on_test_start`, before the first test batch, with
 the weights being tested): `none_threshold="auto"` takes the threshold of best mIoU ("none" a class; ties: "none" F1) over
 `none_threshold_grid` on the datamodule's `none_val_dataloader()` episodes; `switch_penalty="auto"`
-takes the Viterbi penalty of best smoothed mIoU over `switch_penalty_grid` on `val_dataloader()`.
-Until then (during fit) "auto" means no none threshold and a penalty of 2.0. Test sets whose
+takes the Viterbi penalty of best smoothed mIoU over `switch_penalty_grid` on `val_dataloader()`;
+`decoding="auto"` then takes the decoding of best smoothed mIoU over `decoding_grid` on the same
+episodes. Until then (during fit) "auto" means no none threshold, a penalty of 2.0 and Viterbi. Test sets whose
 ground truth has -1 also get a threshold sweep over `none_threshold_grid` (`none_sweeps`).
 """
 
@@ -55,8 +56,9 @@ log = logging.getLogger(__name__)
 ALGORITHMS = ("maml", "reptile")
 INNER_PARAMS = ("all", "head")
 AUTO = "auto"
-# the Viterbi switch penalty while "auto" has not been chosen yet (validation during fit)
+# the Viterbi switch penalty and the decoding while "auto" has not been chosen yet (validation during fit)
 PROVISIONAL_SWITCH_PENALTY = 2.0
+PROVISIONAL_DECODING = "viterbi"
 
 
 @contextlib.contextmanager
@@ -98,7 +100,8 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         none_threshold_grid: the thresholds "auto" chooses from, and of every test sweep.
         init_from: a checkpoint whose weights start meta-training (head excluded).
         decoding, switch_penalty, median_window: the temporal decoding of the smoothed metrics;
-            switch_penalty "auto": chosen on validation from `switch_penalty_grid`.
+            switch_penalty "auto": chosen on validation from `switch_penalty_grid`; decoding
+            "auto": chosen on validation from `decoding_grid`.
     """
 
     # the datamodule's count that sizes the head when model.net.n_way is null
@@ -123,12 +126,14 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         median_window: int = 5,
         none_threshold_grid: tuple[float, ...] = (0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99),
         switch_penalty_grid: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0),
+        decoding_grid: tuple[str, ...] = ("viterbi", "median", "segments"),
     ):
         super().__init__()
         # Hydra hands over DictConfigs; hyper-parameters must stay plain (weights_only checkpoints)
         net = dict(to_primitive(net))
         none_threshold_grid = [float(t) for t in to_primitive(none_threshold_grid)]
         switch_penalty_grid = [float(p) for p in to_primitive(switch_penalty_grid)]
+        decoding_grid = [str(m) for m in to_primitive(decoding_grid)]
         if algorithm not in ALGORITHMS:
             raise ValueError(f"model.algorithm must be one of {ALGORITHMS}, got {algorithm!r}")
         if reptile_inner_optimizer not in REPTILE_INNER_OPTIMIZERS:
@@ -137,8 +142,10 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             )
         if inner_params not in INNER_PARAMS or (inner_params == "head" and algorithm != "maml"):
             raise ValueError(f"model.inner_params must be one of {INNER_PARAMS} ('head' with MAML only), got {inner_params!r}")
-        if decoding not in temporal.DECODING_METHODS:
-            raise ValueError(f"model.decoding must be one of {temporal.DECODING_METHODS}, got {decoding!r}")
+        if decoding not in (*temporal.DECODING_METHODS, AUTO):
+            raise ValueError(f"model.decoding must be one of {temporal.DECODING_METHODS} or 'auto', got {decoding!r}")
+        if not decoding_grid or not set(decoding_grid) <= set(temporal.DECODING_METHODS):
+            raise ValueError(f"model.decoding_grid must be a non-empty list of {temporal.DECODING_METHODS}, got {decoding_grid}")
         if inner_steps < 1 or (eval_inner_steps is not None and eval_inner_steps < 1):
             raise ValueError(f"model.inner_steps / eval_inner_steps must be >= 1, got {inner_steps} / {eval_inner_steps}")
         if none_threshold is not None and none_threshold != AUTO and not (
@@ -171,6 +178,8 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         self.chosen_none_threshold: float | None = None
         self.chosen_switch_penalty: float | None = None
         self.penalty_scores: list[dict] = []  # validation smoothed mIoU per switch penalty
+        self.chosen_decoding: str | None = None
+        self.decoding_scores: list[dict] = []  # validation smoothed mIoU per decoding
         # "none" sweeps over none_threshold_grid: "validation" (what auto chose from), test sets
         self.none_sweeps: dict[str, list[dict]] = {}
 
@@ -203,6 +212,13 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         if self.hparams.switch_penalty == AUTO:
             return PROVISIONAL_SWITCH_PENALTY if self.chosen_switch_penalty is None else self.chosen_switch_penalty
         return float(self.hparams.switch_penalty)
+
+    @property
+    def decoding(self) -> str:
+        """The temporal decoding of the smoothed metrics in use."""
+        if self.hparams.decoding == AUTO:
+            return PROVISIONAL_DECODING if self.chosen_decoding is None else self.chosen_decoding
+        return self.hparams.decoding
 
     # ------------------------------------------------------------------------------------------
     # episodes
@@ -276,7 +292,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
     def label(self, probs: torch.Tensor, smoothed: bool = False, method: str | None = None) -> torch.Tensor:
         """Target labels from probabilities: argmax (or the decoding; `method` names another of
         `lfo.decoding.DECODING_METHODS`), -1 below `none_threshold`."""
-        method = method or (self.hparams.decoding if smoothed else "argmax")
+        method = method or (self.decoding if smoothed else "argmax")
         return temporal.decode(
             probs,
             method,
@@ -392,7 +408,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         return pairs
 
     def on_test_start(self) -> None:
-        """Choose the "auto" none threshold and switch penalty on validation episodes."""
+        """Choose the "auto" none threshold, switch penalty and decoding on validation episodes."""
         datamodule = self.trainer.datamodule
         if self.hparams.none_threshold == AUTO:
             loader = getattr(datamodule, "none_val_dataloader", lambda: None)()
@@ -406,15 +422,26 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             rows = temporal.none_threshold_sweep(pairs, self.hparams.none_threshold_grid)
             self.none_sweeps["validation"] = rows
             self.chosen_none_threshold = float(self.trainer.strategy.broadcast(temporal.best_none_threshold(rows)))
-        if self.hparams.switch_penalty == AUTO and self.hparams.decoding == "viterbi":
-            pairs = self._validation_pairs(datamodule.val_dataloader()) if datamodule is not None else []
-            if pairs:
-                penalty, self.penalty_scores = temporal.best_switch_penalty(
-                    pairs, self.hparams.switch_penalty_grid, self.none_threshold
-                )
-                self.chosen_switch_penalty = float(self.trainer.strategy.broadcast(penalty))
-            else:
-                log.warning("switch_penalty=auto: no validation episodes; the smoothed metrics use %s", self.switch_penalty)
+        choose_decoding = self.hparams.decoding == AUTO
+        may_use_viterbi = self.hparams.decoding == "viterbi" or (choose_decoding and "viterbi" in self.hparams.decoding_grid)
+        choose_penalty = self.hparams.switch_penalty == AUTO and may_use_viterbi
+        if not (choose_penalty or choose_decoding):
+            return
+        pairs = self._validation_pairs(datamodule.val_dataloader()) if datamodule is not None else []
+        if not pairs:
+            log.warning("switch_penalty / decoding = auto: no validation episodes; the smoothed metrics use %s "
+                        "(penalty %s)", self.decoding, self.switch_penalty)
+            return
+        if choose_penalty:
+            penalty, self.penalty_scores = temporal.best_switch_penalty(pairs, self.hparams.switch_penalty_grid, self.none_threshold)
+            self.chosen_switch_penalty = float(self.trainer.strategy.broadcast(penalty))
+        if choose_decoding:
+            method, self.decoding_scores = temporal.best_decoding(
+                pairs, self.hparams.decoding_grid, self.switch_penalty, self.hparams.median_window, self.none_threshold
+            )
+            self.chosen_decoding = self.trainer.strategy.broadcast(method)
+            log.info("decoding=auto: %s on validation (smoothed mIoU %s)", self.chosen_decoding,
+                     ", ".join(f"{row['decoding']} {row['miou_smoothed']:.4f}" for row in self.decoding_scores))
 
     def on_test_epoch_start(self) -> None:
         self._test_aggregators, self._none_counts, self.test_predictions = {}, {}, {}
@@ -451,8 +478,11 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             self._log_none_sweep(name, suffix)
         if self.none_threshold is not None:
             self.log("test/none_threshold", float(self.none_threshold), sync_dist=False)
-        if self.hparams.decoding == "viterbi":
+        if self.decoding == "viterbi":
             self.log("test/viterbi_penalty", float(self.switch_penalty), sync_dist=False)
+        # what decoding=auto chose from: each candidate's validation score (the largest is in use)
+        for row in self.decoding_scores:
+            self.log(f"test/val_miou_smoothed_{row['decoding']}", row["miou_smoothed"], sync_dist=False)
 
     def _log_none_sweep(self, name: str, suffix: str) -> None:
         """Sets whose ground truth has -1: precision/recall/F1 of "none" at every grid threshold
