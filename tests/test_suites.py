@@ -264,3 +264,6 @@ def test_table1_experiments_compose_both_columns(experiment, tmp_path):
     assert meta.model._target_.endswith("MetaLocalizer")
     assert meta.model.init_from == str(tmp_path / "classifier/checkpoints/last.ckpt")
     assert classifier.data.preset == meta.data.preset == cfg.suite.panel
+    if experiment != "demo":  # the panels' recipe: head-only second order, decoding chosen on validation
+        assert meta.model.inner_params == "head" and meta.model.first_order is False
+        assert meta.model.decoding == "auto"
