@@ -201,9 +201,12 @@ def table2_markdown(name: str, body: dict, record: dict, extra: dict[str, float 
     if walls:
         lines += ["", "Wall time per column: " + ", ".join(
             f"{name} {'–' if wall is None else f'{wall:.0f} s'}" for name, wall in walls.items()) + "."]
-    if extra:
-        lines += [""] + [f"- {key}: {_cell(extra, key)}" for key in _value_keys(extra)]
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + _extra_lines(extra)) + "\n"
+
+
+def _extra_lines(extra: dict[str, float | None]) -> list[str]:
+    """The further metrics printed under a table, one per line."""
+    return [""] + [f"- {key}: {_cell(extra, key)}" for key in _value_keys(extra)] if extra else []
 
 
 def _heading(name: str, record: dict) -> list[str]:
@@ -235,7 +238,15 @@ def _value_keys(values: dict) -> list[str]:
     return [k for k in values if not k.endswith(("_seed_std", "_per_seed"))]
 
 
-def table1_markdown(name: str, panel: str, rows: dict, record: dict) -> str:
+def table1_extra(results: dict[str, dict[str, float]]) -> dict[str, float]:
+    """What the meta-learning column chose on validation for its smoothed column: the validation
+    score of each decoding ``decoding=auto`` chose from, and the Viterbi penalty where in use."""
+    meta = results.get("meta_learning", {})
+    return {f"meta_learning: {key}": value for key, value in meta.items()
+            if key.startswith("test/val_miou_smoothed_") or key == "test/viterbi_penalty"}
+
+
+def table1_markdown(name: str, panel: str, rows: dict, record: dict, extra: dict[str, float | None]) -> str:
     lines = [
         *_heading(name, record),
         "| row | classifier (ours) | classifier (paper) | meta-learning (ours) | std | meta-learning (paper) | smoothed (ours) |",
@@ -247,7 +258,7 @@ def table1_markdown(name: str, panel: str, rows: dict, record: dict) -> str:
             f"| {row} | {_cell(ours, 'classifier')} | {p_cls:.4f} | {_cell(ours, 'meta_learning')} | "
             f"{_fmt(ours['meta_learning_std'])} | {p_meta:.4f} | {_cell(ours, 'smoothed')} |"
         )
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + _extra_lines(extra)) + "\n"
 
 
 def update_results_doc(doc: Path, name: str, markdown: str) -> None:
@@ -264,7 +275,7 @@ def _tabulate(cfg: DictConfig, results: dict, configs: dict[str, DictConfig]) ->
     """One seed's record body (Table I rows or Table II cells) and the metrics printed under it."""
     suite = cfg.suite
     if suite.kind == "table1":
-        return table1_rows(suite.panel, results), {}
+        return table1_rows(suite.panel, results), table1_extra(results)
     if suite.kind == "table2":
         # a column read back reports the budget it was run with (its saved config), not today's
         steps = {name: ppo_steps(_saved_config(Path(column_cfg.paths.output_dir)) or column_cfg)
@@ -333,7 +344,7 @@ def run_suite(cfg: DictConfig) -> dict:
     }
     body, extra = mean_over_seeds(bodies), mean_over_seeds(extras)
     if suite.kind == "table1":
-        markdown = table1_markdown(suite.name, suite.panel, body, record)
+        markdown = table1_markdown(suite.name, suite.panel, body, record, extra)
     else:
         markdown = table2_markdown(suite.name, body, record, extra)
     payload = {**body, **record}

@@ -138,6 +138,8 @@ def test_resume_reads_finished_columns_instead_of_training(tmp_path):
         (out / column).mkdir(parents=True)
         metrics = {"test/miou_same_task": value, "test/miou_unseen_task": value / 2,
                    "test/miou_same_task_std": 0.01, "test/miou_smoothed_same_task": value + 0.1}
+        if column == "meta_learning":  # what decoding=auto chose from
+            metrics.update({"test/val_miou_smoothed_viterbi": 0.625, "test/val_miou_smoothed_segments": 0.75})
         (out / column / "metrics.json").write_text(json.dumps(metrics))
     proc = run_script("train.py", ["experiment=demo", "suite.resume=true", f"paths.output_dir={out}",
                                    f"paths.data_dir={tmp_path}/no_data", "hydra.run.dir=" + str(tmp_path / "h")],
@@ -148,6 +150,8 @@ def test_resume_reads_finished_columns_instead_of_training(tmp_path):
     assert record["same_task"] == {"classifier": 0.25, "meta_learning": 0.5, "meta_learning_std": 0.01,
                                    "smoothed": pytest.approx(0.6)}
     assert record["unseen_task"]["meta_learning"] == 0.25
+    assert "- meta_learning: test/val_miou_smoothed_segments: 0.7500" in proc.stdout  # under the table
+    assert "- meta_learning: test/val_miou_smoothed_viterbi: 0.6250" in proc.stdout
     assert not (tmp_path / "no_data").exists()  # nothing was generated or trained
 
 
