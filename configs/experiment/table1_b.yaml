@@ -24,7 +24,9 @@ suite:
   panel: b
   results_doc: ${paths.root_dir}/docs/results.md
   columns:
-    classifier: [model=classifier, trainer.max_steps=2000, trainer.val_check_interval=500]
+    # the original's 10 000 steps, as on panel A: at 16 videos per combination, validation mIoU 0.30
+    # at 1 500 steps, 0.41 at 10 000; test 0.31 / 0.30 -> 0.43 / 0.37 (docs/results.md, panel B, tenth session)
+    classifier: [model=classifier, trainer.max_steps=10000, trainer.val_check_interval=500]
     # as table1_a's: only the head adapts, second order (ninth session, from a 1 500-step
     # classifier: 0.417 / 0.385 against first order's 0.254 / 0.258 at 300; docs/results.md)
     meta_learning:

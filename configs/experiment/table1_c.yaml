@@ -25,7 +25,9 @@ suite:
   panel: c
   results_doc: ${paths.root_dir}/docs/results.md
   columns:
-    classifier: [model=classifier, trainer.max_steps=2000, trainer.val_check_interval=500]
+    # the original's 10 000 steps, as on panel A: validation mIoU 0.41 at 1 500 steps, 0.62 at 10 000;
+    # test 0.42 / 0.40 / 0.60 / 0.39 -> 0.63 / 0.61 / 0.56 / 0.57 (docs/results.md, panel C, tenth session)
+    classifier: [model=classifier, trainer.max_steps=10000, trainer.val_check_interval=500]
     # as table1_a's: only the head adapts, second order (ninth session, from a 1 500-step
     # classifier: 0.445 / 0.405 / 0.619 / 0.394 against first order's 0.402 / 0.378 / 0.488 /
     # 0.364 at 300; docs/results.md)
