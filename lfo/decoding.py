@@ -26,6 +26,7 @@ import itertools
 import numpy as np
 import torch
 
+from lfo.errors import LfoInputError
 from lfo.metrics import NONE_LABEL, snippet_accuracy, snippet_miou
 
 DECODING_METHODS = ("argmax", "viterbi", "median", "segments")
@@ -268,19 +269,21 @@ def best_none_threshold(rows: list[dict]) -> float:
     return best["threshold"]
 
 
+def _mean_decoded_miou(pairs: list, method: str, **decode_options) -> float:
+    """Mean snippet mIoU over `pairs` ((probs, target) of validation episodes) decoded with `method`."""
+    if not pairs:
+        raise ValueError("choosing a decoding setting needs at least one (probs, target) pair")
+    return float(np.mean([snippet_miou(np.asarray(decode(_as_numpy(probs), method, **decode_options)), target)
+                          for probs, target in pairs]))
+
+
 def best_switch_penalty(pairs, penalties, none_threshold: float | None = None) -> tuple[float, list[dict]]:
     """The Viterbi switch penalty of highest mean snippet mIoU over `pairs` ((probs, target) of
     validation episodes; ties: the lowest penalty), and one row per penalty."""
     pairs = list(pairs)
-    if not pairs:
-        raise ValueError("best_switch_penalty needs at least one (probs, target) pair")
-    rows = []
-    for penalty in penalties:
-        mious = [
-            snippet_miou(np.asarray(decode(_as_numpy(probs), "viterbi", float(penalty), none_threshold=none_threshold)), target)
-            for probs, target in pairs
-        ]
-        rows.append({"switch_penalty": float(penalty), "miou_smoothed": float(np.mean(mious))})
+    rows = [{"switch_penalty": float(penalty),
+             "miou_smoothed": _mean_decoded_miou(pairs, "viterbi", switch_penalty=float(penalty), none_threshold=none_threshold)}
+            for penalty in penalties]
     best = max(rows, key=lambda row: (row["miou_smoothed"], -row["switch_penalty"]))
     return best["switch_penalty"], rows
 
@@ -290,17 +293,26 @@ def best_decoding(pairs, methods, switch_penalty: float, median_window: int = 5,
     """The decoding of highest mean snippet mIoU over `pairs` ((probs, target) of validation
     episodes; ties: the earlier in `methods`), and one row per method."""
     pairs = list(pairs)
-    if not pairs:
-        raise ValueError("best_decoding needs at least one (probs, target) pair")
-    rows = []
-    for method in methods:
-        mious = [
-            snippet_miou(np.asarray(decode(_as_numpy(probs), method, switch_penalty, median_window, none_threshold)), target)
-            for probs, target in pairs
-        ]
-        rows.append({"decoding": method, "miou_smoothed": float(np.mean(mious))})
+    rows = [{"decoding": method,
+             "miou_smoothed": _mean_decoded_miou(pairs, method, switch_penalty=switch_penalty,
+                                                 median_window=median_window, none_threshold=none_threshold)}
+            for method in methods]
     best = max(enumerate(rows), key=lambda item: (item[1]["miou_smoothed"], -item[0]))[1]
     return best["decoding"], rows
+
+
+def stored_decoding(module, setting: str) -> str:
+    """The temporal decoding a loaded localizer names in its hyper-parameters, for use outside its
+    test run. "auto" is chosen on validation episodes when the module is tested and is not stored
+    in the checkpoint, so it is refused; the message names `setting`, where one can be named."""
+    decoding = module.hparams.get("decoding", "argmax")
+    if decoding == "auto":
+        raise LfoInputError(
+            f"{setting}: the checkpoint's decoding is 'auto', which is chosen on validation episodes when the "
+            f"checkpoint is tested and is not stored in it (the test logs test/decoding_chosen_<name>); "
+            f"name one of {DECODING_METHODS} instead"
+        )
+    return decoding
 
 
 def hold_out_class(episode: dict, held_out: int) -> dict:

@@ -22,6 +22,8 @@ Options (key=value, Hydra style):
                         ground truth, drawn in the barcode and scored (accuracy, mIoU)
     out_dir             where the results go (default: localized)
     smoothed            true: temporal decoding of the predictions (the model's `decoding`)
+    decoding            with smoothed=true, this decoding instead of the model's: viterbi, median
+                        or segments (needed for a checkpoint trained with decoding=auto)
     device              auto (GPU when there is one), cpu, cuda, cuda:1, ...
 
 For each target ``<name>``: ``<name>_snippets.csv`` (one row per 16-frame snippet at stride 8:
@@ -53,6 +55,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from lfo import plots, runs
 from lfo.data.episodes import NONE_LABEL, SNIPPET_STRIDE, extract_snippets, snippet_windows, to_unit_float
+from lfo.decoding import DECODING_METHODS, stored_decoding
 from lfo.metrics import segments_from_labels, snippet_accuracy, snippet_miou
 from lfo.errors import LfoInputError
 
@@ -70,6 +73,7 @@ class LocalizeConfig:
     target_boundaries: Optional[list[Optional[str]]] = None
     out_dir: str = "localized"
     smoothed: bool = False
+    decoding: Optional[str] = None
     device: str = "auto"
 
 
@@ -326,15 +330,16 @@ def prepare_demo(cfg: LocalizeConfig, n_way: int | None, length: int, size: tupl
     return Demo(video, steps, names, starts, labels)
 
 
-def label_target(module, adapted, frames: np.ndarray, n_labels: int, length: int, smoothed: bool, device):
-    """Snippet starts, labels and class probabilities over the demo's ``n_labels`` steps."""
+def label_target(module, adapted, frames: np.ndarray, n_labels: int, length: int, method: str, device):
+    """Snippet starts, labels (decoded with ``method``) and class probabilities over the demo's
+    ``n_labels`` steps."""
     starts, _ = snippet_windows(np.zeros(len(frames), dtype=np.int64), length, SNIPPET_STRIDE)
     probs = module.class_probabilities(adapted, snippets_of(frames, starts, length, device))
     # a demo with fewer steps than the meta-training episodes: the classes it does not show are no
     # answer; dropped, not renormalised (as MetaLocalizer.localize does), so mass on them counts
     # towards "none of the above" when the model has a none_threshold
     probs = probs[:, :n_labels]
-    labels = np.asarray(torch.as_tensor(module.label(probs, smoothed=smoothed)).cpu())
+    labels = np.asarray(torch.as_tensor(module.label(probs, method=method)).cpu())
     return starts, labels, probs.cpu().numpy()
 
 
@@ -349,7 +354,13 @@ def localize(cfg: LocalizeConfig) -> dict:
             f"target_boundaries: expected one entry per target ({len(targets)}), got {len(target_boundaries)}"
         )
     device = _device(cfg.device)
+    if cfg.decoding is not None and cfg.decoding not in DECODING_METHODS:
+        raise LocalizeError(f"decoding: expected null or one of {DECODING_METHODS}, got {cfg.decoding!r}")
     module, length, size = load_localizer(cfg.ckpt_path, device)
+    try:
+        method = (cfg.decoding or stored_decoding(module, "smoothed=true (or name one with decoding=)")) if cfg.smoothed else "argmax"
+    except LfoInputError as error:
+        raise LocalizeError(str(error)) from None
     n_way = module.max_demo_steps  # None: any number of steps (nearest demo snippet)
     demo = prepare_demo(cfg, n_way, length, size)
     names = demo.names
@@ -370,7 +381,7 @@ def localize(cfg: LocalizeConfig) -> dict:
         n_frames = len(video.frames)
         if n_frames < length:
             raise LocalizeError(f"{path}: {n_frames} frames, fewer than one {length}-frame snippet")
-        starts, labels, probs = label_target(module, adapted, video.frames, len(names), length, cfg.smoothed, device)
+        starts, labels, probs = label_target(module, adapted, video.frames, len(names), length, method, device)
 
         result = {"video": str(path), "n_frames": n_frames, "fps": video.fps, "n_snippets": int(len(starts))}
         gt_labels = None
@@ -406,6 +417,7 @@ def localize(cfg: LocalizeConfig) -> dict:
         "boundaries": str(demo.steps.path),
         "labels": names,
         "smoothed": bool(cfg.smoothed),
+        "decoding": method,
         "snippet_length": length,
         "snippet_stride": SNIPPET_STRIDE,
         "notes": notes,

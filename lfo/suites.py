@@ -159,8 +159,8 @@ def table1_rows(panel: str, results: dict[str, dict[str, float]]) -> dict[str, d
 
 
 def ppo_steps(column_cfg: DictConfig | None) -> int | None:
-    """PPO steps per policy of a column (its PPOEvaluation callback's budget): each of
-    ``ppo.restarts`` policies trains ``ppo.total_timesteps``, and all count against the budget."""
+    """PPO steps spent per subtask policy of a column (its PPOEvaluation callback's budget): each of
+    ``ppo.restarts`` runs trains ``ppo.total_timesteps`` before the best is kept, and all count."""
     callback = (column_cfg.get("callbacks") or {}).get("ppo_evaluation") if column_cfg is not None else None
     if callback is None:
         return None
@@ -189,7 +189,7 @@ def table2_markdown(name: str, body: dict, record: dict, extra: dict[str, float 
         *_heading(name, record),
         "PPO success rate over the evaluation episodes, per subtask (the demo's order; the paper: orange / green).",
         "",
-        "| reward source | subtask 0 (ours) | subtask 1 (ours) | subtask 0 (paper) | subtask 1 (paper) | PPO steps per policy |",
+        "| reward source | subtask 0 (ours) | subtask 1 (ours) | subtask 0 (paper) | subtask 1 (paper) | PPO steps per policy (all restarts) |",
         "|---|---|---|---|---|---|",
     ]
     for source, row in ((s, body[s]) for s in _value_keys(body) if s != "whole_task"):

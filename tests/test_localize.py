@@ -170,6 +170,25 @@ def test_localize_labels_match_the_modules_own_one_shot_prediction(workspace, tm
     np.testing.assert_allclose(written, probs.numpy(), atol=1e-4)
 
 
+def test_smoothed_labels_need_a_named_decoding_for_a_checkpoint_chosen_at_test_time(workspace, tmp_path):
+    checkpoint = torch.load(workspace["ckpt"], weights_only=False)
+    checkpoint["hyper_parameters"]["decoding"] = "auto"  # as table1_a's meta-learning column saves it
+    auto = tmp_path / "auto.ckpt"
+    torch.save(checkpoint, auto)
+    one_target = dict(targets=[str(workspace["target"])], target_boundaries=None)
+    with pytest.raises(loc.LocalizeError, match="decoding is 'auto'.*name one of"):
+        loc.localize(_config(workspace, tmp_path / "a", ckpt_path=str(auto), smoothed=True, **one_target))
+    summary = loc.localize(_config(workspace, tmp_path / "b", ckpt_path=str(auto), smoothed=True, decoding="segments",
+                                   **one_target))
+    assert summary["decoding"] == "segments"
+    with open(tmp_path / "b" / "target_snippets.csv") as f:
+        labels = [r["label"] for r in csv.DictReader(f)]
+    assert sum(a != b for a, b in zip(labels, labels[1:])) <= 1  # each of the 2 steps one run
+    assert loc.localize(_config(workspace, tmp_path / "c", ckpt_path=str(auto), **one_target))["decoding"] == "argmax"
+    with pytest.raises(loc.LocalizeError, match="decoding: expected null or one of"):
+        loc.localize(_config(workspace, tmp_path / "d", smoothed=True, decoding="mode", **one_target))
+
+
 def test_read_video_gives_rgb_frames_and_resizes(tmp_path):
     red = np.zeros((20, 48, 40, 3), dtype=np.uint8)
     red[..., 0] = 255

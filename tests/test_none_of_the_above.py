@@ -219,10 +219,23 @@ def test_the_decoding_is_chosen_on_validation_when_auto(tmp_path):
     model, filtering_hurts = _test(tmp_path, HandMadeEpisodes(SHORT_SEGMENT, [], TEST_NONE), **grid)
     assert model.chosen_decoding == "argmax"
     assert filtering_hurts["test/miou_smoothed_same_task"] == filtering_hurts["test/miou_same_task"]
+    assert filtering_hurts["test/decoding_chosen_argmax"] == 1.0 and "test/decoding_chosen_median" not in filtering_hurts
     # with Viterbi among the candidates, its penalty is chosen first and it is scored with it
     model, _ = _test(tmp_path, HandMadeEpisodes(FLIP, [], TEST_NONE), decoding="auto", decoding_grid=["viterbi", "median"])
     assert model.chosen_switch_penalty == 4.0
     assert [row["miou_smoothed"] for row in model.decoding_scores] == [1.0, 1.0] and model.chosen_decoding == "viterbi"
+
+
+def test_auto_decoding_before_its_choice_and_without_validation_episodes():
+    net = {"name": "gru", "input_dim": 2, "n_way": 2}
+    assert MetaLocalizer(net=net, decoding="auto").decoding == "viterbi"  # during fit: Viterbi, when in the grid
+    assert MetaLocalizer(net=net, decoding="auto", decoding_grid=["median", "segments"]).decoding == "median"
+    model = MetaLocalizer(net=net, decoding="auto")
+    model.localize = lambda support_x, support_y, query_x: query_x
+    trainer = L.Trainer(accelerator="cpu", logger=False, enable_progress_bar=False, enable_model_summary=False,
+                        inference_mode=False)
+    with pytest.raises(ValueError, match="model.decoding=auto chooses the decoding on validation episodes"):
+        trainer.test(model, datamodule=HandMadeEpisodes([], [], TEST_NONE), verbose=False)
 
 
 def test_auto_threshold_without_validation_none_episodes_is_a_clear_error(tmp_path):
@@ -240,6 +253,7 @@ def test_auto_threshold_without_validation_none_episodes_is_a_clear_error(tmp_pa
         ({"switch_penalty_grid": []}, "model.switch_penalty_grid"),
         ({"decoding": "best"}, "model.decoding"),
         ({"decoding_grid": ["viterbi", "mode"]}, "model.decoding_grid"),
+        ({"decoding_grid": ["median", "median"]}, "model.decoding_grid"),
     ],
 )
 def test_bad_choices_name_the_key(bad, match):

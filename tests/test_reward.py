@@ -438,6 +438,13 @@ def test_localizer_checkpoint_labels_every_target_snippet(tmp_path):
     assert sorted(set(localized.labels.tolist())) == [0, 1]  # segments: each subtask once
     with pytest.raises(ValueError, match="localizer_decoding"):
         localize_videos(ckpt, demo, [target], subtask_colors=[10, 11], decoding="beam")
+    # a decoding chosen at test time is not in the checkpoint: "model" cannot mean it, a named one can
+    auto = _save_module(MetaLocalizer(net={"name": "cnn3d", "n_way": 2}, inner_steps=1, decoding="auto"),
+                        tmp_path / "auto.ckpt", "lfo.models.meta_localizer_module.MetaLocalizer")
+    with pytest.raises(ValueError, match=r"data.localizer_decoding=model .*auto.ckpt.*decoding is 'auto'"):
+        localize_videos(auto, demo, [target], subtask_colors=[10, 11], decoding="model")
+    (localized,) = localize_videos(auto, demo, [target], subtask_colors=[10, 11], decoding="segments")
+    assert sorted(set(localized.labels.tolist())) == [0, 1]
 
 
 def test_classifier_checkpoint_localizes_by_the_nearest_demo_snippet(tmp_path):

@@ -38,6 +38,6 @@ suite:
       - model.inner_steps=5
       - trainer.max_steps=300
       - trainer.val_check_interval=50
-      # the smoothed column's decoding, chosen on validation (panel A: segments 0.878, Viterbi
-      # 0.846, median 0.831; docs/results.md, Table I panel A, tenth session)
+      # the smoothed column's decoding, chosen on validation (panel B: segments 0.723, Viterbi
+      # 0.623, median 0.607; docs/results.md, Table I panel B, tenth session)
       - model.decoding=auto

@@ -40,6 +40,6 @@ suite:
       - model.inner_steps=5
       - trainer.max_steps=300
       - trainer.val_check_interval=50
-      # the smoothed column's decoding, chosen on validation (panel A: segments 0.878, Viterbi
-      # 0.846, median 0.831; docs/results.md, Table I panel A, tenth session)
+      # the smoothed column's decoding, chosen on validation (panel C: segments 0.740, Viterbi
+      # 0.654, median 0.644; its validation pairs come from the held-out videos; docs/results.md)
       - model.decoding=auto

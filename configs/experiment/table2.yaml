@@ -25,7 +25,7 @@ suite:
   # column -> overrides appended to its own (variants such as experiment=table2_beyond)
   extra_overrides: {}
   n_subtasks: 2
-  # PPO steps per policy (the paper: 1e6; the issue's aim: <= 3e5)
+  # PPO steps per policy, per restart where ppo.restarts > 1 (the paper: 1e6; the issue's aim: <= 3e5)
   ppo_steps: 150000
   # reward source -> the column that trained it and the metric prefix of its PPO results
   sources:

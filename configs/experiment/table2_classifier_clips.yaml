@@ -16,7 +16,7 @@ task_name: table2_classifier_clips
 suite:
   name: table2_classifier_clips
   seeds: [0, 1, 2, 3]
-  # per restart: 6e5 PPO steps per policy in all (the paper: 1e6)
+  # per restart: 6e5 PPO steps per policy in all, which the record reports (the paper: 1e6)
   ppo_steps: 300000
   columns:
     localizer: null

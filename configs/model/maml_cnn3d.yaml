@@ -33,7 +33,9 @@ init_from: null
 # temporal decoding behind the *_smoothed metrics: viterbi | median | argmax | segments (each step
 # one contiguous run: what a reacher target video is; not for "none" stretches or repeated steps);
 # auto: the one of decoding_grid with the best smoothed mIoU on the validation episodes, chosen at
-# test start (test/val_miou_smoothed_<decoding> shows the scores; Viterbi until then)
+# test start (test/val_miou_smoothed_<decoding>: the scores, test/decoding_chosen_<decoding>: the
+# choice; Viterbi until then). Those episodes have no "none" snippets: with none_threshold on, keep
+# segments out of the grid. The choice is not stored in checkpoints: elsewhere, name a decoding
 decoding: viterbi
 decoding_grid: [viterbi, median, segments]
 # Viterbi switch penalty (log units); auto: the grid value of best smoothed mIoU on the validation

@@ -24,3 +24,5 @@ weight_decay: 0.0
 none_threshold: null
 init_from: null
 decoding: viterbi
+# what decoding=auto chooses from; no segments: ActivityNet videos repeat steps and have background
+decoding_grid: [viterbi, median]

@@ -86,7 +86,8 @@ def dihedral(x: torch.Tensor, k: int, dims: tuple[int, int] = (-2, -1)) -> torch
 
 def hue_rotation(x: torch.Tensor, degrees: float, channel_dim: int = 1) -> torch.Tensor:
     """Rotate every RGB colour of ``x`` (uint8 or float in [0, 255]) about the grey axis by
-    ``degrees``: hues turn, greys (the reacher's floor) and brightness stay. 120 degrees maps
+    ``degrees``: hues turn, greys (the reacher's floor) stay, and so does brightness up to the
+    clamping to [0, 255] (red at 60 degrees becomes (170, 170, 0)). 120 degrees maps
     red to green exactly. Used on whole episodes (demo and target alike), where labels are the
     demo's steps, not colours."""
     theta = math.radians(float(degrees))

@@ -45,6 +45,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, RandomSampler
 
+from lfo import decoding as temporal
 from lfo.data import clips as C
 from lfo.data.episodes import SNIPPET_LENGTH, SNIPPET_STRIDE, SnippetVideo, extract_snippets, to_unit_float
 
@@ -114,6 +115,8 @@ def localize_videos(ckpt_path: str | Path, demo, targets: Sequence, subtask_colo
         raise ValueError(f"data.localizer_decoding: expected one of {LOCALIZER_DECODINGS}, got {decoding!r}")
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     localizer = load_localizer(ckpt_path, len(subtask_colors), device)
+    if decoding == "model":
+        decoding = temporal.stored_decoding(localizer, f"data.localizer_decoding=model ({ckpt_path})")
     local = np.full(len(demo.labels), -1, dtype=np.int64)
     for k, color in enumerate(subtask_colors):
         local[np.asarray(demo.labels) == color] = k
@@ -127,7 +130,7 @@ def localize_videos(ckpt_path: str | Path, demo, targets: Sequence, subtask_colo
         starts = np.arange(0, len(video.frames) - SNIPPET_LENGTH + 1, SNIPPET_STRIDE)
         query_x = to_unit_float(extract_snippets(np.asarray(video.frames), starts, SNIPPET_LENGTH)).to(device)
         probs = localizer.class_probabilities(adapted, query_x)
-        labels = localizer.label(probs, method=localizer.hparams.decoding if decoding == "model" else decoding)
+        labels = localizer.label(probs, method=decoding)
         chosen = torch.where(labels >= 0, labels, probs.argmax(dim=1))
         confidence = probs.gather(1, chosen[:, None]).clamp_min(1e-12).log().mean()
         predictions.append(Localization(labels.cpu().numpy(), float(confidence)))

@@ -56,7 +56,8 @@ log = logging.getLogger(__name__)
 ALGORITHMS = ("maml", "reptile")
 INNER_PARAMS = ("all", "head")
 AUTO = "auto"
-# the Viterbi switch penalty and the decoding while "auto" has not been chosen yet (validation during fit)
+# the Viterbi switch penalty and the decoding while "auto" has not been chosen yet (validation
+# during fit; the decoding: Viterbi when decoding_grid has it, else the grid's first)
 PROVISIONAL_SWITCH_PENALTY = 2.0
 PROVISIONAL_DECODING = "viterbi"
 
@@ -144,8 +145,10 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             raise ValueError(f"model.inner_params must be one of {INNER_PARAMS} ('head' with MAML only), got {inner_params!r}")
         if decoding not in (*temporal.DECODING_METHODS, AUTO):
             raise ValueError(f"model.decoding must be one of {temporal.DECODING_METHODS} or 'auto', got {decoding!r}")
-        if not decoding_grid or not set(decoding_grid) <= set(temporal.DECODING_METHODS):
-            raise ValueError(f"model.decoding_grid must be a non-empty list of {temporal.DECODING_METHODS}, got {decoding_grid}")
+        if not decoding_grid or not set(decoding_grid) <= set(temporal.DECODING_METHODS) or len(set(decoding_grid)) < len(decoding_grid):
+            raise ValueError(
+                f"model.decoding_grid must be a non-empty list of distinct methods of {temporal.DECODING_METHODS}, got {decoding_grid}"
+            )
         if inner_steps < 1 or (eval_inner_steps is not None and eval_inner_steps < 1):
             raise ValueError(f"model.inner_steps / eval_inner_steps must be >= 1, got {inner_steps} / {eval_inner_steps}")
         if none_threshold is not None and none_threshold != AUTO and not (
@@ -216,9 +219,12 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
     @property
     def decoding(self) -> str:
         """The temporal decoding of the smoothed metrics in use."""
-        if self.hparams.decoding == AUTO:
-            return PROVISIONAL_DECODING if self.chosen_decoding is None else self.chosen_decoding
-        return self.hparams.decoding
+        if self.hparams.decoding != AUTO:
+            return self.hparams.decoding
+        if self.chosen_decoding is not None:
+            return self.chosen_decoding
+        grid = self.hparams.get("decoding_grid") or [PROVISIONAL_DECODING]
+        return PROVISIONAL_DECODING if PROVISIONAL_DECODING in grid else grid[0]
 
     # ------------------------------------------------------------------------------------------
     # episodes
@@ -428,9 +434,11 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         if not (choose_penalty or choose_decoding):
             return
         pairs = self._validation_pairs(datamodule.val_dataloader()) if datamodule is not None else []
+        if not pairs and choose_decoding:
+            raise ValueError("model.decoding=auto chooses the decoding on validation episodes (datamodule.val_dataloader()); "
+                             f"this datamodule gives none: name one of {temporal.DECODING_METHODS} for model.decoding")
         if not pairs:
-            log.warning("switch_penalty / decoding = auto: no validation episodes; the smoothed metrics use %s "
-                        "(penalty %s)", self.decoding, self.switch_penalty)
+            log.warning("switch_penalty=auto: no validation episodes; the smoothed metrics use %s", self.switch_penalty)
             return
         if choose_penalty:
             penalty, self.penalty_scores = temporal.best_switch_penalty(pairs, self.hparams.switch_penalty_grid, self.none_threshold)
@@ -480,9 +488,12 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             self.log("test/none_threshold", float(self.none_threshold), sync_dist=False)
         if self.decoding == "viterbi":
             self.log("test/viterbi_penalty", float(self.switch_penalty), sync_dist=False)
-        # what decoding=auto chose from: each candidate's validation score (the largest is in use)
+        # what decoding=auto chose from (each candidate's validation score) and what it chose (1.0;
+        # averaged over seeds, the share of seeds that chose it)
         for row in self.decoding_scores:
             self.log(f"test/val_miou_smoothed_{row['decoding']}", row["miou_smoothed"], sync_dist=False)
+        if self.chosen_decoding is not None:
+            self.log(f"test/decoding_chosen_{self.chosen_decoding}", 1.0, sync_dist=False)
 
     def _log_none_sweep(self, name: str, suffix: str) -> None:
         """Sets whose ground truth has -1: precision/recall/F1 of "none" at every grid threshold
