@@ -38,6 +38,8 @@ suite:
     gt_segmentation_bc: {column: gt_segmentation_bc, prefix: ppo}
   # the paper's method: rewards from localized clips
   whole_task_column: localizer_clips
+  # the column whose last checkpoint localizes localizer_clips' clips
+  clips_localizer: localizer
   # further metrics printed under the table
   report:
     localizer: [test/miou_same_task, test/miou_unseen_task]
@@ -77,7 +79,7 @@ suite:
       - model=reward_pairwise
       - data=reward_clips
       - data.clip_source=localizer
-      - "data.localizer_ckpt={localizer}/checkpoints/last.ckpt"
+      - "data.localizer_ckpt={${suite.clips_localizer}}/checkpoints/last.ckpt"
       - "callbacks=[default,ppo_evaluation]"
       - callbacks.ppo_evaluation.chain_trials=300
       - trainer.max_steps=1500

@@ -20,18 +20,8 @@ suite:
   ppo_steps: 300000
   columns:
     localizer: null
-    # table2's column, localized by the classifier
-    localizer_clips:
-      - model=reward_pairwise
-      - data=reward_clips
-      - data.clip_source=localizer
-      - "data.localizer_ckpt={localizer_classifier}/checkpoints/last.ckpt"
-      - "callbacks=[default,ppo_evaluation]"
-      - callbacks.ppo_evaluation.chain_trials=300
-      - trainer.max_steps=1500
-      - callbacks.ppo_evaluation.ppo.total_timesteps=${suite.ppo_steps}
-      - callbacks.ppo_evaluation.ppo.normalize_reward=${suite.ppo_normalize_reward}
-      - callbacks.ppo_evaluation.ppo.curve_every=${suite.ppo_curve_every}
+  # the clips are localized by the classifier column
+  clips_localizer: localizer_classifier
   report:
     localizer: null
     localizer_classifier: [test/miou_same_task, test/miou_unseen_task]

@@ -223,7 +223,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             return self.hparams.decoding
         if self.chosen_decoding is not None:
             return self.chosen_decoding
-        grid = self.hparams.get("decoding_grid") or [PROVISIONAL_DECODING]
+        grid = self.hparams.decoding_grid
         return PROVISIONAL_DECODING if PROVISIONAL_DECODING in grid else grid[0]
 
     # ------------------------------------------------------------------------------------------
