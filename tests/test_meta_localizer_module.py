@@ -24,6 +24,7 @@ from lfo.data.episodes import (
     ItemSequence,
     SnippetVideo,
     collate_episodes,
+    dihedral,
     evaluation_pairs,
     make_episode,
 )
@@ -225,6 +226,33 @@ def test_evaluation_uses_batch_statistics_and_does_not_touch_the_weights():
     assert not torch.allclose(alone, probs[:2])
 
 
+def test_symmetry_ensemble_is_invariant_to_turning_both_videos():
+    """eval_symmetries=8 averages over the whole group of the square, so a quarter turn of demo and
+    target together leaves its probabilities unchanged; one view does not have that property."""
+    torch.manual_seed(0)
+    batch = _batch(snippet_videos(), n=1)
+    support_x, support_y, query_x = batch["support_x"][0], batch["support_y"][0], batch["query_x"][0]
+    turned = [dihedral(support_x, 1), support_y, dihedral(query_x, 1)]
+    one_view = MetaLocalizer(net=CNN_SPEC, algorithm="maml", inner_lr=0.5, inner_steps=2).eval()
+    ensemble = MetaLocalizer(net=CNN_SPEC, algorithm="maml", inner_lr=0.5, inner_steps=2, eval_symmetries=8).eval()
+    ensemble.load_state_dict(one_view.state_dict())
+
+    plain = one_view.localize(support_x, support_y, query_x)
+    assert not torch.allclose(one_view.localize(*turned), plain, atol=1e-4)
+    averaged = ensemble.localize(support_x, support_y, query_x)
+    assert not torch.allclose(averaged, plain, atol=1e-4)
+    assert torch.allclose(ensemble.localize(*turned), averaged, atol=1e-6)
+    assert torch.allclose(averaged.sum(-1), torch.ones(len(averaged)))
+
+
+def test_symmetry_ensemble_refuses_inputs_that_are_not_images():
+    sequences = feature_sequences()
+    episode = collate_episodes([make_episode(sequences[0], sequences[1], class_order=[0, 1])])
+    model = MetaLocalizer(net=GRU_SPEC, eval_symmetries=2)
+    with pytest.raises(ValueError, match="eval_symmetries=2"):
+        model.localize(episode["support_x"][0], episode["support_y"][0], episode["query_x"][0])
+
+
 def test_init_from_loads_the_backbone_and_leaves_the_head_fresh(tmp_path, caplog):
     torch.manual_seed(1)
     source = MetaLocalizer(net=CNN_SPEC)
@@ -280,6 +308,8 @@ def test_episode_of_another_width_is_a_clear_error():
         ({"decoding": "crf"}, "model.decoding"),
         ({"none_threshold": 1.5}, "model.none_threshold"),
         ({"inner_steps": 0}, "model.inner_steps"),
+        ({"eval_symmetries": 9}, "model.eval_symmetries"),
+        ({"eval_symmetries": 0}, "model.eval_symmetries"),
         ({"algorithm": "reptile", "inner_params": "head"}, "model.inner_params"),
     ],
 )

@@ -31,8 +31,9 @@ class _Module:
     def __init__(self, predictions):
         self.test_predictions = predictions
 
-    def label(self, probs):
-        return probs.argmax(dim=-1)
+    def label(self, probs, smoothed=False):
+        # smoothed: a decoding that labels every snippet 0, so the two columns differ
+        return torch.zeros(len(probs), dtype=torch.long) if smoothed else probs.argmax(dim=-1)
 
 
 def _trainer(metrics, names=("same_task",)):
@@ -59,8 +60,9 @@ def test_results_table_rows_per_set_and_per_task(tmp_path):
     with open(tmp_path / "test_per_task.csv") as f:
         rows = list(csv.reader(f))
     assert rows[0] == TASK_COLUMNS
-    per_task = {int(r[1]): (int(r[2]), float(r[3]), float(r[4])) for r in rows[1:]}
-    assert per_task == {3: (1, 0.0, 0.0), 7: (2, 1.0, 1.0)}
+    per_task = {int(r[1]): (int(r[2]), float(r[3]), float(r[4]), float(r[5])) for r in rows[1:]}
+    # smoothed [0, 0] against [0, 1]: IoU 1/2 for label 0, 0 for label 1
+    assert per_task == {3: (1, 0.0, 0.0, 0.25), 7: (2, 1.0, 1.0, 0.25)}
     with open(tmp_path / "test_sets.csv") as f:
         rows = list(csv.reader(f))
     assert rows[0] == SET_COLUMNS

@@ -20,6 +20,10 @@ first_order: false
 inner_params: all
 # evaluation adapts on the demo with this many steps (null: inner_steps)
 eval_inner_steps: null
+# beyond the paper: validation and test adapt once per symmetry of the image plane (1..8: quarter
+# turns, then mirrored), demo and target turned alike, and average the target's probabilities;
+# n times the evaluation cost. 1: the original
+eval_symmetries: 1
 reptile_inner_optimizer: sgd  # unused by MAML
 lr: 1.0e-4
 weight_decay: 0.0

@@ -4,7 +4,8 @@ keeps its test predictions (``MetaLocalizer.test_predictions``).
 Written at the end of every test to ``dirpath`` as ``test_sets.csv`` and ``test_per_task.csv``;
 when a WandbLogger is attached, also logged as ``wandb.Table`` under ``test/sets`` and
 ``test/per_task``. Per-task mIoU is the mean over the task's pairs (all repeats pooled), with
-the labels ``module.label(probs)`` that the test metrics score.
+the labels ``module.label(probs)`` that the test metrics score (``miou_smoothed``: those of
+``module.label(probs, smoothed=True)``, the decoding in use).
 
 Where the module made choices on validation or swept the "none" threshold (``MetaLocalizer``),
 also ``none_threshold_sweep.csv`` (one row per episode set and threshold: ``validation`` = the
@@ -26,7 +27,7 @@ from lightning.pytorch.loggers import WandbLogger
 from lfo.metrics import pair_metrics
 
 SET_COLUMNS = ["test_set", "miou", "miou_std", "acc", "acc_std"]
-TASK_COLUMNS = ["test_set", "task_id", "pairs", "miou", "acc"]
+TASK_COLUMNS = ["test_set", "task_id", "pairs", "miou", "acc", "miou_smoothed"]
 SWEEP_COLUMNS = ["episodes", "threshold", "none_precision", "none_recall", "none_f1", "miou", "acc", "chosen"]
 PENALTY_COLUMNS = ["switch_penalty", "val_miou_smoothed", "chosen"]
 
@@ -77,14 +78,17 @@ class ResultsTable(L.Callback):
             tasks = self._task_ids.get(name, [])
             if len(tasks) != len(pairs):
                 continue  # predictions of another run; nothing reliable to attribute
-            per_task: dict[int, list[dict]] = {}
+            per_task: dict[int, list[tuple[dict, dict]]] = {}
             for task, (probs, target) in zip(tasks, pairs):
-                pred = pl_module.label(torch.from_numpy(probs)).cpu().numpy()
-                per_task.setdefault(task, []).append(pair_metrics(pred, target))
+                probs = torch.from_numpy(probs)
+                raw = pair_metrics(pl_module.label(probs).cpu().numpy(), target)
+                smoothed = pair_metrics(pl_module.label(probs, smoothed=True).cpu().numpy(), target)
+                per_task.setdefault(task, []).append((raw, smoothed))
             for task, records in sorted(per_task.items()):
-                miou = float(np.mean([r["miou"] for r in records]))
-                acc = float(np.mean([r["acc"] for r in records]))
-                rows.append([name, task, len(records), miou, acc])
+                miou = float(np.mean([raw["miou"] for raw, _ in records]))
+                acc = float(np.mean([raw["acc"] for raw, _ in records]))
+                miou_smoothed = float(np.mean([smoothed["miou"] for _, smoothed in records]))
+                rows.append([name, task, len(records), miou, acc, miou_smoothed])
         return rows
 
     def _sweep_rows(self, pl_module) -> list[list]:

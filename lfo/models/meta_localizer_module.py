@@ -46,6 +46,7 @@ from lightning.pytorch.utilities import move_data_to_device
 from torch import nn
 
 from lfo import decoding as temporal
+from lfo.data.episodes import dihedral
 from lfo.meta import REPTILE_INNER_OPTIMIZERS, maml_adapt, masked_cross_entropy, reptile_adapt, reptile_meta_loss
 from lfo.metrics import ProtocolAggregator, pair_metrics
 from lfo.models.checkpoints import NetFromSpec
@@ -60,6 +61,8 @@ AUTO = "auto"
 # during fit; the decoding: Viterbi when decoding_grid has it, else the grid's first)
 PROVISIONAL_SWITCH_PENALTY = 2.0
 PROVISIONAL_DECODING = "viterbi"
+# the symmetries of the square image plane (lfo.data.episodes.dihedral)
+N_SYMMETRIES = 8
 
 
 @contextlib.contextmanager
@@ -95,6 +98,10 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             features (ANIL, Raghu et al. 2020); the outer step still trains every weight, and the
             inner loop no longer back-propagates through the backbone (much cheaper). MAML only.
         eval_inner_steps: adaptation steps on the demo at validation/test (null: `inner_steps`).
+        eval_symmetries: 1 (the original), or up to 8 (beyond the paper): validation and test
+            adapt once per symmetry of the image plane (`lfo.data.episodes.dihedral`, k = 0 ..
+            n - 1), demo and target turned alike, and average the target's probabilities. Image
+            snippets only; costs n times the evaluation.
         lr, weight_decay: the outer Adam.
         none_threshold: null = off; else a target snippet whose max class probability is below it
             is labelled -1 ("none of the above"); "auto": chosen on validation (module docstring).
@@ -117,6 +124,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         first_order: bool = False,
         inner_params: str = "all",
         eval_inner_steps: int | None = None,
+        eval_symmetries: int = 1,
         reptile_inner_optimizer: str = "sgd",
         lr: float = 1e-4,
         weight_decay: float = 0.0,
@@ -151,6 +159,8 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             )
         if inner_steps < 1 or (eval_inner_steps is not None and eval_inner_steps < 1):
             raise ValueError(f"model.inner_steps / eval_inner_steps must be >= 1, got {inner_steps} / {eval_inner_steps}")
+        if isinstance(eval_symmetries, bool) or not isinstance(eval_symmetries, int) or not 1 <= eval_symmetries <= N_SYMMETRIES:
+            raise ValueError(f"model.eval_symmetries must be an integer in 1..{N_SYMMETRIES}, got {eval_symmetries!r}")
         if none_threshold is not None and none_threshold != AUTO and not (
             isinstance(none_threshold, (int, float)) and 0.0 < none_threshold < 1.0
         ):
@@ -290,7 +300,21 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         if n_way is not None and int(n_way) != self.n_way:
             raise ValueError(f"the episode has n_way={int(n_way)} but model.net.n_way={self.n_way}: set them equal")
         support_x, support_y, query_x = (_autograd_ready(t) for t in (support_x, support_y, query_x))
-        probs = self.class_probabilities(self.adapt(support_x, support_y), query_x)
+        views = int(self.hparams.eval_symmetries)
+        if views == 1:
+            probs = self.class_probabilities(self.adapt(support_x, support_y), query_x)
+        else:
+            if support_x.ndim != 5:
+                raise ValueError(
+                    f"model.eval_symmetries={views} turns image snippets (N, C, T, H, W); these inputs have shape "
+                    f"{tuple(support_x.shape)}: set model.eval_symmetries=1"
+                )
+            # an ensemble over the views: each adapts on its own turned demo, as in training, where
+            # a whole video shares one symmetry (and BatchNorm sees one orientation per batch)
+            probs = torch.stack([
+                self.class_probabilities(self.adapt(dihedral(support_x, k), support_y), dihedral(query_x, k))
+                for k in range(views)
+            ]).mean(dim=0)
         shown = torch.zeros(self.n_way, dtype=torch.bool, device=probs.device)
         shown[support_y[support_y >= 0]] = True
         return probs * shown
