@@ -226,31 +226,39 @@ def test_evaluation_uses_batch_statistics_and_does_not_touch_the_weights():
     assert not torch.allclose(alone, probs[:2])
 
 
-def test_symmetry_ensemble_is_invariant_to_turning_both_videos():
+@pytest.mark.parametrize("algorithm, inner_params", [("maml", "all"), ("maml", "head"), ("reptile", "all")])
+def test_symmetry_ensemble_is_invariant_to_turning_both_videos(algorithm, inner_params):
     """eval_symmetries=8 averages over the whole group of the square, so a quarter turn of demo and
-    target together leaves its probabilities unchanged; one view does not have that property."""
+    target together leaves its probabilities unchanged (to float rounding); one view does not have
+    that property. Under inference mode, as a Trainer with inference_mode=True runs validation."""
     torch.manual_seed(0)
     batch = _batch(snippet_videos(), n=1)
     support_x, support_y, query_x = batch["support_x"][0], batch["support_y"][0], batch["query_x"][0]
     turned = [dihedral(support_x, 1), support_y, dihedral(query_x, 1)]
-    one_view = MetaLocalizer(net=CNN_SPEC, algorithm="maml", inner_lr=0.5, inner_steps=2).eval()
-    ensemble = MetaLocalizer(net=CNN_SPEC, algorithm="maml", inner_lr=0.5, inner_steps=2, eval_symmetries=8).eval()
+    options = dict(net=CNN_SPEC, algorithm=algorithm, inner_params=inner_params, inner_lr=0.5, inner_steps=2)
+    one_view = MetaLocalizer(**options).eval()
+    ensemble = MetaLocalizer(**options, eval_symmetries=8).eval()
     ensemble.load_state_dict(one_view.state_dict())
 
-    plain = one_view.localize(support_x, support_y, query_x)
-    assert not torch.allclose(one_view.localize(*turned), plain, atol=1e-4)
-    averaged = ensemble.localize(support_x, support_y, query_x)
-    assert not torch.allclose(averaged, plain, atol=1e-4)
-    assert torch.allclose(ensemble.localize(*turned), averaged, atol=1e-6)
+    with torch.inference_mode():
+        plain = one_view.localize(support_x, support_y, query_x)
+        assert not torch.allclose(one_view.localize(*turned), plain, atol=1e-4)
+        averaged = ensemble.localize(support_x, support_y, query_x)
+        assert not torch.allclose(averaged, plain, atol=1e-4)
+        assert torch.allclose(ensemble.localize(*turned), averaged, atol=1e-6)
     assert torch.allclose(averaged.sum(-1), torch.ones(len(averaged)))
+    # the callers that adapt and label separately (lfo.localize, localized clips) get the ensemble too
+    adapted = ensemble.adapt(support_x, support_y)
+    assert torch.allclose(ensemble.class_probabilities(adapted, query_x), averaged, atol=1e-6)
 
 
-def test_symmetry_ensemble_refuses_inputs_that_are_not_images():
-    sequences = feature_sequences()
-    episode = collate_episodes([make_episode(sequences[0], sequences[1], class_order=[0, 1])])
-    model = MetaLocalizer(net=GRU_SPEC, eval_symmetries=2)
-    with pytest.raises(ValueError, match="eval_symmetries=2"):
-        model.localize(episode["support_x"][0], episode["support_y"][0], episode["query_x"][0])
+def test_symmetry_ensemble_refuses_inputs_that_are_not_square_images():
+    with pytest.raises(ValueError, match="model.eval_symmetries=2 .*'gru'"):
+        MetaLocalizer(net=GRU_SPEC, eval_symmetries=2)
+    model = MetaLocalizer(net=CNN_SPEC, eval_symmetries=2)
+    wide = torch.zeros(4, 3, 16, 64, 48)
+    with pytest.raises(ValueError, match="H == W"):
+        model.adapt(wide, torch.tensor([0, 0, 1, 1]))
 
 
 def test_init_from_loads_the_backbone_and_leaves_the_head_fresh(tmp_path, caplog):

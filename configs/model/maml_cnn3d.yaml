@@ -20,9 +20,10 @@ first_order: false
 inner_params: all
 # evaluation adapts on the demo with this many steps (null: inner_steps)
 eval_inner_steps: null
-# beyond the paper: validation and test adapt once per symmetry of the image plane (1..8: quarter
-# turns, then mirrored), demo and target turned alike, and average the target's probabilities;
-# n times the evaluation cost. 1: the original
+# beyond the paper: every adaptation to a demo (validation, test, lfo.localize, localized clips)
+# adapts once per symmetry of the image plane (1..8: quarter turns, then mirrored), demo and target
+# turned alike, and averages the target's probabilities; n times the evaluation cost. On panel A's
+# validation 8 gave 0.819 against 0.822 (docs/results.md, eleventh session). 1: the original
 eval_symmetries: 1
 reptile_inner_optimizer: sgd  # unused by MAML
 lr: 1.0e-4

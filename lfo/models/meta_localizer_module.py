@@ -63,6 +63,8 @@ PROVISIONAL_SWITCH_PENALTY = 2.0
 PROVISIONAL_DECODING = "viterbi"
 # the symmetries of the square image plane (lfo.data.episodes.dihedral)
 N_SYMMETRIES = 8
+# the networks whose inputs are square images, which eval_symmetries can turn
+IMAGE_NETS = ("cnn3d",)
 
 
 @contextlib.contextmanager
@@ -88,6 +90,23 @@ def _autograd_ready(t: torch.Tensor) -> torch.Tensor:
         return t.clone()
 
 
+class SymmetryEnsemble(nn.Module):
+    """Copies of a network adapted on the demo turned by symmetry k = 0, 1, ... of the image plane
+    (`dihedral`). A target is turned alike for each copy; the output is the log of the mean of
+    their softmax, so its softmax is the ensemble's probabilities (`class_probabilities`).
+
+    Demo and target are turned alike, a choice: training turns every video by its own random
+    symmetry. Each copy sees one orientation per batch, as BatchNorm does in training."""
+
+    def __init__(self, views: list[nn.Module]):
+        super().__init__()
+        self.views = nn.ModuleList(views)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        probs = torch.stack([view(dihedral(x, k)).softmax(dim=-1) for k, view in enumerate(self.views)]).mean(dim=0)
+        return probs.clamp_min(1e-12).log()
+
+
 class MetaLocalizer(NetFromSpec, L.LightningModule):
     """Args:
         net: `build_net` spec; `n_way: null` = the datamodule's `n_way` (goals per task).
@@ -98,10 +117,11 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             features (ANIL, Raghu et al. 2020); the outer step still trains every weight, and the
             inner loop no longer back-propagates through the backbone (much cheaper). MAML only.
         eval_inner_steps: adaptation steps on the demo at validation/test (null: `inner_steps`).
-        eval_symmetries: 1 (the original), or up to 8 (beyond the paper): validation and test
-            adapt once per symmetry of the image plane (`lfo.data.episodes.dihedral`, k = 0 ..
-            n - 1), demo and target turned alike, and average the target's probabilities. Image
-            snippets only; costs n times the evaluation.
+        eval_symmetries: 1 (the original), or up to 8 (beyond the paper): every adaptation
+            (validation, test, `lfo.localize`, localized clips) adapts once per symmetry of the
+            image plane (`lfo.data.episodes.dihedral`, k = 0 .. n - 1), demo and target turned
+            alike, and averages the target's probabilities (`SymmetryEnsemble`). Image networks
+            only; costs n times the evaluation.
         lr, weight_decay: the outer Adam.
         none_threshold: null = off; else a target snippet whose max class probability is below it
             is labelled -1 ("none of the above"); "auto": chosen on validation (module docstring).
@@ -161,6 +181,11 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             raise ValueError(f"model.inner_steps / eval_inner_steps must be >= 1, got {inner_steps} / {eval_inner_steps}")
         if isinstance(eval_symmetries, bool) or not isinstance(eval_symmetries, int) or not 1 <= eval_symmetries <= N_SYMMETRIES:
             raise ValueError(f"model.eval_symmetries must be an integer in 1..{N_SYMMETRIES}, got {eval_symmetries!r}")
+        if eval_symmetries > 1 and net.get("name") not in IMAGE_NETS:
+            raise ValueError(
+                f"model.eval_symmetries={eval_symmetries} turns image snippets; model.net.name={net.get('name')!r} is not an "
+                f"image network ({IMAGE_NETS}): set model.eval_symmetries=1"
+            )
         if none_threshold is not None and none_threshold != AUTO and not (
             isinstance(none_threshold, (int, float)) and 0.0 < none_threshold < 1.0
         ):
@@ -263,7 +288,21 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         return self.net.features(x) if self.hparams.inner_params == "head" else x
 
     def adapt(self, support_x: torch.Tensor, support_y: torch.Tensor) -> nn.Module:
-        """A copy of the network adapted to one demo (evaluation: no outer gradient kept)."""
+        """A copy of the network adapted to one demo (evaluation: no outer gradient kept); with
+        `eval_symmetries` > 1, a :class:`SymmetryEnsemble` of one adapted copy per symmetry."""
+        views = int(self.hparams.eval_symmetries)
+        if views == 1:
+            return self._adapt_one(support_x, support_y)
+        if support_x.ndim != 5 or support_x.shape[-1] != support_x.shape[-2]:
+            raise ValueError(
+                f"model.eval_symmetries={views} turns square image snippets (N, C, T, H, W with H == W); these "
+                f"inputs have shape {tuple(support_x.shape)}: set model.eval_symmetries=1"
+            )
+        with torch.inference_mode(False):
+            turned = [_autograd_ready(dihedral(support_x, k)) for k in range(views)]
+        return SymmetryEnsemble([self._adapt_one(demo, support_y) for demo in turned])
+
+    def _adapt_one(self, support_x: torch.Tensor, support_y: torch.Tensor) -> nn.Module:
         steps = self.hparams.eval_inner_steps or self.hparams.inner_steps
         with torch.inference_mode(False), _batch_statistics(self.net):
             if self.hparams.algorithm == "maml" and self.hparams.inner_params == "head":
@@ -300,21 +339,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         if n_way is not None and int(n_way) != self.n_way:
             raise ValueError(f"the episode has n_way={int(n_way)} but model.net.n_way={self.n_way}: set them equal")
         support_x, support_y, query_x = (_autograd_ready(t) for t in (support_x, support_y, query_x))
-        views = int(self.hparams.eval_symmetries)
-        if views == 1:
-            probs = self.class_probabilities(self.adapt(support_x, support_y), query_x)
-        else:
-            if support_x.ndim != 5:
-                raise ValueError(
-                    f"model.eval_symmetries={views} turns image snippets (N, C, T, H, W); these inputs have shape "
-                    f"{tuple(support_x.shape)}: set model.eval_symmetries=1"
-                )
-            # an ensemble over the views: each adapts on its own turned demo, as in training, where
-            # a whole video shares one symmetry (and BatchNorm sees one orientation per batch)
-            probs = torch.stack([
-                self.class_probabilities(self.adapt(dihedral(support_x, k), support_y), dihedral(query_x, k))
-                for k in range(views)
-            ]).mean(dim=0)
+        probs = self.class_probabilities(self.adapt(support_x, support_y), query_x)
         shown = torch.zeros(self.n_way, dtype=torch.bool, device=probs.device)
         shown[support_y[support_y >= 0]] = True
         return probs * shown
