@@ -36,8 +36,10 @@ suite:
       - model.first_order=false
       - model.inner_lr=0.05
       - model.inner_steps=5
-      - trainer.max_steps=300
+      # 600: validation still rose at 300 (0.701) and to 599 (0.736; docs/results.md, panel B,
+      # eleventh session)
+      - trainer.max_steps=600
       - trainer.val_check_interval=50
-      # the smoothed column's decoding, chosen on validation (panel B: segments 0.723, Viterbi
-      # 0.623, median 0.607; docs/results.md, Table I panel B, tenth session)
+      # the smoothed column's decoding, chosen on validation (panel B: segments 0.885, Viterbi
+      # 0.804, median 0.770; docs/results.md, Table I panel B, eleventh session)
       - model.decoding=auto
