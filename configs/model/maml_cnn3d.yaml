@@ -22,8 +22,9 @@ inner_params: all
 eval_inner_steps: null
 # beyond the paper: every adaptation to a demo (validation, test, lfo.localize, localized clips)
 # adapts once per symmetry of the image plane (1..8: quarter turns, then mirrored), demo and target
-# turned alike, and averages the target's probabilities; n times the evaluation cost. On panel A's
-# validation 8 gave 0.819 against 0.822 (docs/results.md, eleventh session). 1: the original
+# turned alike, and averages the target's probabilities; n times the evaluation cost. 8 against 1 on
+# validation: panel A seed 0 0.819 / 0.822, seed 2 0.802 / 0.767, panel B 0.752 / 0.736
+# (docs/results.md, eleventh session): choose it there per checkpoint. 1: the original
 eval_symmetries: 1
 reptile_inner_optimizer: sgd  # unused by MAML
 lr: 1.0e-4
