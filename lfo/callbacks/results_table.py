@@ -78,17 +78,14 @@ class ResultsTable(L.Callback):
             tasks = self._task_ids.get(name, [])
             if len(tasks) != len(pairs):
                 continue  # predictions of another run; nothing reliable to attribute
-            per_task: dict[int, list[tuple[dict, dict]]] = {}
+            per_task: dict[int, list[tuple[float, float, float]]] = {}  # (miou, acc, miou_smoothed) per pair
             for task, (probs, target) in zip(tasks, pairs):
                 probs = torch.from_numpy(probs)
                 raw = pair_metrics(pl_module.label(probs).cpu().numpy(), target)
                 smoothed = pair_metrics(pl_module.label(probs, smoothed=True).cpu().numpy(), target)
-                per_task.setdefault(task, []).append((raw, smoothed))
+                per_task.setdefault(task, []).append((raw["miou"], raw["acc"], smoothed["miou"]))
             for task, records in sorted(per_task.items()):
-                miou = float(np.mean([raw["miou"] for raw, _ in records]))
-                acc = float(np.mean([raw["acc"] for raw, _ in records]))
-                miou_smoothed = float(np.mean([smoothed["miou"] for _, smoothed in records]))
-                rows.append([name, task, len(records), miou, acc, miou_smoothed])
+                rows.append([name, task, len(records), *(float(v) for v in np.mean(records, axis=0))])
         return rows
 
     def _sweep_rows(self, pl_module) -> list[list]:

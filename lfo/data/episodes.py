@@ -75,6 +75,10 @@ def to_unit_float(x: torch.Tensor) -> torch.Tensor:
     return x.float()
 
 
+# the symmetries of the square image plane, k = 0 .. N_SYMMETRIES - 1 of `dihedral`
+N_SYMMETRIES = 8
+
+
 def dihedral(x: torch.Tensor, k: int, dims: tuple[int, int] = (-2, -1)) -> torch.Tensor:
     """One of the 8 symmetries of the square image plane (``dims``: height, width; the last two
     by default): ``k % 4`` quarter turns, mirrored (width reversed) when ``k >= 4``. For the
@@ -255,7 +259,7 @@ class EpisodeDataset(Dataset):
         episode = make_episode(self.sequences[demo], self.sequences[target], class_order.tolist(), 0, demo, target)
         if self.augment:
             for side in ("support_x", "query_x"):
-                episode[side] = dihedral(episode[side], int(rng.integers(8)))
+                episode[side] = dihedral(episode[side], int(rng.integers(N_SYMMETRIES)))
         if self.hue_shift:
             degrees = rng.uniform(0.0, 360.0)
             for side in ("support_x", "query_x"):
@@ -443,7 +447,7 @@ class SnippetDataset(Dataset):
         seq = self.sequences[self.owner[index]]
         item = seq.items(self.position[index])[0]
         if self.augment:
-            item = dihedral(item, int(np.random.default_rng((self.seed, _AUGMENT_STREAM, position)).integers(8)))
+            item = dihedral(item, int(np.random.default_rng((self.seed, _AUGMENT_STREAM, position)).integers(N_SYMMETRIES)))
         return item, int(self.targets[index])
 
 

@@ -46,7 +46,7 @@ from lightning.pytorch.utilities import move_data_to_device
 from torch import nn
 
 from lfo import decoding as temporal
-from lfo.data.episodes import dihedral
+from lfo.data.episodes import N_SYMMETRIES, dihedral
 from lfo.meta import REPTILE_INNER_OPTIMIZERS, maml_adapt, masked_cross_entropy, reptile_adapt, reptile_meta_loss
 from lfo.metrics import ProtocolAggregator, pair_metrics
 from lfo.models.checkpoints import NetFromSpec
@@ -61,8 +61,6 @@ AUTO = "auto"
 # during fit; the decoding: Viterbi when decoding_grid has it, else the grid's first)
 PROVISIONAL_SWITCH_PENALTY = 2.0
 PROVISIONAL_DECODING = "viterbi"
-# the symmetries of the square image plane (lfo.data.episodes.dihedral)
-N_SYMMETRIES = 8
 # the networks whose inputs are square images, which eval_symmetries can turn
 IMAGE_NETS = ("cnn3d",)
 
