@@ -213,6 +213,36 @@ def test_validation_adapts_even_under_inference_mode(tmp_path):
     assert torch.isfinite(adapted_miou)
 
 
+class TwoValidationSets(EpisodeDataModule):
+    """val_dataloader() as the reacher DataModule gives it with data.unseen_val_colors set."""
+
+    val_set_names = ["val", "val_unseen"]
+
+    def __init__(self, sequences, unseen_sequences):
+        super().__init__(sequences)
+        self.unseen = EpisodeDataModule(unseen_sequences)
+
+    def val_dataloader(self):
+        return [self._evaluation(seed=1), self.unseen._evaluation(seed=1)]
+
+
+def test_each_validation_set_logs_under_its_own_prefix(tmp_path):
+    torch.manual_seed(0)
+    model = MetaLocalizer(net=GRU_SPEC, algorithm="maml", inner_lr=0.5, inner_steps=5)
+    seen, unseen = feature_sequences(seed=0), feature_sequences(seed=5)
+
+    def validate(datamodule) -> dict[str, float]:
+        trainer = _trainer(tmp_path)
+        trainer.validate(model, datamodule=datamodule)
+        return {k: float(v) for k, v in trainer.callback_metrics.items()}
+
+    both = validate(TwoValidationSets(seen, unseen))
+    assert not any("dataloader_idx" in key for key in both)
+    assert both["val_unseen/miou"] == pytest.approx(validate(EpisodeDataModule(unseen))["val/miou"])
+    assert both["val/miou"] == pytest.approx(validate(EpisodeDataModule(seen))["val/miou"])
+    assert both["val/miou"] != pytest.approx(both["val_unseen/miou"])
+
+
 def test_evaluation_uses_batch_statistics_and_does_not_touch_the_weights():
     torch.manual_seed(0)
     model = MetaLocalizer(net=CNN_SPEC, algorithm="maml", inner_steps=1).eval()

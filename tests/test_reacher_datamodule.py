@@ -82,6 +82,9 @@ def test_validation_falls_back_to_the_heldout_videos(data_dir):
         ({"dataset_overrides": {"task_length": 5}}, "task_length"),
         ({"dataset_overrides": {"colors": [0, 1, 2]}}, "colors"),
         ({"dataset_overrides": {"videos_per_tsak": 3}}, "unknown reacher dataset keys"),
+        ({"unseen_val_colors": [4, 8, 9, 10]}, r"unseen_val_colors: \[4\] are in preset 'a''s unseen_colors"),
+        ({"unseen_val_colors": [8, 9]}, "unseen_val_colors"),
+        ({"unseen_val_videos_per_task": 1}, "data.unseen_val_videos_per_task"),
     ],
 )
 def test_impossible_values_fail_before_any_work(tmp_path, kwargs, message):
@@ -159,6 +162,31 @@ def test_evaluation_loaders_follow_the_protocol(data_dir):
     assert classes <= {4, 5, 6, 7}
     first = next(iter(unseen))
     assert first["support_x"].shape[2:] == (3, 16, 64, 64) and first["repeat"].tolist() == [0] * 4
+
+
+def test_unseen_validation_set_over_unused_colours(data_dir, tmp_path):
+    dm = tiny(data_dir, unseen_val_colors=[8, 9, 10, 11], unseen_val_videos_per_task=2)
+    plain = tiny(data_dir)
+    # its own file beside the preset's; the preset's splits are untouched
+    assert dm.val_set_names == ["val", "val_unseen"] and plain.val_set_names == ["val"]
+    assert [v.starts.tolist() for v in dm.val_videos] == [v.starts.tolist() for v in plain.val_videos]
+    unseen = dm._load("val_unseen")
+    assert len(unseen) == 3 * 2  # n_tasks pairs, 2 videos each
+    assert {c for goals in dm._tasks["val_unseen"].values() for c in goals} <= {8, 9, 10, 11}
+    assert {c for shown in dm._shown_colors["val_unseen"] for c in shown} <= {8, 9, 10, 11}
+    loaders = dm.val_dataloader()
+    assert len(loaders) == 2 and loaders[1].dataset.sequences == unseen
+    assert loaders[0].dataset.sequences == dm.val_videos
+
+    # a real Trainer logs each set under its own prefix
+    model = ClassifierLocalizer({"name": "cnn3d", "n_way": None})
+    trainer = L.Trainer(accelerator="cpu", limit_val_batches=1, logger=False, enable_progress_bar=False,
+                        enable_model_summary=False, inference_mode=False, default_root_dir=tmp_path)
+    trainer.validate(model, datamodule=dm)
+    metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
+    for key in ("val/miou", "val_unseen/miou", "val_unseen/acc", "val_unseen/miou_smoothed"):
+        assert 0.0 <= metrics[key] <= 1.0, key
+    assert not any("dataloader_idx" in key for key in metrics)
 
 
 def test_configs_compose_and_instantiate(tmp_path):

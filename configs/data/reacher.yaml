@@ -45,3 +45,8 @@ hue_augment: false
 # choosing model.none_threshold=auto
 none_test: null
 none_max_pairs_per_task: 25
+# beyond the paper: a second validation set (metrics val_unseen/*) of tasks over colours that no
+# split of the preset uses, in a file of its own: how a setting does on colours it never trained
+# on, without a test video (a: [8, 9, 10, 11]; b: [12, ..., 17]; c uses all 72 colours). null: off
+unseen_val_colors: null
+unseen_val_videos_per_task: 10

@@ -12,6 +12,13 @@
   keep fewer than 2 training videos give none; ``0``, or no task qualifying: the held-out
   videos, as the original did), ``val_repeats`` repeats of at most ``val_max_pairs_per_task``
   pairs per task (a cheaper version of the protocol).
+- ``unseen_val_colors`` (beyond the paper; off by default): a second validation set, ``val_unseen``,
+  of tasks over colours that neither the training nor any test split uses, generated into a file
+  of its own (``unseen_val_videos_per_task`` videos of each pair/triple of those colours, a seed
+  of its own). The first validation set only holds videos of the training tasks, so it cannot
+  tell how a setting does on colours it never trained on; this one can, without a test video.
+  ``val_dataloader()`` is then ``[val, val_unseen]``; their metrics are ``val/*`` and
+  ``val_unseen/*`` (``val_set_names``). Checkpoints are still chosen by ``val/miou``.
 - test, in this order (``test_set_names``): ``same_task`` (the held-out videos again, full
   protocol), ``unseen_task`` (split ``test_unseen``), then ``bad_policy_arm`` and
   ``three_joint_arm`` when the preset has them; full protocol = ``eval_repeats`` repeats of all
@@ -36,6 +43,7 @@ the others keep all theirs for training. The split does not depend on
 
 from __future__ import annotations
 
+import math
 from functools import partial
 
 import logging
@@ -74,6 +82,10 @@ TEST_SPLITS = {
 }
 MIN_TRAIN_PER_TASK = 2  # an episode needs two distinct videos of a task
 NONE_TEST_SET = "none_of_the_above"
+# the metric prefix (and loaded name) of the validation set over unused colours
+UNSEEN_VAL_SET = "val_unseen"
+# its generator seed is the preset's plus this, so that its scenes are not the training split's
+UNSEEN_VAL_SEED_OFFSET = 1000
 # random stream of the none-of-the-above pairs (episodes.py uses 0: training, 1: evaluation)
 _NONE_STREAM = 3
 
@@ -185,15 +197,24 @@ class ReacherDataModule(L.LightningDataModule):
         hue_augment: bool = False,
         none_test: bool | None = None,
         none_max_pairs_per_task: int = 25,
+        unseen_val_colors: Sequence[int] | None = None,
+        unseen_val_videos_per_task: int = 10,
     ):
         super().__init__()
         # plain containers: datamodule hparams go into checkpoints, loaded with weights_only=True
         if isinstance(dataset_overrides, DictConfig):
             dataset_overrides = OmegaConf.to_container(dataset_overrides, resolve=True)
+        if unseen_val_colors is not None and not isinstance(unseen_val_colors, (list, tuple)):
+            unseen_val_colors = OmegaConf.to_container(unseen_val_colors) if OmegaConf.is_config(unseen_val_colors) else unseen_val_colors
         self.save_hyperparameters()
         self._check_arguments()
         self.preset_cfg = self._preset_cfg()
-        self._store = None
+        self.unseen_val_cfg = self._unseen_val_cfg()
+        # loaded name -> (generating config, split of its store)
+        self._sources = {split: (self.preset_cfg, split) for split in self._split_names}
+        if self.unseen_val_cfg is not None:
+            self._sources[UNSEEN_VAL_SET] = (self.unseen_val_cfg, TRAIN_SPLIT)
+        self._stores: dict[str, reacher_videos.VideoStore] = {}
         self._videos: dict[str, list[SnippetVideo]] = {}
         self._tasks: dict[str, dict[int, tuple[int, ...]]] = {}
         self.train_videos: list[SnippetVideo] = []
@@ -218,7 +239,7 @@ class ReacherDataModule(L.LightningDataModule):
             "meta_batch_size": 1, "episodes_per_epoch": 1, "snippet_batch_size": 1, "eval_batch_size": 1,
             "snippet_length": 1, "snippet_stride": 1, "eval_repeats": 1, "max_pairs_per_task": 1,
             "val_repeats": 1, "val_max_pairs_per_task": 1, "num_workers": 0, "min_heldout_per_task": 2,
-            "val_videos_per_task": 0, "none_max_pairs_per_task": 1,
+            "val_videos_per_task": 0, "none_max_pairs_per_task": 1, "unseen_val_videos_per_task": 2,
         }
         for key, minimum in at_least.items():
             value = hp[key]
@@ -267,22 +288,62 @@ class ReacherDataModule(L.LightningDataModule):
         self._split_names = [plan["split"] for plan in reacher_videos.split_plans(config)]
         return preset_cfg
 
+    def _unseen_val_cfg(self) -> dict[str, Any] | None:
+        """The generating config of the ``val_unseen`` set: the preset's, over ``unseen_val_colors``
+        (every pair/triple of them), with no test split; None when off."""
+        hp = self.hparams
+        if hp.unseen_val_colors is None or len(hp.unseen_val_colors) == 0:
+            return None
+        colors = list(hp.unseen_val_colors)
+        if any(isinstance(c, bool) or not isinstance(c, int) for c in colors):
+            raise ValueError(f"data.unseen_val_colors: expected a list of colour ids, got {colors!r}")
+        config = reacher_videos.resolve_config(self.preset_cfg)
+        used = {"colors": config["colors"], "unseen_colors": config["unseen_colors"]}
+        if config["extra_tests"] and config["extra_test_videos_per_task"] > 0:
+            used["extra_test_colors"] = config["extra_test_colors"]
+        for key, ids in used.items():
+            overlap = sorted(set(colors) & set(ids))
+            if overlap:
+                raise ValueError(
+                    f"data.unseen_val_colors: {overlap} are in preset {hp.preset!r}'s {key} {list(ids)}; a validation "
+                    "set over unseen colours must use colours that no training or test split uses"
+                )
+        n_tasks = config["n_tasks"]
+        if n_tasks is not None and n_tasks >= math.comb(len(colors), config["task_length"]):
+            n_tasks = None
+        unseen_val_cfg = {
+            # as many tasks as the preset's splits have (all pairs/triples when that is more)
+            **self.preset_cfg, "colors": colors, "n_tasks": n_tasks, "videos_per_task": hp.unseen_val_videos_per_task,
+            "unseen_colors": [], "unseen_videos_per_task": 0, "extra_test_videos_per_task": 0,
+            "seed": config["seed"] + UNSEEN_VAL_SEED_OFFSET,
+        }
+        try:
+            reacher_videos.resolve_config(unseen_val_cfg)
+        except ValueError as error:
+            raise ValueError(f"data.unseen_val_colors={colors}: {error}") from error
+        return unseen_val_cfg
+
     # ------------------------------------------------------------------------------------------
     # data
 
     def prepare_data(self) -> None:
-        reacher_videos.ensure_dataset(self.preset_cfg, self.hparams.data_dir)
+        for config in {id(c): c for c, _ in self._sources.values()}.values():
+            reacher_videos.ensure_dataset(config, self.hparams.data_dir)
 
-    def _open_store(self):
-        if self._store is None:
-            path = reacher_videos.ensure_dataset(self.preset_cfg, self.hparams.data_dir)
-            self._store = reacher_videos.VideoStore(path)
-        return self._store
+    def _open_store(self, name: str = TRAIN_SPLIT) -> reacher_videos.VideoStore:
+        """The store that holds the loaded name's videos."""
+        config, _ = self._sources[name]
+        key = reacher_videos.dataset_path(config, self.hparams.data_dir).name
+        if key not in self._stores:
+            self._stores[key] = reacher_videos.VideoStore(reacher_videos.ensure_dataset(config, self.hparams.data_dir))
+        return self._stores[key]
 
-    def _load(self, split: str) -> list[SnippetVideo]:
-        """A split's videos as snippet sequences, loaded once."""
-        if split not in self._videos:
-            store = self._open_store()
+    def _load(self, name: str) -> list[SnippetVideo]:
+        """A split's videos as snippet sequences, loaded once (``name``: a split of the preset's
+        store, or ``val_unseen``)."""
+        if name not in self._videos:
+            store = self._open_store(name)
+            split = self._sources[name][1]
             hp = self.hparams
             videos, shown = [], []
             for i, video in enumerate(store.load(split)):
@@ -301,11 +362,11 @@ class ReacherDataModule(L.LightningDataModule):
                     )
                 videos.append(seq)
                 shown.append(tuple(int(c) for c in video.colors))
-            self._videos[split] = videos
-            self._shown_colors[split] = shown
-            self._tasks[split] = {int(t): tuple(sorted(c)) for t, c in store.tasks(split).items()}
-            log.info("loaded split %r: %d videos, %d snippets", split, len(videos), sum(len(v) for v in videos))
-        return self._videos[split]
+            self._videos[name] = videos
+            self._shown_colors[name] = shown
+            self._tasks[name] = {int(t): tuple(sorted(c)) for t, c in store.tasks(split).items()}
+            log.info("loaded %r: %d videos, %d snippets", name, len(videos), sum(len(v) for v in videos))
+        return self._videos[name]
 
     def setup(self, stage: str | None = None) -> None:
         videos = self._load(TRAIN_SPLIT)
@@ -435,9 +496,20 @@ class ReacherDataModule(L.LightningDataModule):
         pairs = self._none_pairs(self.val_videos, hp.val_repeats, hp.val_max_pairs_per_task)
         return self._episode_loader(EvaluationDataset(self.val_videos, pairs))
 
-    def val_dataloader(self) -> DataLoader:
+    @property
+    def val_set_names(self) -> list[str]:
+        """The metric prefix of each validation loader, in ``val_dataloader()``'s order."""
+        return ["val"] + ([UNSEEN_VAL_SET] if self.unseen_val_cfg is not None else [])
+
+    def val_dataloader(self) -> DataLoader | list[DataLoader]:
         hp = self.hparams
-        return self._evaluation_loader(self.val_videos, self.train_task_classes, hp.val_repeats, hp.val_max_pairs_per_task)
+        same = self._evaluation_loader(self.val_videos, self.train_task_classes, hp.val_repeats, hp.val_max_pairs_per_task)
+        if self.unseen_val_cfg is None:
+            return same
+        unseen = self._evaluation_loader(
+            self._load(UNSEEN_VAL_SET), self._tasks[UNSEEN_VAL_SET], hp.val_repeats, hp.val_max_pairs_per_task
+        )
+        return [same, unseen]
 
     def test_dataloader(self) -> list[DataLoader]:
         hp = self.hparams

@@ -74,6 +74,19 @@ def to_primitive(value: Any) -> Any:
     return value
 
 
+def loader_name(trainer, dataloader_idx: int, names_attribute: str, default: str = "") -> str:
+    """The name of one of the trainer's evaluation loaders, from the datamodule's list
+    (``test_set_names``, ``val_set_names``); without one: ``default`` for the first loader,
+    ``<default>_<index>`` (or the index) for the others."""
+    datamodule = trainer.datamodule
+    names = getattr(datamodule, names_attribute, None) if datamodule is not None else None
+    if names:
+        return names[dataloader_idx]
+    if dataloader_idx == 0:
+        return default
+    return f"{default}_{dataloader_idx}" if default else str(dataloader_idx)
+
+
 class ClassifierLocalizer(NetFromSpec, L.LightningModule):
     """Args:
         net: ``build_net`` spec; ``n_way: null`` = the datamodule's ``n_train_classes``.
@@ -188,12 +201,6 @@ class ClassifierLocalizer(NetFromSpec, L.LightningModule):
             record.update({f"{key}_smoothed": value for key, value in smoothed.items()})
             aggregator.add(int(batch["repeat"][b]), record)
 
-    def _set_name(self, dataloader_idx: int) -> str:
-        names = getattr(self.trainer.datamodule, "test_set_names", None) if self.trainer.datamodule else None
-        if names:
-            return names[dataloader_idx]
-        return "" if dataloader_idx == 0 else str(dataloader_idx)
-
     def _gathered(self, aggregator: ProtocolAggregator) -> ProtocolAggregator:
         """Every process's pairs (DDP), so that each rank logs the same protocol numbers."""
         if self.trainer.world_size <= 1 or not torch.distributed.is_initialized():
@@ -203,27 +210,29 @@ class ClassifierLocalizer(NetFromSpec, L.LightningModule):
         return ProtocolAggregator.from_rows(np.concatenate(rows), aggregator.names())
 
     def on_validation_epoch_start(self) -> None:
-        self._aggregators, self._feature_cache = {"val": ProtocolAggregator()}, {}
+        self._aggregators, self._feature_cache = {}, {}
 
     @torch.no_grad()
     def validation_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
-        self._evaluate_batch(batch, self._aggregators["val"], dataloader_idx)
+        # one aggregator per validation set (val, val_unseen): their metrics carry its prefix
+        prefix = loader_name(self.trainer, dataloader_idx, "val_set_names", "val")
+        self._evaluate_batch(batch, self._aggregators.setdefault(prefix, ProtocolAggregator()), dataloader_idx)
 
     def on_validation_epoch_end(self) -> None:
         self._feature_cache = {}
-        aggregator = self._gathered(self._aggregators["val"])
-        results = aggregator.compute()
-        if results:
-            self.log("val/miou", results["miou"][0], prog_bar=True)
-            self.log("val/acc", results["acc"][0])
-            self.log("val/miou_smoothed", results["miou_smoothed"][0])
+        for prefix, aggregator in self._aggregators.items():
+            results = self._gathered(aggregator).compute()
+            if results:
+                self.log(f"{prefix}/miou", results["miou"][0], prog_bar=prefix == "val")
+                self.log(f"{prefix}/acc", results["acc"][0])
+                self.log(f"{prefix}/miou_smoothed", results["miou_smoothed"][0])
 
     def on_test_epoch_start(self) -> None:
         self._aggregators, self._feature_cache = {}, {}
 
     @torch.no_grad()
     def test_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
-        aggregator = self._aggregators.setdefault(self._set_name(dataloader_idx), ProtocolAggregator())
+        aggregator = self._aggregators.setdefault(loader_name(self.trainer, dataloader_idx, "test_set_names"), ProtocolAggregator())
         self._evaluate_batch(batch, aggregator, dataloader_idx)
 
     def on_test_epoch_end(self) -> None:

@@ -50,7 +50,7 @@ from lfo.data.episodes import N_SYMMETRIES, dihedral
 from lfo.meta import REPTILE_INNER_OPTIMIZERS, maml_adapt, masked_cross_entropy, reptile_adapt, reptile_meta_loss
 from lfo.metrics import ProtocolAggregator, pair_metrics
 from lfo.models.checkpoints import NetFromSpec
-from lfo.models.classifier_module import to_primitive
+from lfo.models.classifier_module import loader_name, to_primitive
 
 log = logging.getLogger(__name__)
 
@@ -427,18 +427,14 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             accs.append(raw["acc"])
             smoothed_mious.append(smoothed["miou"])
             losses.append(query_loss.item())
-        # epoch means over the pairs (batch-size weighted), averaged over processes under DDP
-        options = dict(batch_size=len(mious), sync_dist=True)
-        self.log("val/miou", float(np.mean(mious)), prog_bar=True, **options)
-        self.log("val/acc", float(np.mean(accs)), **options)
-        self.log("val/miou_smoothed", float(np.mean(smoothed_mious)), **options)
-        self.log("val/query_loss", float(np.mean(losses)), **options)
-
-    def _test_set_name(self, dataloader_idx: int) -> str:
-        names = getattr(self.trainer.datamodule, "test_set_names", None) if self.trainer.datamodule else None
-        if names:
-            return names[dataloader_idx]
-        return "" if dataloader_idx == 0 else str(dataloader_idx)
+        # epoch means over the pairs (batch-size weighted), averaged over processes under DDP;
+        # one prefix per validation set (val, val_unseen), so no dataloader suffix
+        prefix = loader_name(self.trainer, dataloader_idx, "val_set_names", "val")
+        options = dict(batch_size=len(mious), sync_dist=True, add_dataloader_idx=False)
+        self.log(f"{prefix}/miou", float(np.mean(mious)), prog_bar=True, **options)
+        self.log(f"{prefix}/acc", float(np.mean(accs)), **options)
+        self.log(f"{prefix}/miou_smoothed", float(np.mean(smoothed_mious)), **options)
+        self.log(f"{prefix}/query_loss", float(np.mean(losses)), **options)
 
     # ------------------------------------------------------------------------------------------
     # choices made on validation episodes, before testing
@@ -503,7 +499,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         self.none_sweeps = {k: v for k, v in self.none_sweeps.items() if k == "validation"}
 
     def test_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
-        name = self._test_set_name(dataloader_idx)
+        name = loader_name(self.trainer, dataloader_idx, "test_set_names")
         aggregator = self._test_aggregators.setdefault(name, ProtocolAggregator())
         none_counts = self._none_counts.setdefault(name, np.zeros(3, dtype=np.int64))
         repeats = batch["repeat"].tolist()
