@@ -269,8 +269,29 @@ def test_hue_shifted_episodes_turn_demo_and_target_alike_and_keep_labels():
     assert torch.equal(shifted[2]["query_x"], shifted[2]["query_x"])  # deterministic
 
 
-def test_hue_augment_refuses_the_classifier_s_colour_labels():
+def test_channel_permuted_episodes_reorder_demo_and_target_alike_and_keep_labels():
+    from lfo.data.episodes import EpisodeDataset, SnippetVideo
+
+    orange = np.zeros((40, 8, 8, 3), dtype=np.uint8)
+    orange[..., 0], orange[..., 1] = 255, 170
+    videos = [SnippetVideo.from_frames(orange, np.repeat([3, 5], 20), task_id=0) for _ in range(3)]
+    plain = EpisodeDataset(videos, episodes_per_epoch=24, seed=1, augment=True)
+    permuted = EpisodeDataset(videos, episodes_per_epoch=24, seed=1, augment=True, channel_permute=True)
+    colours = set()
+    for i in range(24):
+        a, b = plain[i], permuted[i]
+        assert torch.equal(a["support_y"], b["support_y"]) and torch.equal(a["query_y"], b["query_y"])
+        demo_colour, target_colour = b["support_x"][0, :, 0, 0, 0], b["query_x"][0, :, 0, 0, 0]
+        assert torch.equal(demo_colour, target_colour)  # one order per episode
+        assert sorted(demo_colour.tolist()) == [0, 170, 255]  # the same values, reordered
+        colours.add(tuple(demo_colour.tolist()))
+    assert len(colours) == 6  # every order of the channels turns up
+    assert torch.equal(permuted[2]["query_x"], permuted[2]["query_x"])  # deterministic
+
+
+@pytest.mark.parametrize("key", ["hue_augment", "channel_permute"])
+def test_colour_augmentations_refuse_the_classifier_s_colour_labels(key):
     from lfo.data.reacher_datamodule import ReacherDataModule
 
-    with pytest.raises(ValueError, match="data.hue_augment.*train_sampling=episodes"):
-        ReacherDataModule(data_dir="unused", preset="a", train_sampling="snippets", hue_augment=True)
+    with pytest.raises(ValueError, match=f"data.{key}.*train_sampling=episodes"):
+        ReacherDataModule(data_dir="unused", preset="a", train_sampling="snippets", **{key: True})

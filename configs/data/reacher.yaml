@@ -38,6 +38,10 @@ augment: false
 # random angle, demo and target alike, so that training sees target colours beyond its own. This
 # covers the unseen-task colours too: report it as what it is, not as generalisation
 hue_augment: false
+# meta-training only (beyond the paper): each episode's colour channels in one random order of the
+# 6, demo and target alike; saturated colours stay saturated (a hue rotation dims them), and the
+# training colours' distances stay as they are. Like hue_augment, it reaches unseen colours
+channel_permute: false
 # "none of the above" test set (last test set, none_of_the_above): each held-out demo paired with a
 # video of another task that reaches one colour the demo shows but never reaches (its distractor);
 # those target snippets are labelled -1. null: on for preset b only. At most this many pairs per

@@ -105,6 +105,11 @@ def hue_rotation(x: torch.Tensor, degrees: float, channel_dim: int = 1) -> torch
     return moved.round_().to(torch.uint8) if x.dtype == torch.uint8 else moved.to(x.dtype)
 
 
+# the 6 orders of the R, G, B channels: isometries of the colour cube that keep greys grey and
+# map a saturated colour to a saturated one (hue h -> +-h + 120 k)
+CHANNEL_ORDERS = tuple(itertools.permutations(range(3)))
+
+
 class LabelledSequence(Protocol):
     """What episodes are built from: a time-ordered sequence of items with a global label each."""
 
@@ -231,6 +236,7 @@ class EpisodeDataset(Dataset):
         task_classes: Mapping[int, Sequence[int]] | None = None,
         augment: bool = False,
         hue_shift: bool = False,
+        channel_permute: bool = False,
     ):
         if episodes_per_epoch < 1:
             raise ValueError(f"episodes_per_epoch must be >= 1, got {episodes_per_epoch}")
@@ -247,6 +253,9 @@ class EpisodeDataset(Dataset):
         # RGB image sequences only: one random hue rotation per episode, the same for demo and
         # target, so that the backbone sees target colours beyond the training ones
         self.hue_shift = bool(hue_shift)
+        # RGB image sequences only: one random order of the colour channels per episode, demo and
+        # target alike; unlike a hue rotation, saturated colours stay as saturated as the palette's
+        self.channel_permute = bool(channel_permute)
 
     def __len__(self) -> int:
         return self.episodes_per_epoch
@@ -264,6 +273,10 @@ class EpisodeDataset(Dataset):
             degrees = rng.uniform(0.0, 360.0)
             for side in ("support_x", "query_x"):
                 episode[side] = hue_rotation(episode[side], degrees)
+        if self.channel_permute:
+            order = list(CHANNEL_ORDERS[int(rng.integers(len(CHANNEL_ORDERS)))])
+            for side in ("support_x", "query_x"):
+                episode[side] = episode[side][:, order]
         return episode
 
 

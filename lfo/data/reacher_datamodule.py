@@ -195,6 +195,7 @@ class ReacherDataModule(L.LightningDataModule):
         dataset_overrides: dict | None = None,
         augment: bool = False,
         hue_augment: bool = False,
+        channel_permute: bool = False,
         none_test: bool | None = None,
         none_max_pairs_per_task: int = 25,
         unseen_val_colors: Sequence[int] | None = None,
@@ -249,10 +250,11 @@ class ReacherDataModule(L.LightningDataModule):
             raise ValueError(f"data.videos_per_task: expected null or an integer >= 2, got {hp.videos_per_task!r}")
         if hp.none_test is not None and not isinstance(hp.none_test, bool):
             raise ValueError(f"data.none_test: expected true, false or null (on for preset b), got {hp.none_test!r}")
-        if hp.hue_augment and hp.train_sampling != "episodes":
-            raise ValueError("data.hue_augment: turns the colours of whole episodes, which keeps the demo's step labels "
-                             f"but not a classifier's colour labels; it needs data.train_sampling=episodes, got "
-                             f"{hp.train_sampling!r}")
+        for key in ("hue_augment", "channel_permute"):
+            if hp[key] and hp.train_sampling != "episodes":
+                raise ValueError(f"data.{key}: changes the colours of whole episodes, which keeps the demo's step labels "
+                                 f"but not a classifier's colour labels; it needs data.train_sampling=episodes, got "
+                                 f"{hp.train_sampling!r}")
         if not 0.0 <= hp.heldout_fraction < 1.0:
             raise ValueError(f"data.heldout_fraction: expected a number in [0, 1), got {hp.heldout_fraction!r}")
 
@@ -456,7 +458,7 @@ class ReacherDataModule(L.LightningDataModule):
             )
         dataset = EpisodeDataset(
             self.train_videos, hp.episodes_per_epoch, hp.seed, self.train_task_classes, augment=hp.augment,
-            hue_shift=hp.hue_augment,
+            hue_shift=hp.hue_augment, channel_permute=hp.channel_permute,
         )
         sampler = EpochSampler(len(dataset), start=self._episodes_done_this_epoch())
         return self._loader(dataset, batch_size=hp.meta_batch_size, sampler=sampler, collate_fn=partial(collate_episodes, as_float=False))
