@@ -289,9 +289,33 @@ def test_channel_permuted_episodes_reorder_demo_and_target_alike_and_keep_labels
     assert torch.equal(permuted[2]["query_x"], permuted[2]["query_x"])  # deterministic
 
 
-@pytest.mark.parametrize("key", ["hue_augment", "channel_permute"])
-def test_colour_augmentations_refuse_the_classifier_s_colour_labels(key):
+def test_hue_augment_refuses_the_classifier_s_colour_labels():
     from lfo.data.reacher_datamodule import ReacherDataModule
 
-    with pytest.raises(ValueError, match=f"data.{key}.*train_sampling=episodes"):
-        ReacherDataModule(data_dir="unused", preset="a", train_sampling="snippets", **{key: True})
+    with pytest.raises(ValueError, match="data.hue_augment.*train_sampling=episodes"):
+        ReacherDataModule(data_dir="unused", preset="a", train_sampling="snippets", hue_augment=True)
+
+
+def test_channel_permuted_snippets_take_the_label_of_the_colour_they_then_show():
+    from lfo.data.episodes import CHANNEL_ORDERS, SnippetDataset, SnippetVideo
+
+    orange = np.zeros((32, 8, 8, 3), dtype=np.uint8)
+    orange[..., 0], orange[..., 1] = 255, 170
+    grey = np.full((32, 8, 8, 3), 90, dtype=np.uint8)
+    videos = [SnippetVideo.from_frames(orange, np.full(32, 7), task_id=0), SnippetVideo.from_frames(grey, np.full(32, 9), task_id=0)]
+    # orange: a new class per order; grey: the same class under every order
+    table = np.array([[0, 1, 2, 3, 4, 5], [6, 6, 6, 6, 6, 6]])
+    dataset = SnippetDataset(videos, classes=[7, 9], seed=3, permuted_labels=table)
+    seen = set()
+    for i in range(60):
+        item, label = dataset[i]
+        rgb = tuple(int(v) for v in item[:, 0, 0, 0])
+        if dataset.targets[i % len(dataset)] == 1:
+            assert rgb == (90, 90, 90) and label == 6
+        else:
+            order = CHANNEL_ORDERS.index(tuple((255, 170, 0).index(v) for v in rgb))
+            assert label == table[0, order]
+            seen.add(label)
+    assert seen == set(range(6))
+    with pytest.raises(ValueError, match="permuted_labels: expected shape"):
+        SnippetDataset(videos, classes=[7, 9], permuted_labels=table[:, :3])

@@ -189,6 +189,25 @@ def test_unseen_validation_set_over_unused_colours(data_dir, tmp_path):
     assert not any("dataloader_idx" in key for key in metrics)
 
 
+def test_channel_permuted_classifier_learns_the_colours_its_training_colours_become(data_dir):
+    from lfo.envs.colors import color_rgb
+
+    dm = tiny(data_dir, train_sampling="snippets", channel_permute=True)
+    plain = tiny(data_dir, train_sampling="snippets")
+    colours, labels = dm.permuted_colors, dm.permuted_labels
+    assert plain.permuted_labels is None and plain.n_train_classes == len(plain.train_classes)
+    assert dm.n_train_classes == len(colours) > len(dm.train_classes)
+    assert labels.shape == (len(dm.train_classes), 6)
+    for c, colour_id in enumerate(dm.train_classes):
+        rgb = color_rgb(colour_id)
+        assert colours[labels[c, 0]] == pytest.approx(rgb)  # the identity order keeps the colour
+        assert colours[labels[c, 1]] == pytest.approx((rgb[0], rgb[2], rgb[1]))
+    # the identity order keeps the training colours apart
+    assert len(set(labels[:, 0].tolist())) == len(dm.train_classes)
+    batch = next(iter(dm.train_dataloader()))
+    assert int(batch["y"].max()) < dm.n_train_classes
+
+
 def test_configs_compose_and_instantiate(tmp_path):
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
         cfg = compose(

@@ -436,11 +436,19 @@ class SnippetDataset(Dataset):
     :class:`ShuffledEpochSampler`'s stream positions (``epoch * n + item``) can be fed directly."""
 
     def __init__(self, sequences: Sequence[LabelledSequence], classes: Sequence[int], augment: bool = False,
-                 seed: int = 0):
+                 seed: int = 0, permuted_labels: np.ndarray | None = None):
         self.sequences = list(sequences)
         # image snippets only: a random symmetry of the image plane per snippet and epoch, drawn
         # from (seed, stream position): the same with any number of workers and after a resume
         self.augment = bool(augment)
+        # RGB snippets only: (C, 6) labels, [c, o] being the label of class c's snippet with its
+        # channels in CHANNEL_ORDERS[o] (the colour it then shows); None: no channel permutation
+        if permuted_labels is not None:
+            permuted_labels = np.asarray(permuted_labels, dtype=np.int64)
+            if permuted_labels.shape != (len(classes), len(CHANNEL_ORDERS)):
+                raise ValueError(f"permuted_labels: expected shape ({len(classes)}, {len(CHANNEL_ORDERS)}) "
+                                 f"(classes x channel orders), got {permuted_labels.shape}")
+        self.permuted_labels = permuted_labels
         self.seed = int(seed)
         self.classes = [int(c) for c in classes]
         lengths = [len(s.labels) for s in self.sequences]
@@ -458,10 +466,14 @@ class SnippetDataset(Dataset):
     def __getitem__(self, index: int) -> tuple[torch.Tensor, int]:
         position, index = int(index), int(index) % len(self)
         seq = self.sequences[self.owner[index]]
-        item = seq.items(self.position[index])[0]
+        item, label = seq.items(self.position[index])[0], int(self.targets[index])
+        rng = np.random.default_rng((self.seed, _AUGMENT_STREAM, position))
         if self.augment:
-            item = dihedral(item, int(np.random.default_rng((self.seed, _AUGMENT_STREAM, position)).integers(N_SYMMETRIES)))
-        return item, int(self.targets[index])
+            item = dihedral(item, int(rng.integers(N_SYMMETRIES)))
+        if self.permuted_labels is not None:
+            order = int(rng.integers(len(CHANNEL_ORDERS)))
+            item, label = item[list(CHANNEL_ORDERS[order])], int(self.permuted_labels[label, order])
+        return item, label
 
 
 def collate_snippets(items: list[tuple[torch.Tensor, int]], as_float: bool = True) -> dict:

@@ -56,6 +56,7 @@ from torch.utils.data import DataLoader
 
 from lfo.data import reacher_videos
 from lfo.data.episodes import (
+    CHANNEL_ORDERS,
     EpisodeDataset,
     EpochSampler,
     EvaluationDataset,
@@ -250,11 +251,10 @@ class ReacherDataModule(L.LightningDataModule):
             raise ValueError(f"data.videos_per_task: expected null or an integer >= 2, got {hp.videos_per_task!r}")
         if hp.none_test is not None and not isinstance(hp.none_test, bool):
             raise ValueError(f"data.none_test: expected true, false or null (on for preset b), got {hp.none_test!r}")
-        for key in ("hue_augment", "channel_permute"):
-            if hp[key] and hp.train_sampling != "episodes":
-                raise ValueError(f"data.{key}: changes the colours of whole episodes, which keeps the demo's step labels "
-                                 f"but not a classifier's colour labels; it needs data.train_sampling=episodes, got "
-                                 f"{hp.train_sampling!r}")
+        if hp.hue_augment and hp.train_sampling != "episodes":
+            raise ValueError("data.hue_augment: turns the colours of whole episodes, which keeps the demo's step labels "
+                             "but not a classifier's colour labels; it needs data.train_sampling=episodes, got "
+                             f"{hp.train_sampling!r}")
         if not 0.0 <= hp.heldout_fraction < 1.0:
             raise ValueError(f"data.heldout_fraction: expected a number in [0, 1), got {hp.heldout_fraction!r}")
 
@@ -423,8 +423,36 @@ class ReacherDataModule(L.LightningDataModule):
         return sorted({c for classes in self.train_task_classes.values() for c in classes})
 
     @property
+    def permuted_colors(self) -> list[tuple[float, float, float]]:
+        """Under ``channel_permute`` with the classifier's snippets: the distinct RGB colours that
+        the training colours become under the 6 channel orders (the classes it learns); else []."""
+        return self._permuted_classes()[0]
+
+    @property
+    def permuted_labels(self) -> np.ndarray | None:
+        """(training colours, 6): the class of each training colour under each channel order."""
+        return self._permuted_classes()[1]
+
+    def _permuted_classes(self) -> tuple[list[tuple[float, float, float]], np.ndarray | None]:
+        if not (self.hparams.channel_permute and self.hparams.train_sampling == "snippets"):
+            return [], None
+        from lfo.envs.colors import color_rgb
+
+        colors: list[tuple[float, float, float]] = []
+        labels = np.zeros((len(self.train_classes), len(CHANNEL_ORDERS)), dtype=np.int64)
+        for c, color_id in enumerate(self.train_classes):
+            rgb = color_rgb(color_id)
+            for o, order in enumerate(CHANNEL_ORDERS):
+                permuted = tuple(round(rgb[channel], 6) for channel in order)
+                if permuted not in colors:
+                    colors.append(permuted)
+                labels[c, o] = colors.index(permuted)
+        return colors, labels
+
+    @property
     def n_train_classes(self) -> int:
-        return len(self.train_classes)
+        """The classifier's classes: the training colours, or what they become under channel_permute."""
+        return len(self.permuted_colors) or len(self.train_classes)
 
     @property
     def n_way(self) -> int:
@@ -444,7 +472,8 @@ class ReacherDataModule(L.LightningDataModule):
     def train_dataloader(self) -> DataLoader:
         hp = self.hparams
         if hp.train_sampling == "snippets":
-            dataset = SnippetDataset(self.train_videos, self.train_classes, augment=hp.augment, seed=hp.seed)
+            dataset = SnippetDataset(self.train_videos, self.train_classes, augment=hp.augment, seed=hp.seed,
+                                     permuted_labels=self.permuted_labels)
             drop_last = len(dataset) >= hp.snippet_batch_size
             # each epoch's order from (seed, epoch); resumed mid-epoch (ckpt_path=, Lightning has
             # restored its loop counters), it skips the snippets its epoch already used
