@@ -243,6 +243,32 @@ def test_each_validation_set_logs_under_its_own_prefix(tmp_path):
     assert both["val/miou"] != pytest.approx(both["val_unseen/miou"])
 
 
+def test_eval_symmetries_auto_chooses_the_views_of_best_validation_miou(tmp_path):
+    torch.manual_seed(0)
+    settings = dict(net=CNN_SPEC, algorithm="maml", inner_params="head", inner_steps=5, inner_lr=0.5, decoding="viterbi",
+                    switch_penalty=1.0)
+    data = EpisodeDataModule(snippet_videos(n_videos=3))
+    auto = MetaLocalizer(eval_symmetries="auto", eval_symmetries_grid=[1, 4], **settings)
+    assert auto.eval_symmetries == 1  # until chosen
+    weights = {k: v.clone() for k, v in auto.state_dict().items()}
+
+    def val_miou(views: int) -> float:
+        fixed = MetaLocalizer(eval_symmetries=views, **settings)
+        fixed.load_state_dict(weights)
+        trainer = _trainer(tmp_path)
+        trainer.validate(fixed, datamodule=data)
+        return float(trainer.callback_metrics["val/miou"])
+
+    trainer = _trainer(tmp_path)
+    trainer.test(auto, datamodule=data)
+    scores = {row["eval_symmetries"]: row["miou"] for row in auto.eval_symmetries_scores}
+    assert scores == {1: pytest.approx(val_miou(1)), 4: pytest.approx(val_miou(4))}
+    assert scores[1] != pytest.approx(scores[4])
+    assert auto.eval_symmetries == max(scores, key=lambda views: (scores[views], -views))
+    assert float(trainer.callback_metrics["test/eval_symmetries"]) == auto.eval_symmetries
+    assert float(trainer.callback_metrics["test/val_miou_symmetries_4"]) == pytest.approx(scores[4])
+
+
 def test_evaluation_uses_batch_statistics_and_does_not_touch_the_weights():
     torch.manual_seed(0)
     model = MetaLocalizer(net=CNN_SPEC, algorithm="maml", inner_steps=1).eval()
@@ -348,6 +374,9 @@ def test_episode_of_another_width_is_a_clear_error():
         ({"inner_steps": 0}, "model.inner_steps"),
         ({"eval_symmetries": 9}, "model.eval_symmetries"),
         ({"eval_symmetries": 0}, "model.eval_symmetries"),
+        ({"eval_symmetries": "best"}, "model.eval_symmetries"),
+        ({"eval_symmetries": "auto", "eval_symmetries_grid": [1, 1]}, "model.eval_symmetries_grid"),
+        ({"eval_symmetries": "auto", "eval_symmetries_grid": []}, "model.eval_symmetries_grid"),
         ({"algorithm": "reptile", "inner_params": "head"}, "model.inner_params"),
     ],
 )

@@ -24,8 +24,11 @@ eval_inner_steps: null
 # adapts once per symmetry of the image plane (1..8: quarter turns, then mirrored), demo and target
 # turned alike, and averages the target's probabilities; n times the evaluation cost. 8 against 1 on
 # validation: panel A seed 0 0.819 / 0.822, seed 2 0.802 / 0.767, panel B 0.752 / 0.736
-# (docs/results.md, eleventh session): choose it there per checkpoint. 1: the original
+# (docs/results.md, eleventh session). auto: the count of eval_symmetries_grid with the best mIoU
+# on the validation episodes, chosen at test time (one view before; outside a test run, e.g.
+# lfo.localize on the checkpoint, also one view). 1: the original
 eval_symmetries: 1
+eval_symmetries_grid: [1, 8]
 reptile_inner_optimizer: sgd  # unused by MAML
 lr: 1.0e-4
 weight_decay: 0.0

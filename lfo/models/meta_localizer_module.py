@@ -29,7 +29,9 @@ the weights being tested): `none_threshold="auto"` takes the threshold of best m
 `none_threshold_grid` on the datamodule's `none_val_dataloader()` episodes; `switch_penalty="auto"`
 takes the Viterbi penalty of best smoothed mIoU over `switch_penalty_grid` on `val_dataloader()`;
 `decoding="auto"` then takes the decoding of best smoothed mIoU over `decoding_grid` on the same
-episodes. Until then (during fit) "auto" means no none threshold, a penalty of 2.0 and Viterbi. Test sets whose
+episodes. `eval_symmetries="auto"` is chosen first, by mean snippet mIoU over `eval_symmetries_grid`
+on `val_dataloader()` (ties: fewer views), and the other choices use it. Until then (during fit)
+"auto" means no none threshold, a penalty of 2.0, Viterbi and one view. Test sets whose
 ground truth has -1 also get a threshold sweep over `none_threshold_grid` (`none_sweeps`).
 """
 
@@ -48,7 +50,7 @@ from torch import nn
 from lfo import decoding as temporal
 from lfo.data.episodes import N_SYMMETRIES, dihedral
 from lfo.meta import REPTILE_INNER_OPTIMIZERS, maml_adapt, masked_cross_entropy, reptile_adapt, reptile_meta_loss
-from lfo.metrics import ProtocolAggregator, pair_metrics
+from lfo.metrics import ProtocolAggregator, pair_metrics, snippet_miou
 from lfo.models.checkpoints import NetFromSpec
 from lfo.models.classifier_module import loader_name, to_primitive
 
@@ -119,7 +121,8 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             (validation, test, `lfo.localize`, localized clips) adapts once per symmetry of the
             image plane (`lfo.data.episodes.dihedral`, k = 0 .. n - 1), demo and target turned
             alike, and averages the target's probabilities (`SymmetryEnsemble`). Image networks
-            only; costs n times the evaluation.
+            only; costs n times the evaluation. "auto": chosen on validation from
+            `eval_symmetries_grid` (module docstring); one view until then.
         lr, weight_decay: the outer Adam.
         none_threshold: null = off; else a target snippet whose max class probability is below it
             is labelled -1 ("none of the above"); "auto": chosen on validation (module docstring).
@@ -142,7 +145,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         first_order: bool = False,
         inner_params: str = "all",
         eval_inner_steps: int | None = None,
-        eval_symmetries: int = 1,
+        eval_symmetries: int | str = 1,
         reptile_inner_optimizer: str = "sgd",
         lr: float = 1e-4,
         weight_decay: float = 0.0,
@@ -154,6 +157,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         none_threshold_grid: tuple[float, ...] = (0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99),
         switch_penalty_grid: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0),
         decoding_grid: tuple[str, ...] = ("viterbi", "median", "segments"),
+        eval_symmetries_grid: tuple[int, ...] = (1, N_SYMMETRIES),
     ):
         super().__init__()
         # Hydra hands over DictConfigs; hyper-parameters must stay plain (weights_only checkpoints)
@@ -161,6 +165,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         none_threshold_grid = [float(t) for t in to_primitive(none_threshold_grid)]
         switch_penalty_grid = [float(p) for p in to_primitive(switch_penalty_grid)]
         decoding_grid = [str(m) for m in to_primitive(decoding_grid)]
+        eval_symmetries_grid = list(to_primitive(eval_symmetries_grid))
         if algorithm not in ALGORITHMS:
             raise ValueError(f"model.algorithm must be one of {ALGORITHMS}, got {algorithm!r}")
         if reptile_inner_optimizer not in REPTILE_INNER_OPTIMIZERS:
@@ -177,12 +182,20 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             )
         if inner_steps < 1 or (eval_inner_steps is not None and eval_inner_steps < 1):
             raise ValueError(f"model.inner_steps / eval_inner_steps must be >= 1, got {inner_steps} / {eval_inner_steps}")
-        if isinstance(eval_symmetries, bool) or not isinstance(eval_symmetries, int) or not 1 <= eval_symmetries <= N_SYMMETRIES:
-            raise ValueError(f"model.eval_symmetries must be an integer in 1..{N_SYMMETRIES}, got {eval_symmetries!r}")
-        if eval_symmetries > 1 and net.get("name") not in IMAGE_NETS:
+        def is_view_count(value) -> bool:
+            return not isinstance(value, bool) and isinstance(value, int) and 1 <= value <= N_SYMMETRIES
+
+        if not (is_view_count(eval_symmetries) or eval_symmetries == AUTO):
+            raise ValueError(f"model.eval_symmetries must be an integer in 1..{N_SYMMETRIES} or 'auto', got {eval_symmetries!r}")
+        if not eval_symmetries_grid or not all(is_view_count(v) for v in eval_symmetries_grid) \
+                or len(set(eval_symmetries_grid)) != len(eval_symmetries_grid):
+            raise ValueError(f"model.eval_symmetries_grid must be a non-empty list of distinct integers in 1..{N_SYMMETRIES}, "
+                             f"got {eval_symmetries_grid!r}")
+        most_views = max(eval_symmetries_grid) if eval_symmetries == AUTO else eval_symmetries
+        if most_views > 1 and net.get("name") not in IMAGE_NETS:
             raise ValueError(
-                f"model.eval_symmetries={eval_symmetries} turns image snippets; model.net.name={net.get('name')!r} is not an "
-                f"image network ({IMAGE_NETS}): set model.eval_symmetries=1"
+                f"model.eval_symmetries={eval_symmetries} turns image snippets (up to {most_views} views); model.net.name="
+                f"{net.get('name')!r} is not an image network ({IMAGE_NETS}): set model.eval_symmetries=1"
             )
         if none_threshold is not None and none_threshold != AUTO and not (
             isinstance(none_threshold, (int, float)) and 0.0 < none_threshold < 1.0
@@ -215,6 +228,8 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         self.chosen_switch_penalty: float | None = None
         self.penalty_scores: list[dict] = []  # validation smoothed mIoU per switch penalty
         self.chosen_decoding: str | None = None
+        self.chosen_eval_symmetries: int | None = None
+        self.eval_symmetries_scores: list[dict] = []
         self.decoding_scores: list[dict] = []  # validation smoothed mIoU per decoding
         # "none" sweeps over none_threshold_grid: "validation" (what auto chose from), test sets
         self.none_sweeps: dict[str, list[dict]] = {}
@@ -288,7 +303,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
     def adapt(self, support_x: torch.Tensor, support_y: torch.Tensor) -> nn.Module:
         """A copy of the network adapted to one demo (evaluation: no outer gradient kept); with
         `eval_symmetries` > 1, a :class:`SymmetryEnsemble` of one adapted copy per symmetry."""
-        views = int(self.hparams.eval_symmetries)
+        views = self.eval_symmetries
         if views == 1:
             return self._adapt_one(support_x, support_y)
         if support_x.ndim != 5 or support_x.shape[-1] != support_x.shape[-2]:
@@ -405,6 +420,13 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
     def configure_optimizers(self):
         return torch.optim.Adam(self.net.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
 
+    @property
+    def eval_symmetries(self) -> int:
+        """The views each adaptation averages over, in use (model.eval_symmetries)."""
+        if self.hparams.eval_symmetries != AUTO:
+            return int(self.hparams.eval_symmetries)
+        return 1 if self.chosen_eval_symmetries is None else self.chosen_eval_symmetries
+
     # ------------------------------------------------------------------------------------------
     # evaluation
 
@@ -456,9 +478,30 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
                     pairs.append((probs.cpu().numpy(), query_y.cpu().numpy()))
         return pairs
 
+    def _choose_eval_symmetries(self, datamodule) -> list[tuple[np.ndarray, np.ndarray]]:
+        """eval_symmetries=auto: the view count of best mean snippet mIoU on the validation
+        episodes (ties: fewer views); returns those episodes' (probs, labels) at the choice."""
+        loader = datamodule.val_dataloader() if datamodule is not None else None
+        pairs_of, self.eval_symmetries_scores = {}, []
+        for views in sorted(self.hparams.eval_symmetries_grid):
+            self.chosen_eval_symmetries = views
+            pairs_of[views] = self._validation_pairs(loader) if loader is not None else []
+            if not pairs_of[views]:
+                raise ValueError("model.eval_symmetries=auto chooses on validation episodes (datamodule.val_dataloader()); "
+                                 "this datamodule gives none: name a number for model.eval_symmetries")
+            miou = float(np.mean([snippet_miou(probs.argmax(-1), labels) for probs, labels in pairs_of[views]]))
+            self.eval_symmetries_scores.append({"eval_symmetries": views, "miou": miou})
+        best = max(self.eval_symmetries_scores, key=lambda row: (row["miou"], -row["eval_symmetries"]))
+        self.chosen_eval_symmetries = int(self.trainer.strategy.broadcast(best["eval_symmetries"]))
+        log.info("eval_symmetries=auto: %d on validation (mIoU %s)", self.chosen_eval_symmetries,
+                 ", ".join(f"{row['eval_symmetries']} views {row['miou']:.4f}" for row in self.eval_symmetries_scores))
+        return pairs_of[self.chosen_eval_symmetries]
+
     def on_test_start(self) -> None:
-        """Choose the "auto" none threshold, switch penalty and decoding on validation episodes."""
+        """Choose the "auto" views, none threshold, switch penalty and decoding on validation
+        episodes."""
         datamodule = self.trainer.datamodule
+        validation_pairs = self._choose_eval_symmetries(datamodule) if self.hparams.eval_symmetries == AUTO else None
         if self.hparams.none_threshold == AUTO:
             loader = getattr(datamodule, "none_val_dataloader", lambda: None)()
             pairs = self._validation_pairs(loader) if loader is not None else []
@@ -476,7 +519,10 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         choose_penalty = self.hparams.switch_penalty == AUTO and may_use_viterbi
         if not (choose_penalty or choose_decoding):
             return
-        pairs = self._validation_pairs(datamodule.val_dataloader()) if datamodule is not None else []
+        if validation_pairs is not None:
+            pairs = validation_pairs
+        else:
+            pairs = self._validation_pairs(datamodule.val_dataloader()) if datamodule is not None else []
         if not pairs and choose_decoding:
             raise ValueError("model.decoding=auto chooses the decoding on validation episodes (datamodule.val_dataloader()); "
                              f"this datamodule gives none: name one of {temporal.DECODING_METHODS} for model.decoding")
@@ -537,6 +583,9 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             self.log(f"test/val_miou_smoothed_{row['decoding']}", row["miou_smoothed"], sync_dist=False)
         if self.chosen_decoding is not None:
             self.log(f"test/decoding_chosen_{self.chosen_decoding}", 1.0, sync_dist=False)
+        for row in self.eval_symmetries_scores:
+            self.log(f"test/val_miou_symmetries_{row['eval_symmetries']}", row["miou"], sync_dist=False)
+        self.log("test/eval_symmetries", float(self.eval_symmetries), sync_dist=False)
 
     def _log_none_sweep(self, name: str, suffix: str) -> None:
         """Sets whose ground truth has -1: precision/recall/F1 of "none" at every grid threshold
