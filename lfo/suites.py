@@ -239,11 +239,13 @@ def _value_keys(values: dict) -> list[str]:
 
 
 def table1_extra(results: dict[str, dict[str, float]]) -> dict[str, float]:
-    """What the meta-learning column chose on validation for its smoothed column: the validation
-    score of each decoding ``decoding=auto`` chose from, and the Viterbi penalty where in use."""
+    """What the meta-learning column chose on validation: the validation score of each decoding
+    ``decoding=auto`` chose from, the Viterbi penalty where in use, and the views of each
+    adaptation with the validation score of each count ``eval_symmetries=auto`` chose from."""
     meta = results.get("meta_learning", {})
     return {f"meta_learning: {key}": value for key, value in meta.items()
-            if key.startswith("test/val_miou_smoothed_") or key == "test/viterbi_penalty"}
+            if key.startswith(("test/val_miou_smoothed_", "test/val_miou_symmetries_"))
+            or key in ("test/viterbi_penalty", "test/eval_symmetries")}
 
 
 def table1_markdown(name: str, panel: str, rows: dict, record: dict, extra: dict[str, float | None]) -> str:

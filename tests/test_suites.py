@@ -11,7 +11,7 @@ from hydra import compose, initialize_config_dir
 
 from cli import ROOT, TINY_REACHER, run_script
 from lfo import paper
-from lfo.suites import column_configs, mean_over_seeds, ppo_steps, table2_body, table2_markdown
+from lfo.suites import column_configs, mean_over_seeds, ppo_steps, table1_extra, table2_body, table2_markdown
 
 
 
@@ -271,3 +271,10 @@ def test_table1_experiments_compose_both_columns(experiment, tmp_path):
     if experiment != "demo":  # the panels' recipe: head-only second order, decoding chosen on validation
         assert meta.model.inner_params == "head" and meta.model.first_order is False
         assert meta.model.decoding == "auto"
+
+
+def test_table1_lists_what_the_meta_learning_column_chose_on_validation():
+    meta = {"test/val_miou_smoothed_segments": 0.9, "test/viterbi_penalty": 2.0, "test/eval_symmetries": 8.0,
+            "test/val_miou_symmetries_1": 0.76, "test/val_miou_symmetries_8": 0.80, "test/miou_same_task": 0.8}
+    extra = table1_extra({"meta_learning": meta, "classifier": {"test/eval_symmetries": 1.0}})
+    assert extra == {f"meta_learning: {key}": value for key, value in meta.items() if key != "test/miou_same_task"}

@@ -11,6 +11,9 @@ data:
   # beyond the paper: random rotations/mirrors of the training videos (docs/results.md)
   augment: true
   preset: a
+  # beyond the paper: a second validation set (val_unseen/*) of tasks over colours no split of
+  # preset a uses, to see the unseen row's failure without a test video (docs/results.md)
+  unseen_val_colors: [8, 9, 10, 11]
 
 suite:
   name: table1_a
@@ -42,3 +45,7 @@ suite:
       # the smoothed column's decoding, chosen on validation (panel A: segments 0.878, Viterbi
       # 0.846, median 0.831; docs/results.md, Table I panel A, tenth session)
       - model.decoding=auto
+      # beyond the paper: one view, or the average over the 8 symmetries of the image plane,
+      # whichever is better on validation (8 against 1: panel A seed 2 0.802 / 0.767, seed 0
+      # 0.819 / 0.822; panel B 0.752 / 0.736; docs/results.md, eleventh session)
+      - model.eval_symmetries=auto

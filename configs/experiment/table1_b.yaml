@@ -11,6 +11,10 @@ data:
   # beyond the paper: random rotations/mirrors of the training videos (docs/results.md)
   augment: true
   preset: b
+  # beyond the paper: a second validation set (val_unseen/*) of tasks over colours no split of
+  # preset b uses, to see the unseen row's failure without a test video (docs/results.md)
+  unseen_val_colors: [12, 13, 14, 15, 16, 17]
+  unseen_val_videos_per_task: 6
 
 suite:
   name: table1_b
@@ -43,3 +47,7 @@ suite:
       # the smoothed column's decoding, chosen on validation (panel B: segments 0.885, Viterbi
       # 0.804, median 0.770; docs/results.md, Table I panel B, eleventh session)
       - model.decoding=auto
+      # beyond the paper: one view, or the average over the 8 symmetries of the image plane,
+      # whichever is better on validation (8 against 1: panel A seed 2 0.802 / 0.767, seed 0
+      # 0.819 / 0.822; panel B 0.752 / 0.736; docs/results.md, eleventh session)
+      - model.eval_symmetries=auto
