@@ -83,7 +83,7 @@ def test_validation_falls_back_to_the_heldout_videos(data_dir):
         ({"dataset_overrides": {"colors": [0, 1, 2]}}, "colors"),
         ({"dataset_overrides": {"videos_per_tsak": 3}}, "unknown reacher dataset keys"),
         ({"unseen_val_colors": [4, 8, 9, 10]}, r"unseen_val_colors: \[4\] are in preset 'a''s unseen_colors"),
-        ({"unseen_val_colors": [8, 9]}, "unseen_val_colors"),
+        ({"unseen_val_colors": [8, 9]}, r"unseen_val_colors=\[8, 9\].*at least n_shown"),
         ({"unseen_val_videos_per_task": 1}, "data.unseen_val_videos_per_task"),
     ],
 )
@@ -206,6 +206,23 @@ def test_channel_permuted_classifier_learns_the_colours_its_training_colours_bec
     assert len(set(labels[:, 0].tolist())) == len(dm.train_classes)
     batch = next(iter(dm.train_dataloader()))
     assert int(batch["y"].max()) < dm.n_train_classes
+
+
+def test_table1_data_config_keeps_plain_hyperparameters(tmp_path):
+    """Hydra hands the colour list over as a ListConfig; checkpoints load with weights_only=True."""
+    import io
+
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        cfg = compose(config_name="train", overrides=["experiment=table1_a", f"paths.data_dir={tmp_path}",
+                                                      f"paths.output_dir={tmp_path}"])
+    datamodule = hydra.utils.instantiate(cfg.data)
+    assert datamodule.hparams.unseen_val_colors == [8, 9, 10, 11] and type(datamodule.hparams.unseen_val_colors) is list
+    assert datamodule.val_set_names == ["val", "val_unseen"]
+    buffer = io.BytesIO()
+    torch.save(dict(datamodule.hparams), buffer)
+    buffer.seek(0)
+    assert torch.load(buffer, weights_only=True)["unseen_val_colors"] == [8, 9, 10, 11]
+    assert list(tmp_path.iterdir()) == []  # nothing generated before prepare_data
 
 
 def test_configs_compose_and_instantiate(tmp_path):

@@ -25,6 +25,7 @@ import torch
 from lightning.pytorch.loggers import WandbLogger
 
 from lfo.metrics import pair_metrics
+from lfo.models.classifier_module import loader_name
 
 SET_COLUMNS = ["test_set", "miou", "miou_std", "acc", "acc_std"]
 TASK_COLUMNS = ["test_set", "task_id", "pairs", "miou", "acc", "miou_smoothed"]
@@ -56,8 +57,7 @@ class ResultsTable(L.Callback):
         if not isinstance(batch, dict) or "task_id" not in batch:
             return  # not localization episodes (e.g. the reward model's frame pairs)
         # the task of each episode, in the order test_step appends to test_predictions
-        names = self._set_names(trainer)
-        name = names[dataloader_idx] if dataloader_idx < len(names) else str(dataloader_idx)
+        name = loader_name(trainer, dataloader_idx, "test_set_names")
         self._task_ids.setdefault(name, []).extend(int(t) for t in batch["task_id"])
 
     def _set_rows(self, trainer) -> list[list]:

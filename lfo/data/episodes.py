@@ -275,6 +275,9 @@ class EpisodeDataset(Dataset):
                 episode[side] = hue_rotation(episode[side], degrees)
         if self.channel_permute:
             order = list(CHANNEL_ORDERS[int(rng.integers(len(CHANNEL_ORDERS)))])
+            if episode["support_x"].ndim < 2 or episode["support_x"].shape[1] != 3:
+                raise ValueError(f"channel_permute reorders RGB channels (items (C=3, ...)); these items have shape "
+                                 f"{tuple(episode['support_x'].shape[1:])}")
             for side in ("support_x", "query_x"):
                 episode[side] = episode[side][:, order]
         return episode

@@ -206,8 +206,8 @@ class ReacherDataModule(L.LightningDataModule):
         # plain containers: datamodule hparams go into checkpoints, loaded with weights_only=True
         if isinstance(dataset_overrides, DictConfig):
             dataset_overrides = OmegaConf.to_container(dataset_overrides, resolve=True)
-        if unseen_val_colors is not None and not isinstance(unseen_val_colors, (list, tuple)):
-            unseen_val_colors = OmegaConf.to_container(unseen_val_colors) if OmegaConf.is_config(unseen_val_colors) else unseen_val_colors
+        if OmegaConf.is_config(unseen_val_colors):
+            unseen_val_colors = OmegaConf.to_container(unseen_val_colors, resolve=True)
         self.save_hyperparameters()
         self._check_arguments()
         self.preset_cfg = self._preset_cfg()
@@ -314,7 +314,8 @@ class ReacherDataModule(L.LightningDataModule):
         if n_tasks is not None and n_tasks >= math.comb(len(colors), config["task_length"]):
             n_tasks = None
         unseen_val_cfg = {
-            # as many tasks as the preset's splits have (all pairs/triples when that is more)
+            # as many tasks as the preset's splits have; null (all pairs/triples) when there are
+            # fewer combinations, which choose_tasks would take anyway, so the file's hash is canonical
             **self.preset_cfg, "colors": colors, "n_tasks": n_tasks, "videos_per_task": hp.unseen_val_videos_per_task,
             "unseen_colors": [], "unseen_videos_per_task": 0, "extra_test_videos_per_task": 0,
             "seed": config["seed"] + UNSEEN_VAL_SEED_OFFSET,
@@ -323,6 +324,13 @@ class ReacherDataModule(L.LightningDataModule):
             reacher_videos.resolve_config(unseen_val_cfg)
         except ValueError as error:
             raise ValueError(f"data.unseen_val_colors={colors}: {error}") from error
+        if hp.hue_augment or hp.channel_permute:
+            log.warning(
+                "data.unseen_val_colors with data.%s: the augmented training episodes show colours beyond the "
+                "training ones, so val_unseen/* measures tasks over colours training may have shown (hue_augment: "
+                "any hue; channel_permute: the training colours with their channels reordered)",
+                "hue_augment" if hp.hue_augment else "channel_permute",
+            )
         return unseen_val_cfg
 
     # ------------------------------------------------------------------------------------------
@@ -351,7 +359,7 @@ class ReacherDataModule(L.LightningDataModule):
             for i, video in enumerate(store.load(split)):
                 if len(video.labels) < hp.snippet_length:
                     raise ValueError(
-                        f"{store.path}: video {i} of split {split!r} has {len(video.labels)} frames, fewer than "
+                        f"{store.path}: video {i} of split {split!r} ({name}) has {len(video.labels)} frames, fewer than "
                         f"data.snippet_length={hp.snippet_length}"
                     )
                 seq = SnippetVideo.from_frames(
@@ -359,7 +367,7 @@ class ReacherDataModule(L.LightningDataModule):
                 )
                 if len(seq) == 0:
                     raise ValueError(
-                        f"{store.path}: video {i} of split {split!r} gives no snippet of {hp.snippet_length} frames "
+                        f"{store.path}: video {i} of split {split!r} ({name}) gives no snippet of {hp.snippet_length} frames "
                         "with a single label; lower data.snippet_length or set data.drop_mixed_windows=false"
                     )
                 videos.append(seq)
@@ -419,7 +427,8 @@ class ReacherDataModule(L.LightningDataModule):
 
     @property
     def train_classes(self) -> list[int]:
-        """The colour ids of the meta-train tasks; the classifier's class c is ``train_classes[c]``."""
+        """The colour ids of the meta-train tasks; the classifier's class c is ``train_classes[c]``
+        (under ``channel_permute``: ``permuted_colors[c]``, see ``permuted_labels``)."""
         return sorted({c for classes in self.train_task_classes.values() for c in classes})
 
     @property

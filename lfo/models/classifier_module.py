@@ -80,7 +80,7 @@ def loader_name(trainer, dataloader_idx: int, names_attribute: str, default: str
     ``<default>_<index>`` (or the index) for the others."""
     datamodule = trainer.datamodule
     names = getattr(datamodule, names_attribute, None) if datamodule is not None else None
-    if names:
+    if names and dataloader_idx < len(names):
         return names[dataloader_idx]
     if dataloader_idx == 0:
         return default

@@ -29,7 +29,8 @@ the weights being tested): `none_threshold="auto"` takes the threshold of best m
 `none_threshold_grid` on the datamodule's `none_val_dataloader()` episodes; `switch_penalty="auto"`
 takes the Viterbi penalty of best smoothed mIoU over `switch_penalty_grid` on `val_dataloader()`;
 `decoding="auto"` then takes the decoding of best smoothed mIoU over `decoding_grid` on the same
-episodes. `eval_symmetries="auto"` is chosen first, by mean snippet mIoU over `eval_symmetries_grid`
+episodes. Where `val_dataloader()` is several loaders (the reacher's `val` and `val_unseen`), every
+choice pools their episodes. `eval_symmetries="auto"` is chosen first, by mean snippet mIoU over `eval_symmetries_grid`
 on `val_dataloader()` (ties: fewer views), and the other choices use it. Until then (during fit)
 "auto" means no none threshold, a penalty of 2.0, Viterbi and one view. Test sets whose
 ground truth has -1 also get a threshold sweep over `none_threshold_grid` (`none_sweeps`).
@@ -229,6 +230,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         self.penalty_scores: list[dict] = []  # validation smoothed mIoU per switch penalty
         self.chosen_decoding: str | None = None
         self.chosen_eval_symmetries: int | None = None
+        self._warned_unchosen_views = False
         self.eval_symmetries_scores: list[dict] = []
         self.decoding_scores: list[dict] = []  # validation smoothed mIoU per decoding
         # "none" sweeps over none_threshold_grid: "validation" (what auto chose from), test sets
@@ -304,6 +306,13 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         """A copy of the network adapted to one demo (evaluation: no outer gradient kept); with
         `eval_symmetries` > 1, a :class:`SymmetryEnsemble` of one adapted copy per symmetry."""
         views = self.eval_symmetries
+        if self.hparams.eval_symmetries == AUTO and self.chosen_eval_symmetries is None and self._trainer is None \
+                and not self._warned_unchosen_views:
+            # lfo.localize, localized clips: no test run has chosen, and a checkpoint does not store the choice
+            log.warning("model.eval_symmetries=auto is chosen on validation when the module is tested and is not "
+                        "stored in its checkpoint: these adaptations use one view (load it with eval_symmetries=<n>, "
+                        "e.g. runs.load_module(ckpt, eval_symmetries=8), for more)")
+            self._warned_unchosen_views = True
         if views == 1:
             return self._adapt_one(support_x, support_y)
         if support_x.ndim != 5 or support_x.shape[-1] != support_x.shape[-2]:
