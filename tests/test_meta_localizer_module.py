@@ -243,6 +243,19 @@ def test_each_validation_set_logs_under_its_own_prefix(tmp_path):
     assert both["val/miou"] != pytest.approx(both["val_unseen/miou"])
 
 
+def test_auto_settings_are_chosen_on_the_first_validation_set_only(tmp_path):
+    torch.manual_seed(0)
+    model = MetaLocalizer(net=GRU_SPEC, algorithm="maml", inner_lr=0.5, inner_steps=5, decoding="auto")
+    seen, unseen = feature_sequences(seed=0), feature_sequences(seed=5)
+    scores = {}
+    for name, datamodule in (("both", TwoValidationSets(seen, unseen)), ("seen", EpisodeDataModule(seen)),
+                             ("unseen", EpisodeDataModule(unseen))):
+        _trainer(tmp_path).test(model, datamodule=datamodule)
+        scores[name] = [row["miou_smoothed"] for row in model.decoding_scores]
+    assert scores["both"] == pytest.approx(scores["seen"])
+    assert scores["both"] != pytest.approx(scores["unseen"])
+
+
 def test_eval_symmetries_auto_chooses_the_views_of_best_validation_miou(tmp_path):
     torch.manual_seed(0)
     settings = dict(net=CNN_SPEC, algorithm="maml", inner_params="head", inner_steps=5, inner_lr=0.5, decoding="viterbi",

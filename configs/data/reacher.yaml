@@ -51,7 +51,7 @@ none_test: null
 none_max_pairs_per_task: 25
 # beyond the paper: a second validation set (metrics val_unseen/*) of tasks over colours that no
 # split of the preset uses, in a file of its own: how a setting does on colours it never trained
-# on, without a test video (a: [8, 9, 10, 11]; b: [12, ..., 17]; c uses all 72 colours). The
-# model's "auto" choices at test time (views, decoding, switch penalty) pool both sets. null: off
+# on, without a test video (a: [8, 9, 10, 11]; b: [12, ..., 17]; c uses all 72 colours). For
+# reading: checkpoints and the model's "auto" settings are still chosen on val alone. null: off
 unseen_val_colors: null
 unseen_val_videos_per_task: 10

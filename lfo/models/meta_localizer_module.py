@@ -29,8 +29,8 @@ the weights being tested): `none_threshold="auto"` takes the threshold of best m
 `none_threshold_grid` on the datamodule's `none_val_dataloader()` episodes; `switch_penalty="auto"`
 takes the Viterbi penalty of best smoothed mIoU over `switch_penalty_grid` on `val_dataloader()`;
 `decoding="auto"` then takes the decoding of best smoothed mIoU over `decoding_grid` on the same
-episodes. Where `val_dataloader()` is several loaders (the reacher's `val` and `val_unseen`), every
-choice pools their episodes. `eval_symmetries="auto"` is chosen first, by mean snippet mIoU over `eval_symmetries_grid`
+episodes. Where `val_dataloader()` is several loaders (the reacher's `val` and `val_unseen`), these
+choices use the first only, as checkpoint selection does (`val/miou`); the others are for reading. `eval_symmetries="auto"` is chosen first, by mean snippet mIoU over `eval_symmetries_grid`
 on `val_dataloader()` (ties: fewer views), and the other choices use it. Until then (during fit)
 "auto" means no none threshold, a penalty of 2.0, Viterbi and one view. Test sets whose
 ground truth has -1 also get a threshold sweep over `none_threshold_grid` (`none_sweeps`).
@@ -487,10 +487,17 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
                     pairs.append((probs.cpu().numpy(), query_y.cpu().numpy()))
         return pairs
 
+    @staticmethod
+    def _choice_loader(datamodule):
+        """The validation episodes the "auto" settings are chosen on: ``val_dataloader()``, or its
+        first loader where it gives several (the others, such as ``val_unseen``, are for reading)."""
+        loader = datamodule.val_dataloader() if datamodule is not None else None
+        return loader[0] if isinstance(loader, (list, tuple)) and loader else loader
+
     def _choose_eval_symmetries(self, datamodule) -> list[tuple[np.ndarray, np.ndarray]]:
         """eval_symmetries=auto: the view count of best mean snippet mIoU on the validation
         episodes (ties: fewer views); returns those episodes' (probs, labels) at the choice."""
-        loader = datamodule.val_dataloader() if datamodule is not None else None
+        loader = self._choice_loader(datamodule)
         pairs_of, self.eval_symmetries_scores = {}, []
         for views in sorted(self.hparams.eval_symmetries_grid):
             self.chosen_eval_symmetries = views
@@ -531,7 +538,8 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         if validation_pairs is not None:
             pairs = validation_pairs
         else:
-            pairs = self._validation_pairs(datamodule.val_dataloader()) if datamodule is not None else []
+            loader = self._choice_loader(datamodule)
+            pairs = self._validation_pairs(loader) if loader is not None else []
         if not pairs and choose_decoding:
             raise ValueError("model.decoding=auto chooses the decoding on validation episodes (datamodule.val_dataloader()); "
                              f"this datamodule gives none: name one of {temporal.DECODING_METHODS} for model.decoding")
