@@ -18,7 +18,8 @@
   of its own). The first validation set only holds videos of the training tasks, so it cannot
   tell how a setting does on colours it never trained on; this one can, without a test video.
   ``val_dataloader()`` is then ``[val, val_unseen]``; their metrics are ``val/*`` and
-  ``val_unseen/*`` (``val_set_names``). Checkpoints are still chosen by ``val/miou``.
+  ``val_unseen/*`` (``val_set_names``). Checkpoints and the models' "auto" settings are still
+  chosen on ``val``: the new set is for reading.
 - test, in this order (``test_set_names``): ``same_task`` (the held-out videos again, full
   protocol), ``unseen_task`` (split ``test_unseen``), then ``bad_policy_arm`` and
   ``three_joint_arm`` when the preset has them; full protocol = ``eval_repeats`` repeats of all
