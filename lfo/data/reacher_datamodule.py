@@ -338,7 +338,7 @@ class ReacherDataModule(L.LightningDataModule):
     # data
 
     def prepare_data(self) -> None:
-        for config in {id(c): c for c, _ in self._sources.values()}.values():
+        for config in [self.preset_cfg] + ([self.unseen_val_cfg] if self.unseen_val_cfg is not None else []):
             reacher_videos.ensure_dataset(config, self.hparams.data_dir)
 
     def _open_store(self, name: str = TRAIN_SPLIT) -> reacher_videos.VideoStore:

@@ -29,9 +29,10 @@ the weights being tested): `none_threshold="auto"` takes the threshold of best m
 `none_threshold_grid` on the datamodule's `none_val_dataloader()` episodes; `switch_penalty="auto"`
 takes the Viterbi penalty of best smoothed mIoU over `switch_penalty_grid` on `val_dataloader()`;
 `decoding="auto"` then takes the decoding of best smoothed mIoU over `decoding_grid` on the same
-episodes. Where `val_dataloader()` is several loaders (the reacher's `val` and `val_unseen`), these
-choices use the first only, as checkpoint selection does (`val/miou`); the others are for reading. `eval_symmetries="auto"` is chosen first, by mean snippet mIoU over `eval_symmetries_grid`
-on `val_dataloader()` (ties: fewer views), and the other choices use it. Until then (during fit)
+episodes. `eval_symmetries="auto"` is chosen first, by mean snippet mIoU over `eval_symmetries_grid`
+on those episodes (ties: fewer views), and the other choices use it. Where `val_dataloader()` is
+several loaders (the reacher's `val` and `val_unseen`), these choices use the first only, as
+checkpoint selection does (`val/miou`); the others are for reading. Until then (during fit)
 "auto" means no none threshold, a penalty of 2.0, Viterbi and one view. Test sets whose
 ground truth has -1 also get a threshold sweep over `none_threshold_grid` (`none_sweeps`).
 """
@@ -89,6 +90,11 @@ def _autograd_ready(t: torch.Tensor) -> torch.Tensor:
         return t
     with torch.inference_mode(False):
         return t.clone()
+
+
+def _is_view_count(value) -> bool:
+    """A valid model.eval_symmetries number: 1 .. N_SYMMETRIES views."""
+    return not isinstance(value, bool) and isinstance(value, int) and 1 <= value <= N_SYMMETRIES
 
 
 class SymmetryEnsemble(nn.Module):
@@ -183,12 +189,9 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             )
         if inner_steps < 1 or (eval_inner_steps is not None and eval_inner_steps < 1):
             raise ValueError(f"model.inner_steps / eval_inner_steps must be >= 1, got {inner_steps} / {eval_inner_steps}")
-        def is_view_count(value) -> bool:
-            return not isinstance(value, bool) and isinstance(value, int) and 1 <= value <= N_SYMMETRIES
-
-        if not (is_view_count(eval_symmetries) or eval_symmetries == AUTO):
+        if not (_is_view_count(eval_symmetries) or eval_symmetries == AUTO):
             raise ValueError(f"model.eval_symmetries must be an integer in 1..{N_SYMMETRIES} or 'auto', got {eval_symmetries!r}")
-        if not eval_symmetries_grid or not all(is_view_count(v) for v in eval_symmetries_grid) \
+        if not eval_symmetries_grid or not all(_is_view_count(v) for v in eval_symmetries_grid) \
                 or len(set(eval_symmetries_grid)) != len(eval_symmetries_grid):
             raise ValueError(f"model.eval_symmetries_grid must be a non-empty list of distinct integers in 1..{N_SYMMETRIES}, "
                              f"got {eval_symmetries_grid!r}")
