@@ -53,6 +53,16 @@ def test_cnn3d_shapes_init_and_batch_statistics():
         net(torch.rand(2, 3, 8, 64, 64))
 
 
+def test_cnn3d_widths_are_configurable_and_checked():
+    net = build_net({"name": "cnn3d", "n_way": 2, "channels": [32, 32, 8]})
+    assert [m.out_channels for m in net.backbone if isinstance(m, nn.Conv3d)] == [32, 32, 8]
+    assert net.backbone[-2].in_features == 8 * 16 * 2 * 2
+    assert net(torch.rand(2, 3, 16, 64, 64)).shape == (2, 2)
+    for bad in ([8, 16], [8, 0, 16]):
+        with pytest.raises(ValueError, match="model.net.channels: expected 3 positive integers"):
+            build_net({"name": "cnn3d", "n_way": 2, "channels": bad})
+
+
 def test_build_net_errors():
     with pytest.raises(ValueError, match="expected one of"):
         build_net({"name": "nope"})

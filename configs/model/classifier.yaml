@@ -8,6 +8,9 @@ model:
     name: cnn3d
     # batch (the original: each video normalised by its own snippets) | running | group | instance
     norm: batch
+    # output channels of the three conv blocks (the original: [8, 16, 16]; beyond it, wider first
+    # blocks, lfo/models/components/cnn3d.py); a MAML run from init_from needs the classifier's
+    channels: [8, 16, 16]
     # null: the number of meta-train classes, read from the datamodule (n_train_classes)
     n_way: null
   lr: 1.0e-4

@@ -9,6 +9,9 @@ net:
   name: cnn3d
   # batch (the original: each video normalised by its own snippets) | running | group | instance
   norm: batch
+  # output channels of the three conv blocks (the original: [8, 16, 16]; beyond it, wider first
+  # blocks, lfo/models/components/cnn3d.py); a MAML run from init_from needs the classifier's
+  channels: [8, 16, 16]
   # null: goals per task, read from the datamodule (n_way) at setup and stored in the checkpoint
   n_way: null
 algorithm: maml

@@ -4,6 +4,10 @@ Input ``(N, 3, 16, 64, 64)`` snippets, float in [0, 1] or uint8 frames (scaled h
 layer to the 256-d feature space, and a linear head to ``n_way`` logits. The N snippets are
 independent (only BatchNorm's batch statistics couple them).
 
+Widths (``channels``, beyond the paper): the blocks' output channels, the original's 8, 16, 16 by
+default. The first block, on the 64 x 64 input, dominates the cost: one training step of a batch
+of 32 on one core takes about 1.1x as long with 16, 32, 16 and 2.2x with 32, 32, 16.
+
 Paddings: the original is TensorFlow with "SAME" padding; here each conv pads half its kernel,
 ``(3, 3, 3)`` for k7 and ``(1, 1, 1)`` for k3, which gives the same output sizes:
 time 16 -> 16 -> 16 -> 16 (stride 1), space 64 -> 16 -> 4 -> 2 (strides 4, 4, 2), so the last
@@ -21,10 +25,13 @@ features no longer depend on what else is in the batch.
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import torch
 from torch import nn
 
 SNIPPET_SHAPE = (3, 16, 64, 64)
+ORIGINAL_CHANNELS = (8, 16, 16)
 NORMS = ("batch", "running", "group", "instance")
 
 
@@ -51,13 +58,19 @@ def _conv_block(c_in: int, c_out: int, kernel: int, spatial_stride: int, norm: s
 class Cnn3dBackbone(nn.Sequential):
     """Snippets ``(N, 3, 16, 64, 64)`` -> features ``(N, feature_dim)``."""
 
-    def __init__(self, in_channels: int = 3, feature_dim: int = 256, norm: str = "batch"):
+    def __init__(
+        self, in_channels: int = 3, feature_dim: int = 256, norm: str = "batch", channels: Sequence[int] = ORIGINAL_CHANNELS
+    ):
+        channels = tuple(channels)
+        if len(channels) != 3 or any(not isinstance(c, int) or c < 1 for c in channels):
+            raise ValueError(f"model.net.channels: expected 3 positive integers (the original: {list(ORIGINAL_CHANNELS)}), got {list(channels)}")
+        c1, c2, c3 = channels
         super().__init__(
-            *_conv_block(in_channels, 8, 7, 4, norm),
-            *_conv_block(8, 16, 7, 4, norm),
-            *_conv_block(16, 16, 3, 2, norm),
+            *_conv_block(in_channels, c1, 7, 4, norm),
+            *_conv_block(c1, c2, 7, 4, norm),
+            *_conv_block(c2, c3, 3, 2, norm),
             nn.Flatten(),
-            nn.Linear(16 * 16 * 2 * 2, feature_dim),
+            nn.Linear(c3 * 16 * 2 * 2, feature_dim),
             nn.ReLU(),
         )
         self.in_channels = in_channels
@@ -77,12 +90,18 @@ class Cnn3d(nn.Module):
     """``backbone`` (-> 256-d features) and ``head`` (``nn.Linear`` -> ``n_way`` logits)."""
 
     def __init__(
-        self, n_way: int, in_channels: int = 3, feature_dim: int = 256, init_std: float = 0.02, norm: str = "batch"
+        self,
+        n_way: int,
+        in_channels: int = 3,
+        feature_dim: int = 256,
+        init_std: float = 0.02,
+        norm: str = "batch",
+        channels: Sequence[int] = ORIGINAL_CHANNELS,
     ):
         super().__init__()
         if n_way < 1:
             raise ValueError(f"cnn3d: n_way must be >= 1, got {n_way}")
-        self.backbone = Cnn3dBackbone(in_channels, feature_dim, norm)
+        self.backbone = Cnn3dBackbone(in_channels, feature_dim, norm, channels)
         self.head = nn.Linear(feature_dim, n_way)
         for module in self.modules():
             if isinstance(module, (nn.Conv3d, nn.Linear)):
