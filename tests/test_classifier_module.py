@@ -91,6 +91,11 @@ def test_init_from_loads_backbone_and_leaves_head_fresh(tmp_path):
     torch.save({"state_dict": {"other.weight": torch.zeros(1)}}, tmp_path / "foreign.ckpt")
     with pytest.raises(ValueError, match="no 'backbone.' weights"):
         init_from_checkpoint(target, tmp_path / "foreign.ckpt")
+    # a wider classifier: the error names the shapes and the checkpoint's net spec
+    wide = ClassifierLocalizer({"name": "cnn3d", "n_way": 4, "channels": [16, 16, 16]})
+    torch.save({"state_dict": wide.state_dict(), "hyper_parameters": dict(wide.hparams)}, tmp_path / "wide.ckpt")
+    with pytest.raises(ValueError, match=r"another shape.*'channels': \[16, 16, 16\].*model.net.channels"):
+        init_from_checkpoint(target, tmp_path / "wide.ckpt")
 
 
 # ----------------------------------------------------------------------------------------------

@@ -47,7 +47,9 @@ def init_from_checkpoint(net: nn.Module, path: str | Path, exclude: Sequence[str
     mismatched = [k for k, v in source.items() if k in target and target[k].shape != v.shape]
     if mismatched:
         shapes = {k: (tuple(source[k].shape), tuple(target[k].shape)) for k in mismatched}
-        raise ValueError(f"{path}: weights of another shape than the net's (checkpoint, net): {shapes}")
+        spec = (checkpoint.get("hyper_parameters") or {}).get("net")
+        hint = f"; the checkpoint's model.net was {spec}: match its sizes (e.g. model.net.channels)" if spec else ""
+        raise ValueError(f"{path}: weights of another shape than the net's (checkpoint, net): {shapes}{hint}")
     result = net.load_state_dict(source, strict=False)
     report = LoadReport(sorted(set(source) & set(target)), sorted(result.missing_keys), sorted(result.unexpected_keys))
     log.info(
