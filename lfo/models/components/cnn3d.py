@@ -6,7 +6,8 @@ independent (only BatchNorm's batch statistics couple them).
 
 Widths (``channels``, beyond the paper): the blocks' output channels, the original's 8, 16, 16 by
 default. The first block, on the 64 x 64 input, dominates the cost: one training step of a batch
-of 32 on one core takes about 1.1x as long with 16, 32, 16 and 2.2x with 32, 32, 16.
+of 32 on one core takes about 1.2x as long with 16, 32, 16 and 2.3x with 32, 32, 16
+(bench/bench_cnn3d_widths.py, docs/benchmarks.md).
 
 Paddings: the original is TensorFlow with "SAME" padding; here each conv pads half its kernel,
 ``(3, 3, 3)`` for k7 and ``(1, 1, 1)`` for k3, which gives the same output sizes:
