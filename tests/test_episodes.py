@@ -319,3 +319,55 @@ def test_channel_permuted_snippets_take_the_label_of_the_colour_they_then_show()
     assert seen == set(range(6))
     with pytest.raises(ValueError, match="permuted_labels: expected shape"):
         SnippetDataset(videos, classes=[7, 9], permuted_labels=table[:, :3])
+
+
+def test_random_color_mixing_stays_near_the_identity_and_checks_its_strength():
+    from lfo.data.episodes import mix_colors, random_color_mixing
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        matrix = random_color_mixing(rng, 0.4)
+        diagonal = np.diag(matrix)
+        off = matrix[~np.eye(3, dtype=bool)]
+        assert ((diagonal >= 0.6) & (diagonal <= 1.0)).all() and ((off >= 0.0) & (off <= 0.2)).all()
+    assert np.array_equal(random_color_mixing(rng, 0.0), np.eye(3))
+    for bad in (1.0, -0.1):
+        with pytest.raises(ValueError, match="colour mixing strength"):
+            random_color_mixing(rng, bad)
+    pixels = torch.tensor([[255, 0, 0], [10, 20, 30]], dtype=torch.uint8).T  # (C=3, 2 pixels)
+    assert torch.equal(mix_colors(pixels, np.eye(3), channel_dim=0), pixels)
+    swap = np.array([[0, 1, 0], [1, 0, 0], [0, 0, 2.0]])
+    assert mix_colors(pixels, swap, channel_dim=0)[:, 1].tolist() == [20, 10, 60]
+
+
+def test_color_mixed_episodes_mix_demo_and_target_alike_and_keep_labels():
+    from lfo.data.episodes import EpisodeDataset, SnippetDataset, SnippetVideo
+
+    orange = np.zeros((40, 8, 8, 3), dtype=np.uint8)
+    orange[..., 0], orange[..., 1] = 255, 170
+    videos = [SnippetVideo.from_frames(orange, np.repeat([3, 5], 20), task_id=0) for _ in range(3)]
+    plain = EpisodeDataset(videos, episodes_per_epoch=8, seed=1, augment=True)
+    mixed = EpisodeDataset(videos, episodes_per_epoch=8, seed=1, augment=True, color_mix=0.5)
+    colours = set()
+    for i in range(8):
+        a, b = plain[i], mixed[i]
+        assert torch.equal(a["support_y"], b["support_y"]) and torch.equal(a["query_y"], b["query_y"])
+        demo_colour, target_colour = b["support_x"][0, :, 0, 0, 0], b["query_x"][0, :, 0, 0, 0]
+        assert torch.equal(demo_colour, target_colour)  # one matrix per episode
+        assert int(demo_colour[2]) > 0  # blue, 0 in the video, takes some of red and green
+        colours.add(tuple(demo_colour.tolist()))
+    assert len(colours) == 8
+    assert torch.equal(mixed[2]["query_x"], mixed[2]["query_x"])  # deterministic
+    # snippets: each its own matrix, the label unchanged
+    snippets = SnippetDataset(videos, classes=[3, 5], seed=2, color_mix=0.2)
+    items = [snippets[i] for i in range(6)]
+    assert [label for _, label in items] == [int(snippets.targets[i]) for i in range(6)]
+    assert len({tuple(x[:, 0, 0, 0].tolist()) for x, _ in items}) == 6
+
+
+def test_color_mix_is_checked_by_the_datamodule():
+    from lfo.data.reacher_datamodule import ReacherDataModule
+
+    for bad in (1.0, -0.5, True):
+        with pytest.raises(ValueError, match="data.color_mix: expected a number in"):
+            ReacherDataModule(data_dir="unused", preset="a", color_mix=bad)

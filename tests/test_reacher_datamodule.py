@@ -235,7 +235,8 @@ def test_configs_compose_and_instantiate(tmp_path):
     datamodule = hydra.utils.instantiate(cfg.data)
     model = hydra.utils.instantiate(cfg.model)
     assert isinstance(datamodule, ReacherDataModule) and isinstance(model, ClassifierLocalizer)
-    assert model.hparams.net == {"name": "cnn3d", "norm": "batch", "n_way": None} and model.hparams.lr == 1e-4
+    assert model.hparams.net == {"name": "cnn3d", "norm": "batch", "channels": [8, 16, 16], "n_way": None}
+    assert type(model.hparams.net["channels"]) is list and model.hparams.lr == 1e-4
     assert list(tmp_path.iterdir()) == []  # nothing generated before prepare_data
 
 

@@ -42,6 +42,12 @@ hue_augment: false
 # 6, demo and target alike; saturated colours stay saturated (a hue rotation dims them), and the
 # training colours' distances stay as they are. Like hue_augment, it reaches unseen colours
 channel_permute: false
+# beyond the paper: each episode's (meta-training) or snippet's (classifier) colours times a random
+# matrix near the identity (gains from U(1 - s, 1), each channel taking up to s/2 of the others);
+# s in [0, 1), 0: off. Panel A's four training colours have red = 1 - blue and no middle channel
+# value but green's .67; mixing shows the features colours off that plane. Small s keeps the
+# classifier's colour labels apart, and the mixed colours stay near the training ones
+color_mix: 0.0
 # "none of the above" test set (last test set, none_of_the_above): each held-out demo paired with a
 # video of another task that reaches one colour the demo shows but never reaches (its distractor);
 # those target snippets are labelled -1. null: on for preset b only. At most this many pairs per

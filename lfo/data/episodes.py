@@ -88,21 +88,44 @@ def dihedral(x: torch.Tensor, k: int, dims: tuple[int, int] = (-2, -1)) -> torch
     return x.flip(dims[1]) if k >= 4 else x
 
 
+def mix_colors(x: torch.Tensor, matrix: torch.Tensor | np.ndarray, channel_dim: int = 1) -> torch.Tensor:
+    """Every RGB colour of ``x`` (uint8 or float in [0, 255]) times the 3 x 3 ``matrix``
+    (``rgb' = matrix @ rgb``), clamped to [0, 255]; uint8 stays uint8 (rounded)."""
+    matrix = torch.as_tensor(matrix, dtype=torch.float32)
+    moved = torch.movedim(x, channel_dim, -1).to(torch.float32) @ matrix.T
+    moved = torch.movedim(moved, -1, channel_dim).clamp_(0.0, 255.0)
+    return moved.round_().to(torch.uint8) if x.dtype == torch.uint8 else moved.to(x.dtype)
+
+
+def hue_rotation_matrix(degrees: float) -> torch.Tensor:
+    """The rotation of RGB space by ``degrees`` about the grey axis (Rodrigues' formula)."""
+    theta = math.radians(float(degrees))
+    k = torch.full((3,), 1.0 / math.sqrt(3.0), dtype=torch.float64)
+    cross = torch.tensor([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]], dtype=torch.float64)
+    return math.cos(theta) * torch.eye(3, dtype=torch.float64) + math.sin(theta) * cross \
+        + (1.0 - math.cos(theta)) * torch.outer(k, k)
+
+
 def hue_rotation(x: torch.Tensor, degrees: float, channel_dim: int = 1) -> torch.Tensor:
     """Rotate every RGB colour of ``x`` (uint8 or float in [0, 255]) about the grey axis by
     ``degrees``: hues turn, greys (the reacher's floor) stay, and so does brightness up to the
     clamping to [0, 255] (red at 60 degrees becomes (170, 170, 0)). 120 degrees maps
     red to green exactly. Used on whole episodes (demo and target alike), where labels are the
     demo's steps, not colours."""
-    theta = math.radians(float(degrees))
-    k = torch.full((3,), 1.0 / math.sqrt(3.0), dtype=torch.float64)
-    cross = torch.tensor([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]], dtype=torch.float64)
-    # Rodrigues: the rotation by theta about the unit axis k
-    rotation = math.cos(theta) * torch.eye(3, dtype=torch.float64) + math.sin(theta) * cross \
-        + (1.0 - math.cos(theta)) * torch.outer(k, k)
-    moved = torch.movedim(x, channel_dim, -1).to(torch.float32) @ rotation.T.to(torch.float32)
-    moved = torch.movedim(moved, -1, channel_dim).clamp_(0.0, 255.0)
-    return moved.round_().to(torch.uint8) if x.dtype == torch.uint8 else moved.to(x.dtype)
+    return mix_colors(x, hue_rotation_matrix(degrees), channel_dim)
+
+
+def random_color_mixing(rng: np.random.Generator, strength: float) -> np.ndarray:
+    """A random 3 x 3 colour matrix near the identity: each channel's gain from U(1 - strength, 1),
+    and each channel takes U(0, strength / 2) of each other channel. Panel A's training colours
+    are the corners (1, .67, 0), (0, .67, 1), (1, 1, 0), (0, 0, 1): red is always 1 - blue and
+    no channel takes a middle value but green's .67. Mixed colours leave that plane, so the
+    features must read each channel (docs/results.md, Table I panel A, thirteenth session)."""
+    if not 0.0 <= strength < 1.0:
+        raise ValueError(f"colour mixing strength: expected a number in [0, 1), got {strength!r}")
+    gains = rng.uniform(1.0 - strength, 1.0, size=3)
+    mixing = rng.uniform(0.0, strength / 2.0, size=(3, 3))
+    return np.where(np.eye(3, dtype=bool), gains[:, None], mixing)
 
 
 # the 6 orders of the R, G, B channels: isometries of the colour cube that keep greys grey and
@@ -237,6 +260,7 @@ class EpisodeDataset(Dataset):
         augment: bool = False,
         hue_shift: bool = False,
         channel_permute: bool = False,
+        color_mix: float = 0.0,
     ):
         if episodes_per_epoch < 1:
             raise ValueError(f"episodes_per_epoch must be >= 1, got {episodes_per_epoch}")
@@ -256,6 +280,9 @@ class EpisodeDataset(Dataset):
         # RGB image sequences only: one random order of the colour channels per episode, demo and
         # target alike; unlike a hue rotation, saturated colours stay as saturated as the palette's
         self.channel_permute = bool(channel_permute)
+        # RGB image sequences only: one random_color_mixing matrix per episode (0: none), demo and
+        # target alike
+        self.color_mix = float(color_mix)
 
     def __len__(self) -> int:
         return self.episodes_per_epoch
@@ -280,6 +307,10 @@ class EpisodeDataset(Dataset):
                                  f"{tuple(episode['support_x'].shape[1:])}")
             for side in ("support_x", "query_x"):
                 episode[side] = episode[side][:, order]
+        if self.color_mix > 0.0:
+            matrix = random_color_mixing(rng, self.color_mix)
+            for side in ("support_x", "query_x"):
+                episode[side] = mix_colors(episode[side], matrix)
         return episode
 
 
@@ -439,7 +470,7 @@ class SnippetDataset(Dataset):
     :class:`ShuffledEpochSampler`'s stream positions (``epoch * n + item``) can be fed directly."""
 
     def __init__(self, sequences: Sequence[LabelledSequence], classes: Sequence[int], augment: bool = False,
-                 seed: int = 0, permuted_labels: np.ndarray | None = None):
+                 seed: int = 0, permuted_labels: np.ndarray | None = None, color_mix: float = 0.0):
         self.sequences = list(sequences)
         # image snippets only: a random symmetry of the image plane per snippet and epoch, drawn
         # from (seed, stream position): the same with any number of workers and after a resume
@@ -452,6 +483,9 @@ class SnippetDataset(Dataset):
                 raise ValueError(f"permuted_labels: expected shape ({len(classes)}, {len(CHANNEL_ORDERS)}) "
                                  f"(classes x channel orders), got {permuted_labels.shape}")
         self.permuted_labels = permuted_labels
+        # RGB snippets only: one random_color_mixing matrix per snippet (0: none); the label stays
+        # the snippet's colour, so the strength must keep the training colours apart
+        self.color_mix = float(color_mix)
         self.seed = int(seed)
         self.classes = [int(c) for c in classes]
         lengths = [len(s.labels) for s in self.sequences]
@@ -476,6 +510,8 @@ class SnippetDataset(Dataset):
         if self.permuted_labels is not None:
             order = int(rng.integers(len(CHANNEL_ORDERS)))
             item, label = item[list(CHANNEL_ORDERS[order])], int(self.permuted_labels[label, order])
+        if self.color_mix > 0.0:
+            item = mix_colors(item, random_color_mixing(rng, self.color_mix), channel_dim=0)
         return item, label
 
 

@@ -198,6 +198,7 @@ class ReacherDataModule(L.LightningDataModule):
         augment: bool = False,
         hue_augment: bool = False,
         channel_permute: bool = False,
+        color_mix: float = 0.0,
         none_test: bool | None = None,
         none_max_pairs_per_task: int = 25,
         unseen_val_colors: Sequence[int] | None = None,
@@ -256,6 +257,8 @@ class ReacherDataModule(L.LightningDataModule):
             raise ValueError("data.hue_augment: turns the colours of whole episodes, which keeps the demo's step labels "
                              "but not a classifier's colour labels; it needs data.train_sampling=episodes, got "
                              f"{hp.train_sampling!r}")
+        if not isinstance(hp.color_mix, (int, float)) or isinstance(hp.color_mix, bool) or not 0.0 <= hp.color_mix < 1.0:
+            raise ValueError(f"data.color_mix: expected a number in [0, 1) (0: off), got {hp.color_mix!r}")
         if not 0.0 <= hp.heldout_fraction < 1.0:
             raise ValueError(f"data.heldout_fraction: expected a number in [0, 1), got {hp.heldout_fraction!r}")
 
@@ -483,7 +486,7 @@ class ReacherDataModule(L.LightningDataModule):
         hp = self.hparams
         if hp.train_sampling == "snippets":
             dataset = SnippetDataset(self.train_videos, self.train_classes, augment=hp.augment, seed=hp.seed,
-                                     permuted_labels=self.permuted_labels)
+                                     permuted_labels=self.permuted_labels, color_mix=hp.color_mix)
             drop_last = len(dataset) >= hp.snippet_batch_size
             # each epoch's order from (seed, epoch); resumed mid-epoch (ckpt_path=, Lightning has
             # restored its loop counters), it skips the snippets its epoch already used
@@ -497,7 +500,7 @@ class ReacherDataModule(L.LightningDataModule):
             )
         dataset = EpisodeDataset(
             self.train_videos, hp.episodes_per_epoch, hp.seed, self.train_task_classes, augment=hp.augment,
-            hue_shift=hp.hue_augment, channel_permute=hp.channel_permute,
+            hue_shift=hp.hue_augment, channel_permute=hp.channel_permute, color_mix=hp.color_mix,
         )
         sampler = EpochSampler(len(dataset), start=self._episodes_done_this_epoch())
         return self._loader(dataset, batch_size=hp.meta_batch_size, sampler=sampler, collate_fn=partial(collate_episodes, as_float=False))
