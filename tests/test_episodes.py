@@ -250,43 +250,36 @@ def test_hue_rotation_turns_colours_about_the_grey_axis():
     assert torch.equal(hue_rotation(pixels, 360.0, channel_dim=0), pixels)
 
 
-def test_hue_shifted_episodes_turn_demo_and_target_alike_and_keep_labels():
+def _episode_colours(rgb, n_episodes: int, **colour_options) -> list[tuple[int, ...]]:
+    """Episodes of one-colour videos with a colour augmentation: checks that labels are those of
+    the plain episodes, that demo and target got the same colour, and that the draw is
+    deterministic; returns each episode's colour."""
     from lfo.data.episodes import EpisodeDataset, SnippetVideo
 
-    red = np.zeros((40, 8, 8, 3), dtype=np.uint8)
-    red[..., 0] = 255
-    videos = [SnippetVideo.from_frames(red, np.repeat([3, 5], 20), task_id=0) for _ in range(3)]
-    plain = EpisodeDataset(videos, episodes_per_epoch=8, seed=1, augment=True)
-    shifted = EpisodeDataset(videos, episodes_per_epoch=8, seed=1, augment=True, hue_shift=True)
-    colours = set()
-    for i in range(8):
-        a, b = plain[i], shifted[i]
+    frames = np.zeros((40, 8, 8, 3), dtype=np.uint8)
+    frames[...] = np.asarray(rgb, dtype=np.uint8)
+    videos = [SnippetVideo.from_frames(frames, np.repeat([3, 5], 20), task_id=0) for _ in range(3)]
+    plain = EpisodeDataset(videos, episodes_per_epoch=n_episodes, seed=1, augment=True)
+    augmented = EpisodeDataset(videos, episodes_per_epoch=n_episodes, seed=1, augment=True, **colour_options)
+    colours = []
+    for i in range(n_episodes):
+        a, b = plain[i], augmented[i]
         assert torch.equal(a["support_y"], b["support_y"]) and torch.equal(a["query_y"], b["query_y"])
         demo_colour, target_colour = b["support_x"][0, :, 0, 0, 0], b["query_x"][0, :, 0, 0, 0]
-        assert torch.equal(demo_colour, target_colour)  # one angle per episode
-        colours.add(tuple(demo_colour.tolist()))
-    assert len(colours) == 8  # a new angle each episode
-    assert torch.equal(shifted[2]["query_x"], shifted[2]["query_x"])  # deterministic
+        assert torch.equal(demo_colour, target_colour)  # one draw per episode
+        colours.append(tuple(demo_colour.tolist()))
+    assert torch.equal(augmented[2]["query_x"], augmented[2]["query_x"])  # deterministic
+    return colours
+
+
+def test_hue_shifted_episodes_turn_demo_and_target_alike_and_keep_labels():
+    assert len(set(_episode_colours((255, 0, 0), 8, hue_shift=True))) == 8  # a new angle each episode
 
 
 def test_channel_permuted_episodes_reorder_demo_and_target_alike_and_keep_labels():
-    from lfo.data.episodes import EpisodeDataset, SnippetVideo
-
-    orange = np.zeros((40, 8, 8, 3), dtype=np.uint8)
-    orange[..., 0], orange[..., 1] = 255, 170
-    videos = [SnippetVideo.from_frames(orange, np.repeat([3, 5], 20), task_id=0) for _ in range(3)]
-    plain = EpisodeDataset(videos, episodes_per_epoch=24, seed=1, augment=True)
-    permuted = EpisodeDataset(videos, episodes_per_epoch=24, seed=1, augment=True, channel_permute=True)
-    colours = set()
-    for i in range(24):
-        a, b = plain[i], permuted[i]
-        assert torch.equal(a["support_y"], b["support_y"]) and torch.equal(a["query_y"], b["query_y"])
-        demo_colour, target_colour = b["support_x"][0, :, 0, 0, 0], b["query_x"][0, :, 0, 0, 0]
-        assert torch.equal(demo_colour, target_colour)  # one order per episode
-        assert sorted(demo_colour.tolist()) == [0, 170, 255]  # the same values, reordered
-        colours.add(tuple(demo_colour.tolist()))
-    assert len(colours) == 6  # every order of the channels turns up
-    assert torch.equal(permuted[2]["query_x"], permuted[2]["query_x"])  # deterministic
+    colours = _episode_colours((255, 170, 0), 24, channel_permute=True)
+    assert all(sorted(colour) == [0, 170, 255] for colour in colours)  # the same values, reordered
+    assert len(set(colours)) == 6  # every order of the channels turns up
 
 
 def test_hue_augment_refuses_the_classifier_s_colour_labels():
@@ -341,23 +334,14 @@ def test_random_color_mixing_stays_near_the_identity_and_checks_its_strength():
 
 
 def test_color_mixed_episodes_mix_demo_and_target_alike_and_keep_labels():
-    from lfo.data.episodes import EpisodeDataset, SnippetDataset, SnippetVideo
+    from lfo.data.episodes import SnippetDataset, SnippetVideo
 
+    colours = _episode_colours((255, 170, 0), 8, color_mix=0.5)
+    assert all(colour[2] > 0 for colour in colours)  # blue, 0 in the video, takes some of red and green
+    assert len(set(colours)) == 8
     orange = np.zeros((40, 8, 8, 3), dtype=np.uint8)
     orange[..., 0], orange[..., 1] = 255, 170
     videos = [SnippetVideo.from_frames(orange, np.repeat([3, 5], 20), task_id=0) for _ in range(3)]
-    plain = EpisodeDataset(videos, episodes_per_epoch=8, seed=1, augment=True)
-    mixed = EpisodeDataset(videos, episodes_per_epoch=8, seed=1, augment=True, color_mix=0.5)
-    colours = set()
-    for i in range(8):
-        a, b = plain[i], mixed[i]
-        assert torch.equal(a["support_y"], b["support_y"]) and torch.equal(a["query_y"], b["query_y"])
-        demo_colour, target_colour = b["support_x"][0, :, 0, 0, 0], b["query_x"][0, :, 0, 0, 0]
-        assert torch.equal(demo_colour, target_colour)  # one matrix per episode
-        assert int(demo_colour[2]) > 0  # blue, 0 in the video, takes some of red and green
-        colours.add(tuple(demo_colour.tolist()))
-    assert len(colours) == 8
-    assert torch.equal(mixed[2]["query_x"], mixed[2]["query_x"])  # deterministic
     # snippets: each its own matrix, the label unchanged
     snippets = SnippetDataset(videos, classes=[3, 5], seed=2, color_mix=0.2)
     items = [snippets[i] for i in range(6)]
