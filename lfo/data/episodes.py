@@ -118,7 +118,7 @@ def hue_rotation(x: torch.Tensor, degrees: float, channel_dim: int = 1) -> torch
 def random_color_mixing(rng: np.random.Generator, strength: float) -> np.ndarray:
     """A random 3 x 3 colour matrix near the identity: each channel's gain from U(1 - strength, 1),
     and each channel takes U(0, strength / 2) of each other channel. Panel A's training colours
-    are the corners (1, .67, 0), (0, .67, 1), (1, 1, 0), (0, 0, 1): red is always 1 - blue and
+    are (1, .67, 0), (0, .67, 1), (1, 1, 0) and (0, 0, 1): red is always 1 - blue, and
     no channel takes a middle value but green's .67. Mixed colours leave that plane, so the
     features must read each channel (docs/results.md, Table I panel A, thirteenth session)."""
     if not 0.0 <= strength < 1.0:

@@ -64,7 +64,10 @@ class Cnn3dBackbone(nn.Sequential):
     ):
         channels = tuple(channels)
         if len(channels) != 3 or any(not isinstance(c, int) or c < 1 for c in channels):
-            raise ValueError(f"model.net.channels: expected 3 positive integers (the original: {list(ORIGINAL_CHANNELS)}), got {list(channels)}")
+            raise ValueError(
+                f"model.net.channels: expected 3 positive integers (the original: {list(ORIGINAL_CHANNELS)}), "
+                f"got {list(channels)}"
+            )
         c1, c2, c3 = channels
         super().__init__(
             *_conv_block(in_channels, c1, 7, 4, norm),
