@@ -32,7 +32,9 @@ suite:
     classifier: [model=classifier, trainer.max_steps=10000, trainer.val_check_interval=500]
     # beyond the original: only the head adapts (second order through its 5 inner steps at 0.05),
     # on the 10 000-step classifier's features; validation mIoU 0.724 -> 0.81 within 100
-    # iterations, then level to 600 (docs/results.md, Table I panel A, ninth session)
+    # iterations (docs/results.md, Table I panel A, ninth session). 600 iterations, validated
+    # every 100: the best validation rose on seeds 3 and 2 (0.865 against 0.796 at 300; 0.802
+    # against 0.767) and stayed level on seed 0 (thirteenth session)
     meta_learning:
       - model=maml_cnn3d
       - "model.init_from={classifier}/checkpoints/last.ckpt"
@@ -40,8 +42,8 @@ suite:
       - model.first_order=false
       - model.inner_lr=0.05
       - model.inner_steps=5
-      - trainer.max_steps=300
-      - trainer.val_check_interval=50
+      - trainer.max_steps=600
+      - trainer.val_check_interval=100
       # the smoothed column's decoding, chosen on validation (panel A: segments 0.878, Viterbi
       # 0.846, median 0.831; docs/results.md, Table I panel A, tenth session)
       - model.decoding=auto
