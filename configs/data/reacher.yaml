@@ -45,8 +45,8 @@ channel_permute: false
 # beyond the paper: each episode's (meta-training) or snippet's (classifier) colours times a random
 # matrix near the identity (gains from U(1 - s, 1), each channel taking up to s/2 of the others);
 # s in [0, 1), 0: off. Panel A's four training colours have red = 1 - blue and no middle channel
-# value but green's .67; mixing shows the features colours off that plane. Small s keeps the
-# classifier's colour labels apart, and the mixed colours stay near the training ones
+# value but green's .67; mixing shows the features colours off that plane. Small s (0.2) keeps
+# the classifier's colour labels apart; at 0.5 yellow can come near the unseen 80° (docs/results.md)
 color_mix: 0.0
 # "none of the above" test set (last test set, none_of_the_above): each held-out demo paired with a
 # video of another task that reaches one colour the demo shows but never reaches (its distractor);
