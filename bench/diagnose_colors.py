@@ -27,8 +27,8 @@ from lfo.envs.colors import PALETTE
 from lfo.metrics import pair_metrics
 from lfo.models.classifier_module import ClassifierLocalizer, nearest_snippet_labels
 
-# backbone index (after the ReLU of each conv block, and of the FC layer) -> layer name
-LAYERS = {2: "block1", 5: "block2", 8: "block3", 11: "fc"}
+# the backbone's ReLUs in order: after each conv block, then after the FC layer
+LAYERS = ("block1", "block2", "block3", "fc")
 
 
 def hue_degrees(color_id: int) -> int:
@@ -38,7 +38,8 @@ def hue_degrees(color_id: int) -> int:
 @torch.no_grad()
 def layer_features(backbone: torch.nn.Sequential, snippets: torch.Tensor, layers: list[str]) -> dict[str, torch.Tensor]:
     """One video's snippets (one batch, as in evaluation) -> {layer: (N, D) features}."""
-    wanted = {i: name for i, name in LAYERS.items() if name in layers}
+    relus = [i for i, module in enumerate(backbone) if isinstance(module, torch.nn.ReLU)]
+    wanted = {i: name for i, name in zip(relus, LAYERS) if name in layers}
     out, h = {}, to_unit_float(snippets)
     for i, module in enumerate(backbone):
         h = module(h)
@@ -66,7 +67,7 @@ def main() -> None:
     parser.add_argument("--data-dir", default=None, help="default: the checkpoint's data_dir")
     parser.add_argument("--unseen-val-colors", type=int, nargs="*", default=None,
                         help="colour ids of the val_unseen set (default: the checkpoint's data.unseen_val_colors)")
-    parser.add_argument("--layers", nargs="+", default=list(LAYERS.values()), choices=list(LAYERS.values()))
+    parser.add_argument("--layers", nargs="+", default=list(LAYERS), choices=LAYERS)
     parser.add_argument("--max-pairs", type=int, default=20)
     parser.add_argument("--json", default=None, help="also write the numbers here")
     args = parser.parse_args()
@@ -82,8 +83,7 @@ def main() -> None:
     module = ClassifierLocalizer.load_from_checkpoint(args.ckpt, map_location="cpu", weights_only=True).eval()
     sets = {"val": (datamodule.val_videos, datamodule.train_task_classes)}
     if datamodule.unseen_val_cfg is not None:
-        videos = datamodule._load(UNSEEN_VAL_SET)
-        sets[UNSEEN_VAL_SET] = (videos, datamodule._tasks[UNSEEN_VAL_SET])
+        sets[UNSEEN_VAL_SET] = datamodule.unseen_val_set()
 
     rows = []
     for name, (videos, task_classes) in sets.items():

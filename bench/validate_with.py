@@ -42,7 +42,8 @@ def main() -> None:
     args = parser.parse_args()
 
     checkpoint = torch.load(args.ckpt, map_location="cpu", weights_only=True)
-    data_hparams = {**checkpoint["datamodule_hyper_parameters"], **_assignments(args.data, "--data")}
+    data_overrides = _assignments(args.data, "--data")
+    data_hparams = {**checkpoint["datamodule_hyper_parameters"], **data_overrides}
     if args.data_dir:
         data_hparams["data_dir"] = args.data_dir
     overrides = _assignments(args.set, "--set")
@@ -51,7 +52,7 @@ def main() -> None:
                         enable_checkpointing=False, inference_mode=False)
     results = trainer.validate(module, datamodule=ReacherDataModule(**data_hparams), verbose=False)
     metrics = {key: round(float(value), 4) for result in results for key, value in result.items()}
-    print(json.dumps({"ckpt": args.ckpt, "set": overrides, "data": _assignments(args.data, "--data"), **metrics}))
+    print(json.dumps({"ckpt": args.ckpt, "set": overrides, "data": data_overrides, **metrics}))
 
 
 if __name__ == "__main__":

@@ -429,6 +429,12 @@ class ReacherDataModule(L.LightningDataModule):
     def train_task_classes(self) -> dict[int, tuple[int, ...]]:
         return self._tasks[TRAIN_SPLIT]
 
+    def unseen_val_set(self) -> tuple[list[SnippetVideo], dict[int, tuple[int, ...]]]:
+        """The ``val_unseen`` videos (loaded once) and their tasks' colours; needs ``unseen_val_colors``."""
+        if self.unseen_val_cfg is None:
+            raise ValueError("no val_unseen set: set data.unseen_val_colors")
+        return self._load(UNSEEN_VAL_SET), self._tasks[UNSEEN_VAL_SET]
+
     @property
     def train_classes(self) -> list[int]:
         """The colour ids of the meta-train tasks; the classifier's class c is ``train_classes[c]``
@@ -550,9 +556,7 @@ class ReacherDataModule(L.LightningDataModule):
         same = self._evaluation_loader(self.val_videos, self.train_task_classes, hp.val_repeats, hp.val_max_pairs_per_task)
         if self.unseen_val_cfg is None:
             return same
-        unseen = self._evaluation_loader(
-            self._load(UNSEEN_VAL_SET), self._tasks[UNSEEN_VAL_SET], hp.val_repeats, hp.val_max_pairs_per_task
-        )
+        unseen = self._evaluation_loader(*self.unseen_val_set(), hp.val_repeats, hp.val_max_pairs_per_task)
         return [same, unseen]
 
     def test_dataloader(self) -> list[DataLoader]:
