@@ -21,11 +21,10 @@ import json
 import numpy as np
 import torch
 
-from lfo.data.episodes import evaluation_pairs, local_labels, to_unit_float
+from lfo.data.episodes import evaluation_pairs, to_unit_float
 from lfo.data.reacher_datamodule import UNSEEN_VAL_SET, ReacherDataModule
 from lfo.envs.colors import PALETTE
-from lfo.metrics import pair_metrics
-from lfo.models.classifier_module import ClassifierLocalizer, nearest_snippet_labels
+from lfo.models.classifier_module import ClassifierLocalizer, nearest_snippet_pair_metrics
 
 # the backbone's ReLUs in order: after each conv block, then after the FC layer
 LAYERS = ("block1", "block2", "block3", "fc")
@@ -52,12 +51,10 @@ def layer_features(backbone: torch.nn.Sequential, snippets: torch.Tensor, layers
 
 def per_task_miou(videos, task_classes, features, layer: str, max_pairs: int, seed: int) -> dict[int, float]:
     scores: dict[int, list[float]] = {}
+    of_layer = [f[layer] for f in features]
     for pair in evaluation_pairs(videos, 1, max_pairs, seed, task_classes):
-        support_y = torch.as_tensor(local_labels(videos[pair.demo].labels, pair.class_order))
-        query_y = local_labels(videos[pair.target].labels, pair.class_order)
-        pred, _ = nearest_snippet_labels(features[pair.demo][layer], support_y, features[pair.target][layer],
-                                         len(pair.class_order))
-        scores.setdefault(int(videos[pair.demo].task_id), []).append(pair_metrics(pred.numpy(), query_y)["miou"])
+        miou = nearest_snippet_pair_metrics(pair, videos, of_layer)["miou"]
+        scores.setdefault(int(videos[pair.demo].task_id), []).append(miou)
     return {task: float(np.nanmean(values)) for task, values in sorted(scores.items())}
 
 
@@ -73,12 +70,10 @@ def main() -> None:
     args = parser.parse_args()
 
     checkpoint = torch.load(args.ckpt, map_location="cpu", weights_only=True)
-    data_hparams = dict(checkpoint["datamodule_hyper_parameters"])
-    if args.data_dir:
-        data_hparams["data_dir"] = args.data_dir
+    overrides = {"data_dir": args.data_dir} if args.data_dir else {}
     if args.unseen_val_colors is not None:
-        data_hparams["unseen_val_colors"] = args.unseen_val_colors
-    datamodule = ReacherDataModule(**data_hparams)
+        overrides["unseen_val_colors"] = args.unseen_val_colors
+    datamodule = ReacherDataModule.from_checkpoint(checkpoint, **overrides)
     datamodule.setup("validate")
     module = ClassifierLocalizer.load_from_checkpoint(args.ckpt, map_location="cpu", weights_only=True).eval()
     sets = {"val": (datamodule.val_videos, datamodule.train_task_classes)}

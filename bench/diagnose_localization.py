@@ -30,10 +30,9 @@ import json
 import numpy as np
 import torch
 
-from lfo.data.episodes import evaluation_pairs, local_labels, to_unit_float
+from lfo.data.episodes import evaluation_pairs, to_unit_float
 from lfo.data.reacher_datamodule import ReacherDataModule
-from lfo.metrics import pair_metrics
-from lfo.models.classifier_module import ClassifierLocalizer, nearest_snippet_labels
+from lfo.models.classifier_module import ClassifierLocalizer, nearest_snippet_pair_metrics
 
 
 @torch.no_grad()
@@ -76,13 +75,8 @@ def head_accuracy(outputs, videos, class_of_colour: dict[int, int]) -> float:
 
 
 def localization(outputs, videos, pairs) -> dict[str, float]:
-    records = []
-    for pair in pairs:
-        support_y = torch.as_tensor(local_labels(videos[pair.demo].labels, pair.class_order))
-        query_y = local_labels(videos[pair.target].labels, pair.class_order)
-        support_f, query_f = outputs[pair.demo][1], outputs[pair.target][1]
-        pred, _ = nearest_snippet_labels(support_f, support_y.to(support_f.device), query_f, len(pair.class_order))
-        records.append(pair_metrics(pred.cpu().numpy(), query_y))
+    features = [f for _, f in outputs]
+    records = [nearest_snippet_pair_metrics(pair, videos, features) for pair in pairs]
     return {key: float(np.nanmean([r[key] for r in records])) for key in ("miou", "acc")}
 
 
@@ -106,12 +100,9 @@ def main() -> None:
 
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     checkpoint = torch.load(args.ckpt, map_location="cpu", weights_only=True)
-    data_hparams = dict(checkpoint["datamodule_hyper_parameters"])
-    trained_with_val = int(data_hparams.get("val_videos_per_task", 0))
-    data_hparams["val_videos_per_task"] = args.val_videos_per_task
-    if args.data_dir:
-        data_hparams["data_dir"] = args.data_dir
-    datamodule = ReacherDataModule(**data_hparams)
+    trained_with_val = int(checkpoint.get("datamodule_hyper_parameters", {}).get("val_videos_per_task", 0))
+    overrides = {"data_dir": args.data_dir} if args.data_dir else {}
+    datamodule = ReacherDataModule.from_checkpoint(checkpoint, val_videos_per_task=args.val_videos_per_task, **overrides)
     datamodule.setup("validate")
     module = ClassifierLocalizer.load_from_checkpoint(args.ckpt, map_location="cpu", weights_only=True).to(device)
     module.eval()  # matters only for norm=running; batch/group/instance ignore the mode

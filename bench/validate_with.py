@@ -43,14 +43,13 @@ def main() -> None:
 
     checkpoint = torch.load(args.ckpt, map_location="cpu", weights_only=True)
     data_overrides = _assignments(args.data, "--data")
-    data_hparams = {**checkpoint["datamodule_hyper_parameters"], **data_overrides}
-    if args.data_dir:
-        data_hparams["data_dir"] = args.data_dir
+    datamodule = ReacherDataModule.from_checkpoint(
+        checkpoint, **data_overrides, **({"data_dir": args.data_dir} if args.data_dir else {}))
     overrides = _assignments(args.set, "--set")
     module = load_module(args.ckpt, **overrides)
     trainer = L.Trainer(accelerator="auto", devices=1, logger=False, enable_progress_bar=False,
                         enable_checkpointing=False, inference_mode=False)
-    results = trainer.validate(module, datamodule=ReacherDataModule(**data_hparams), verbose=False)
+    results = trainer.validate(module, datamodule=datamodule, verbose=False)
     metrics = {key: round(float(value), 4) for result in results for key, value in result.items()}
     print(json.dumps({"ckpt": args.ckpt, "set": overrides, "data": data_overrides, **metrics}))
 

@@ -1,5 +1,7 @@
 """The 3D CNN, the net registry, init_from and the classifier baseline through a real Trainer."""
 
+from types import SimpleNamespace
+
 import lightning as L
 import numpy as np
 import pytest
@@ -9,6 +11,7 @@ from torch.utils.data import DataLoader
 
 from lfo.data.episodes import (
     EvaluationDataset,
+    EvaluationPair,
     SnippetDataset,
     SnippetVideo,
     collate_episodes,
@@ -16,7 +19,7 @@ from lfo.data.episodes import (
     evaluation_pairs,
 )
 from lfo.models.checkpoints import init_from_checkpoint
-from lfo.models.classifier_module import ClassifierLocalizer, nearest_snippet_labels
+from lfo.models.classifier_module import ClassifierLocalizer, nearest_snippet_labels, nearest_snippet_pair_metrics
 from lfo.models.components.cnn3d import Cnn3d
 from lfo.models.components.registry import build_net
 
@@ -34,6 +37,18 @@ def test_nearest_snippet_labels_hand_case():
     assert (scores.softmax(1)[:, 2] == 0).all()
     with pytest.raises(ValueError, match="labelled demo snippet"):
         nearest_snippet_labels(support, torch.full((3,), -1), query, 2)
+
+
+def test_nearest_snippet_pair_metrics_scores_one_pair_in_its_class_order():
+    videos = [SimpleNamespace(labels=np.array([7, 7, 3])), SimpleNamespace(labels=np.array([3, 7, 7, 3]))]
+    features = [torch.tensor([[0.0], [0.1], [5.0]]), torch.tensor([[4.9], [0.2], [5.2], [5.1]])]
+    # class order (3, 7): colour 3 is local class 0; the target's third snippet is wrongly nearest colour 3
+    pair = EvaluationPair(repeat=0, task_id=0, demo=0, target=1, class_order=(3, 7))
+    metrics = nearest_snippet_pair_metrics(pair, videos, features)
+    assert metrics["acc"] == pytest.approx(3 / 4)
+    assert metrics["miou"] == pytest.approx((2 / 3 + 1 / 2) / 2)
+    swapped = nearest_snippet_pair_metrics(EvaluationPair(0, 0, 0, 1, (7, 3)), videos, features)
+    assert swapped == pytest.approx(metrics)  # the class order renames the classes, nothing else
 
 
 def test_cnn3d_shapes_init_and_batch_statistics():

@@ -253,6 +253,15 @@ def test_classifier_end_to_end_on_reacher_videos(data_dir, tmp_path):
     )
     trainer.fit(model, datamodule=dm)
     assert model.net.head.out_features == dm.n_train_classes
+    # the bench scripts rebuild the datamodule a checkpoint was trained with
+    trainer.save_checkpoint(tmp_path / "classifier.ckpt")
+    checkpoint = torch.load(tmp_path / "classifier.ckpt", map_location="cpu", weights_only=True)
+    rebuilt = ReacherDataModule.from_checkpoint(checkpoint, val_videos_per_task=1)
+    assert rebuilt.hparams.data_dir == data_dir and rebuilt.hparams.val_videos_per_task == 1
+    assert {k: v for k, v in rebuilt.hparams.items() if k != "val_videos_per_task"} == \
+        {k: v for k, v in dm.hparams.items() if k != "val_videos_per_task"}
+    with pytest.raises(ValueError, match="datamodule_hyper_parameters"):
+        ReacherDataModule.from_checkpoint({"state_dict": {}})
     assert 0.0 <= float(trainer.callback_metrics["val/miou"]) <= 1.0
     metrics = trainer.test(model, datamodule=dm)
     flat = {k: v for result in metrics for k, v in result.items()}

@@ -232,6 +232,15 @@ class ReacherDataModule(L.LightningDataModule):
         if self.none_test:
             self.test_set_names.append(NONE_TEST_SET)
 
+    @classmethod
+    def from_checkpoint(cls, checkpoint: dict, **overrides) -> "ReacherDataModule":
+        """The datamodule a Lightning checkpoint (loaded dict) was trained with, so the same dataset
+        files and splits, with ``overrides`` (e.g. ``data_dir`` on another machine) on top."""
+        if "datamodule_hyper_parameters" not in checkpoint:
+            raise ValueError("this checkpoint holds no datamodule_hyper_parameters: it was not trained by train.py "
+                             "with a ReacherDataModule")
+        return cls(**{**checkpoint["datamodule_hyper_parameters"], **overrides})
+
     # ------------------------------------------------------------------------------------------
     # arguments, checked before any work
 

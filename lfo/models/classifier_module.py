@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from omegaconf import DictConfig, OmegaConf
 
 from lfo import decoding as temporal
+from lfo.data.episodes import local_labels
 from lfo.metrics import ProtocolAggregator, pair_metrics
 from lfo.models.checkpoints import NetFromSpec
 
@@ -49,6 +50,16 @@ def nearest_snippet_labels(
     per_class = distances.unsqueeze(1).masked_fill(~of_class.unsqueeze(0), float("inf"))  # (Nq, K, Ns)
     scores = -per_class.amin(dim=-1)
     return scores.argmax(dim=1), scores
+
+
+def nearest_snippet_pair_metrics(pair, videos, features: list[torch.Tensor]) -> dict[str, float]:
+    """:func:`lfo.metrics.pair_metrics` of one evaluation pair (``lfo.data.episodes.EvaluationPair``),
+    scored as the classifier column is: each target snippet takes its nearest demo snippet's label.
+    ``features[v]`` holds video ``v``'s ``(N, D)`` snippet features; ``videos[v].labels`` its global labels."""
+    support_features, query_features = features[pair.demo], features[pair.target]
+    support_y = torch.as_tensor(local_labels(videos[pair.demo].labels, pair.class_order), device=support_features.device)
+    pred, _ = nearest_snippet_labels(support_features, support_y, query_features, len(pair.class_order))
+    return pair_metrics(pred.cpu().numpy(), local_labels(videos[pair.target].labels, pair.class_order))
 
 
 class NearestDemoSnippet(torch.nn.Module):
