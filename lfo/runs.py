@@ -1,5 +1,6 @@
 """What every run does around training: build config lists, save the resolved config, write
-``metrics.json`` atomically, and load a trained module back from its checkpoint."""
+``metrics.json`` atomically, load a trained module back from its checkpoint, and name the
+trainer's evaluation loaders."""
 
 from __future__ import annotations
 
@@ -132,3 +133,16 @@ def load_module(ckpt_path: str | Path, expected: type | tuple[type, ...] | None 
         names = expected.__name__ if isinstance(expected, type) else " or ".join(e.__name__ for e in expected)
         raise TypeError(f"{ckpt_path}: a {cls.__name__} checkpoint, expected {names}")
     return cls.load_from_checkpoint(ckpt_path, map_location="cpu", weights_only=True, **overrides)
+
+
+def loader_name(trainer, dataloader_idx: int, names_attribute: str, default: str = "") -> str:
+    """The name of one of the trainer's evaluation loaders, from the datamodule's list
+    (``test_set_names``, ``val_set_names``); without one: ``default`` for the first loader,
+    ``<default>_<index>`` (or the index) for the others."""
+    datamodule = trainer.datamodule
+    names = getattr(datamodule, names_attribute, None) if datamodule is not None else None
+    if names and dataloader_idx < len(names):
+        return names[dataloader_idx]
+    if dataloader_idx == 0:
+        return default
+    return f"{default}_{dataloader_idx}" if default else str(dataloader_idx)

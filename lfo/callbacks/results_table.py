@@ -25,7 +25,7 @@ import torch
 from lightning.pytorch.loggers import WandbLogger
 
 from lfo.metrics import pair_metrics
-from lfo.models.classifier_module import loader_name
+from lfo.runs import loader_name
 
 SET_COLUMNS = ["test_set", "miou", "miou_std", "acc", "acc_std"]
 TASK_COLUMNS = ["test_set", "task_id", "pairs", "miou", "acc", "miou_smoothed"]

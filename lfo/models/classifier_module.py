@@ -31,6 +31,7 @@ from lfo import decoding as temporal
 from lfo.data.episodes import local_labels
 from lfo.metrics import ProtocolAggregator, pair_metrics
 from lfo.models.checkpoints import NetFromSpec
+from lfo.runs import loader_name
 
 
 def nearest_snippet_labels(
@@ -83,19 +84,6 @@ def to_primitive(value: Any) -> Any:
     if isinstance(value, DictConfig):
         return OmegaConf.to_container(value, resolve=True)
     return value
-
-
-def loader_name(trainer, dataloader_idx: int, names_attribute: str, default: str = "") -> str:
-    """The name of one of the trainer's evaluation loaders, from the datamodule's list
-    (``test_set_names``, ``val_set_names``); without one: ``default`` for the first loader,
-    ``<default>_<index>`` (or the index) for the others."""
-    datamodule = trainer.datamodule
-    names = getattr(datamodule, names_attribute, None) if datamodule is not None else None
-    if names and dataloader_idx < len(names):
-        return names[dataloader_idx]
-    if dataloader_idx == 0:
-        return default
-    return f"{default}_{dataloader_idx}" if default else str(dataloader_idx)
 
 
 class ClassifierLocalizer(NetFromSpec, L.LightningModule):

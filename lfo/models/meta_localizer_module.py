@@ -54,7 +54,8 @@ from lfo.data.episodes import N_SYMMETRIES, dihedral
 from lfo.meta import REPTILE_INNER_OPTIMIZERS, maml_adapt, masked_cross_entropy, reptile_adapt, reptile_meta_loss
 from lfo.metrics import ProtocolAggregator, pair_metrics, snippet_miou
 from lfo.models.checkpoints import NetFromSpec
-from lfo.models.classifier_module import loader_name, to_primitive
+from lfo.models.classifier_module import to_primitive
+from lfo.runs import loader_name
 
 log = logging.getLogger(__name__)
 
