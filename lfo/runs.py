@@ -10,6 +10,7 @@ import io
 import json
 import math
 import os
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -102,6 +103,18 @@ def best_checkpoint(trainer: L.Trainer) -> str | None:
     if checkpoint is None or checkpoint.monitor is None or not checkpoint.best_model_path:
         return None
     return checkpoint.best_model_path
+
+
+def keep_best_checkpoint(trainer: L.Trainer, path: Path) -> None:
+    """Copy the fit's :func:`best_checkpoint` (the final weights, saved as ``last.ckpt`` beside
+    ``path``, when nothing is monitored) to ``path``, atomically; rank zero only."""
+    path = Path(path)
+    source = best_checkpoint(trainer) or str(path.parent / "last.ckpt")
+    if trainer.is_global_zero:
+        temporary = path.with_name(f".{path.name}.tmp")
+        shutil.copyfile(source, temporary)
+        os.replace(temporary, path)
+    trainer.strategy.barrier()
 
 
 class RecordModuleClass(L.Callback):

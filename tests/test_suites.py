@@ -103,6 +103,23 @@ def test_table2_classifier_clips_localizes_with_the_classifier_and_counts_every_
     assert seeded["localizer_clips"][0] == tmp_path / "seed_2" / "localizer_clips"
 
 
+def test_table2_meta_clips_localizes_with_table1_a_meta_learning_at_its_best_checkpoint(tmp_path):
+    cfg, columns = _columns(["experiment=table2_meta_clips"], tmp_path)
+    assert list(columns) == ["localizer_classifier", "localizer", "localizer_clips", "gt_segmentation_bc"]
+    classifier, localizer = columns["localizer_classifier"][1], columns["localizer"][1]
+    assert classifier.trainer.max_steps == 10000 and classifier.test is False
+    assert localizer.model.init_from == str(tmp_path / "localizer_classifier/checkpoints/last.ckpt")
+    assert localizer.model.inner_params == "head" and localizer.model.first_order is False
+    assert localizer.trainer.max_steps == 600 and localizer.data.preset == "a"
+    # the localizer's best checkpoint by validation, which lfo.training keeps as best.ckpt
+    assert columns["localizer_clips"][1].data.localizer_ckpt == str(tmp_path / "localizer/checkpoints/best.ckpt")
+    for name in ("localizer_clips", "gt_segmentation_bc"):
+        ppo = columns[name][1].callbacks.ppo_evaluation
+        assert ppo.ppo.restarts == 1 and ppo.ppo.ent_coef == 0.01 and ppo_steps(columns[name][1]) == 300_000
+    _, classifier_clips = _columns(["experiment=table2_classifier_clips"], tmp_path)
+    assert classifier_clips["localizer_clips"][1].data.localizer_ckpt.endswith("/checkpoints/last.ckpt")
+
+
 def test_table2_body_reads_each_source_from_its_column_and_prefix(tmp_path):
     cfg, _ = _columns(["experiment=table2", "suite.ppo_steps=500"], tmp_path)
     results = {

@@ -1,8 +1,10 @@
 """train.py and eval.py through the real configs: composition, bad input, a tiny end-to-end run."""
 
 import json
+from pathlib import Path
 
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 
@@ -64,6 +66,19 @@ def test_classifier_end_to_end_writes_metrics(trained_run):
         assert 0.0 <= metrics[key] <= 1.0, key
     assert (out / "config.yaml").is_file()
     assert (out / "checkpoints" / "last.ckpt").is_file()
+
+
+def test_best_checkpoint_is_kept_under_a_fixed_name(trained_run):
+    _, out = trained_run
+    last = torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    tracked = next(v for k, v in last["callbacks"].items() if k.startswith("ModelCheckpoint"))["best_model_path"]
+    assert tracked and Path(tracked).name.startswith("step_")  # the run validated: best is one of its saves
+    best = torch.load(out / "checkpoints" / "best.ckpt", map_location="cpu", weights_only=True)
+    expected = torch.load(tracked, map_location="cpu", weights_only=True)
+    assert best["global_step"] == expected["global_step"]
+    for key, value in expected["state_dict"].items():
+        assert torch.equal(best["state_dict"][key], value), key
+    assert not list((out / "checkpoints").glob(".*.tmp"))
 
 
 def test_eval_on_the_trained_checkpoint(trained_run):

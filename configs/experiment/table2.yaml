@@ -38,8 +38,10 @@ suite:
     gt_segmentation_bc: {column: gt_segmentation_bc, prefix: ppo}
   # the paper's method: rewards from localized clips
   whole_task_column: localizer_clips
-  # the column whose last checkpoint localizes localizer_clips' clips
+  # the column whose checkpoint localizes localizer_clips' clips: its last weights, or best (by
+  # its validation, the weights its test used)
   clips_localizer: localizer
+  clips_checkpoint: last
   # further metrics printed under the table
   report:
     localizer: [test/miou_same_task, test/miou_unseen_task]
@@ -79,7 +81,7 @@ suite:
       - model=reward_pairwise
       - data=reward_clips
       - data.clip_source=localizer
-      - "data.localizer_ckpt={${suite.clips_localizer}}/checkpoints/last.ckpt"
+      - "data.localizer_ckpt={${suite.clips_localizer}}/checkpoints/${suite.clips_checkpoint}.ckpt"
       - "callbacks=[default,ppo_evaluation]"
       - callbacks.ppo_evaluation.chain_trials=300
       - trainer.max_steps=1500

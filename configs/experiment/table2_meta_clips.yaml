@@ -1,0 +1,50 @@
+# @package _global_
+# The paper's method with Table I panel A's meta-learning column as the localizer (beyond the
+# paper), four seeds, within the issue's 3e5 PPO steps per policy:
+#   python train.py experiment=table2_meta_clips
+# On top of experiment=table2_classifier_clips: the clips are localized by head-only second-order
+# MAML (600 iterations from the 10 000-step classifier, exactly experiment=table1_a's column), its
+# best checkpoint by validation; one PPO run per policy (no restarts) with the entropy bonus.
+# Those clips are nearly as clean as the ground truth: 0.5 % of wrong-step clips and 1.5 % ending
+# outside the completion radius, against 4.7 % and 7 % for the classifier's (docs/results.md,
+# Table II, fourteenth session).
+defaults:
+  - table2_classifier_clips
+  - _self_
+
+task_name: table2_meta_clips
+
+suite:
+  name: table2_meta_clips
+  ppo_steps: 300000
+  columns:
+    localizer:
+      - model=maml_cnn3d
+      - data=reacher
+      - data.augment=true
+      - data.max_pairs_per_task=20
+      - "model.init_from={localizer_classifier}/checkpoints/last.ckpt"
+      - model.inner_params=head
+      - model.first_order=false
+      - model.inner_lr=0.05
+      - model.inner_steps=5
+      - trainer.max_steps=600
+      - trainer.val_check_interval=100
+      - model.decoding=auto
+  clips_localizer: localizer
+  clips_checkpoint: best
+  report:
+    localizer: [test/miou_same_task, test/miou_unseen_task]
+    localizer_classifier: null
+  extra_overrides:
+    # the classifier only starts the localizer here: not tested
+    localizer_classifier: [trainer.max_steps=10000]
+    localizer_clips: [model.order_head=difference, model.ensemble=3, data.off_demo_frames=4000,
+                      data.near_pair_fraction=0.5, data.localizer_boundary_trim=24,
+                      callbacks.ppo_evaluation.behavior_cloning=true, callbacks.ppo_evaluation.ppo.bc_epochs=200,
+                      callbacks.ppo_evaluation.ppo.subtask_start=previous_target,
+                      callbacks.ppo_evaluation.ppo.ent_coef=0.01]
+    gt_segmentation_bc: [model.order_head=difference, model.ensemble=3, data.off_demo_frames=4000,
+                         data.near_pair_fraction=0.5, callbacks.ppo_evaluation.chain_trials=300,
+                         callbacks.ppo_evaluation.ppo.subtask_start=previous_target,
+                         callbacks.ppo_evaluation.ppo.ent_coef=0.01]
