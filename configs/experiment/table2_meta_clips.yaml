@@ -3,8 +3,9 @@
 # paper), four seeds, within the issue's 3e5 PPO steps per policy:
 #   python train.py experiment=table2_meta_clips
 # On top of experiment=table2_classifier_clips: the clips are localized by head-only second-order
-# MAML (600 iterations from the 10 000-step classifier, exactly experiment=table1_a's column), its
-# best checkpoint by validation; one PPO run per policy (no restarts) with the entropy bonus.
+# MAML (600 iterations from the 10 000-step classifier, trained as experiment=table1_a's column;
+# tested with one view, the one the clips are localized with), its best checkpoint by validation;
+# one PPO run per policy (no restarts) with the entropy bonus.
 # Those clips are nearly as clean as the ground truth: 0.5 % of wrong-step clips and 1.5 % ending
 # outside the completion radius, against 4.7 % and 7 % for the classifier's (docs/results.md,
 # Table II, fourteenth session).
