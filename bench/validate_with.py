@@ -44,7 +44,7 @@ def main() -> None:
     checkpoint = torch.load(args.ckpt, map_location="cpu", weights_only=True)
     data_overrides = _assignments(args.data, "--data")
     datamodule = ReacherDataModule.from_checkpoint(
-        checkpoint, **data_overrides, **({"data_dir": args.data_dir} if args.data_dir else {}))
+        checkpoint, **{**data_overrides, **({"data_dir": args.data_dir} if args.data_dir else {})})
     overrides = _assignments(args.set, "--set")
     module = load_module(args.ckpt, **overrides)
     trainer = L.Trainer(accelerator="auto", devices=1, logger=False, enable_progress_bar=False,

@@ -105,11 +105,11 @@ def best_checkpoint(trainer: L.Trainer) -> str | None:
     return checkpoint.best_model_path
 
 
-def keep_best_checkpoint(trainer: L.Trainer, path: Path) -> None:
-    """Copy the fit's :func:`best_checkpoint` (the final weights, saved as ``last.ckpt`` beside
-    ``path``, when nothing is monitored) to ``path``, atomically; rank zero only."""
+def keep_best_checkpoint(trainer: L.Trainer, path: Path, final: Path) -> None:
+    """Copy the fit's :func:`best_checkpoint` to ``path``, atomically (rank zero); without a
+    monitored best, the final weights' checkpoint ``final``."""
     path = Path(path)
-    source = best_checkpoint(trainer) or str(path.parent / "last.ckpt")
+    source = best_checkpoint(trainer) or str(final)
     if trainer.is_global_zero:
         temporary = path.with_name(f".{path.name}.tmp")
         shutil.copyfile(source, temporary)

@@ -55,10 +55,10 @@ def train(cfg: DictConfig) -> dict[str, float]:
             metrics.update(trainer.callback_metrics)
             # ModelCheckpoint's last.ckpt is only refreshed at validation; make it the final state,
             # which later runs start from (model.init_from=.../last.ckpt)
-            checkpoints = Path(cfg.paths.output_dir) / "checkpoints"
-            trainer.save_checkpoint(checkpoints / "last.ckpt")
+            last = Path(cfg.paths.output_dir) / "checkpoints" / "last.ckpt"
+            trainer.save_checkpoint(last)
             # what test uses, under a name later columns can give before the run (data.localizer_ckpt=.../best.ckpt)
-            runs.keep_best_checkpoint(trainer, checkpoints / "best.ckpt")
+            runs.keep_best_checkpoint(trainer, last.with_name("best.ckpt"), final=last)
         if cfg.get("test"):
             trainer.test(model, datamodule=datamodule, ckpt_path=runs.best_checkpoint(trainer), weights_only=True)
             metrics.update(trainer.callback_metrics)

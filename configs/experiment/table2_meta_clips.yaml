@@ -18,6 +18,8 @@ task_name: table2_meta_clips
 suite:
   name: table2_meta_clips
   ppo_steps: 300000
+  # one PPO run per policy; the reward columns' overrides are table2_classifier_clips'
+  ppo_restarts: 1
   columns:
     localizer:
       - model=maml_cnn3d
@@ -40,12 +42,3 @@ suite:
   extra_overrides:
     # the classifier only starts the localizer here: not tested
     localizer_classifier: [trainer.max_steps=10000]
-    localizer_clips: [model.order_head=difference, model.ensemble=3, data.off_demo_frames=4000,
-                      data.near_pair_fraction=0.5, data.localizer_boundary_trim=24,
-                      callbacks.ppo_evaluation.behavior_cloning=true, callbacks.ppo_evaluation.ppo.bc_epochs=200,
-                      callbacks.ppo_evaluation.ppo.subtask_start=previous_target,
-                      callbacks.ppo_evaluation.ppo.ent_coef=0.01]
-    gt_segmentation_bc: [model.order_head=difference, model.ensemble=3, data.off_demo_frames=4000,
-                         data.near_pair_fraction=0.5, callbacks.ppo_evaluation.chain_trials=300,
-                         callbacks.ppo_evaluation.ppo.subtask_start=previous_target,
-                         callbacks.ppo_evaluation.ppo.ent_coef=0.01]
