@@ -147,7 +147,8 @@ def test_cli_checkpoints_load_with_weights_only(resumed_runs):
         assert module.net is not None and sum(p.numel() for p in module.parameters()) > 0
 
 
-LOCALIZER_CONFIGS = ["classifier", "rnn_classifier", "maml_cnn3d", "reptile_cnn3d", "maml_gru", "reptile_gru"]
+LOCALIZER_CONFIGS = ["classifier", "rnn_classifier", "maml_cnn3d", "maml_cnn3d_head", "reptile_cnn3d", "maml_gru",
+                     "reptile_gru"]
 
 
 @pytest.mark.parametrize("model", LOCALIZER_CONFIGS)

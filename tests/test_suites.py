@@ -290,6 +290,17 @@ def test_table1_experiments_compose_both_columns(experiment, tmp_path):
         assert meta.model.decoding == "auto"
 
 
+def test_head_only_maml_is_maml_cnn3d_with_the_head_recipe():
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        full = compose(config_name="train", overrides=["model=maml_cnn3d"]).model
+        head = compose(config_name="train", overrides=["model=maml_cnn3d_head"]).model
+    recipe = {"inner_params": "head", "first_order": False, "inner_lr": 0.05, "inner_steps": 5, "decoding": "auto"}
+    assert {key: head[key] for key in recipe} == recipe
+    assert {key: value for key, value in head.items() if key not in recipe} == \
+        {key: value for key, value in full.items() if key not in recipe}
+    assert any(full[key] != value for key, value in recipe.items())
+
+
 def test_table1_lists_what_the_meta_learning_column_chose_on_validation():
     meta = {"test/val_miou_smoothed_segments": 0.9, "test/viterbi_penalty": 2.0, "test/eval_symmetries": 8.0,
             "test/val_miou_symmetries_1": 0.76, "test/val_miou_symmetries_8": 0.80, "test/miou_same_task": 0.8}

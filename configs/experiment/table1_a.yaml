@@ -30,23 +30,15 @@ suite:
     # the original's 10 000 steps: validation mIoU rose all the way (0.415 at 1 500, 0.679 at 6 000,
     # 0.725 at 10 000; docs/results.md, Table I panel A, eighth session)
     classifier: [model=classifier, trainer.max_steps=10000, trainer.val_check_interval=500]
-    # beyond the original: only the head adapts (second order through its 5 inner steps at 0.05),
-    # on the 10 000-step classifier's features; validation mIoU 0.724 -> 0.81 within 100
-    # iterations (docs/results.md, Table I panel A, ninth session). 600 iterations, validated
-    # every 100: the best validation rose on seeds 3 and 2 (0.865 against 0.796 at 300; 0.802
-    # against 0.767) and stayed level on seed 0 (thirteenth session)
+    # beyond the original: only the head adapts (configs/model/maml_cnn3d_head.yaml), on the
+    # 10 000-step classifier's features. 600 iterations, validated every 100: the best validation
+    # rose on seeds 3 and 2 (0.865 against 0.796 at 300; 0.802 against 0.767) and stayed level on
+    # seed 0 (docs/results.md, Table I panel A, thirteenth session)
     meta_learning:
-      - model=maml_cnn3d
+      - model=maml_cnn3d_head
       - "model.init_from={classifier}/checkpoints/last.ckpt"
-      - model.inner_params=head
-      - model.first_order=false
-      - model.inner_lr=0.05
-      - model.inner_steps=5
       - trainer.max_steps=600
       - trainer.val_check_interval=100
-      # the smoothed column's decoding, chosen on validation (panel A: segments 0.878, Viterbi
-      # 0.846, median 0.831; docs/results.md, Table I panel A, tenth session)
-      - model.decoding=auto
       # beyond the paper: one view, or the average over the 8 symmetries of the image plane,
       # whichever is better on validation (8 against 1: panel A seed 2 0.802 / 0.767, seed 0
       # 0.819 / 0.822; panel B 0.752 / 0.736; docs/results.md, eleventh session)

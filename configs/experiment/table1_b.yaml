@@ -34,19 +34,12 @@ suite:
     # as table1_a's: only the head adapts, second order (ninth session, from a 1 500-step
     # classifier: 0.417 / 0.385 against first order's 0.254 / 0.258 at 300; docs/results.md)
     meta_learning:
-      - model=maml_cnn3d
+      - model=maml_cnn3d_head
       - "model.init_from={classifier}/checkpoints/last.ckpt"
-      - model.inner_params=head
-      - model.first_order=false
-      - model.inner_lr=0.05
-      - model.inner_steps=5
       # 600: validation still rose at 300 (0.701) and to 599 (0.736; docs/results.md, panel B,
       # eleventh session)
       - trainer.max_steps=600
       - trainer.val_check_interval=50
-      # the smoothed column's decoding, chosen on validation (panel B: segments 0.885, Viterbi
-      # 0.804, median 0.770; docs/results.md, Table I panel B, eleventh session)
-      - model.decoding=auto
       # beyond the paper: one view, or the average over the 8 symmetries of the image plane,
       # whichever is better on validation (8 against 1: panel A seed 2 0.802 / 0.767, seed 0
       # 0.819 / 0.822; panel B 0.752 / 0.736; docs/results.md, eleventh session)

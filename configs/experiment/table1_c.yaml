@@ -32,14 +32,7 @@ suite:
     # classifier: 0.445 / 0.405 / 0.619 / 0.394 against first order's 0.402 / 0.378 / 0.488 /
     # 0.364 at 300; docs/results.md)
     meta_learning:
-      - model=maml_cnn3d
+      - model=maml_cnn3d_head
       - "model.init_from={classifier}/checkpoints/last.ckpt"
-      - model.inner_params=head
-      - model.first_order=false
-      - model.inner_lr=0.05
-      - model.inner_steps=5
       - trainer.max_steps=300
       - trainer.val_check_interval=50
-      # the smoothed column's decoding, chosen on validation (panel C: segments 0.740, Viterbi
-      # 0.654, median 0.644; its validation pairs come from the held-out videos; docs/results.md)
-      - model.decoding=auto

@@ -22,18 +22,13 @@ suite:
   ppo_restarts: 1
   columns:
     localizer:
-      - model=maml_cnn3d
+      - model=maml_cnn3d_head
       - data=reacher
       - data.augment=true
       - data.max_pairs_per_task=20
       - "model.init_from={localizer_classifier}/checkpoints/last.ckpt"
-      - model.inner_params=head
-      - model.first_order=false
-      - model.inner_lr=0.05
-      - model.inner_steps=5
       - trainer.max_steps=600
       - trainer.val_check_interval=100
-      - model.decoding=auto
   clips_localizer: localizer
   clips_checkpoint: best
   report:
