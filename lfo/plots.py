@@ -1,9 +1,11 @@
-"""Figures lfo writes beside a run: segmentation "barcodes" and cumulative-reward curves.
+"""Figures lfo writes beside a run: segmentation "barcodes", cumulative-reward and success curves.
 
 - `barcode_figure`: one coloured strip per label sequence (the demo, the target's ground truth,
   the target's prediction), one colour per episode-local label; grey for "none of the above" (-1).
 - `cumulative_reward_figure`: the running sum of one or more per-step reward series along one
   execution, with the ground-truth subtask of each step shaded behind, as in the paper's Fig. 4.
+- `success_curve_figure`: PPO's success rate against env steps, one colour per policy: the
+  training episodes' success (a running mean over rollouts) and the deterministic evaluations.
 - `save_figure`: PNG written to a temporary name then renamed (no half-written images).
 - `log_images`: the saved PNGs to every WandbLogger among a trainer's loggers (none: nothing).
 
@@ -168,6 +170,53 @@ def cumulative_reward_figure(
     ax.set_xlabel(xlabel)
     ax.set_ylabel("cumulative reward")
     ax.legend(fontsize=8, loc="best")
+    if title:
+        ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def success_curve_figure(
+    curves: Mapping[str, Sequence[Mapping[str, float]]],
+    *,
+    smooth: int = 10,
+    title: str | None = None,
+) -> Figure:
+    """Success rate against PPO steps, one colour per curve (`{name: rows}`; the rows of
+    `lfo.rl.ppo.TrainingProgress.curve` or a `curve.csv`: `steps`, and `train_success_rate` and/or
+    `eval_success_rate` where measured).
+
+    The training episodes' success is drawn thin, as a running mean over `smooth` rollouts (one
+    rollout ends only a few episodes); the deterministic evaluations, where there are any, as dots
+    joined by a thick line: those are what the final 300-episode evaluation measures.
+    """
+    if not curves:
+        raise ValueError("success_curve_figure needs at least one curve")
+    if smooth < 1:
+        raise ValueError(f"smooth: expected a number of rollouts >= 1, got {smooth}")
+    fig = _agg_figure(figsize=(7, 3.5))
+    ax = fig.subplots()
+    for i, (name, rows) in enumerate(curves.items()):
+        color = f"C{i % 10}"
+        for key, kind in (("train_success_rate", "training"), ("eval_success_rate", "evaluation")):
+            points = [(float(row["steps"]), float(row[key])) for row in rows
+                      if row.get(key) is not None and row.get(key) != "" and np.isfinite(float(row[key]))]
+            if not points:
+                continue
+            steps, values = np.array(points).T
+            if kind == "training":
+                window = min(smooth, len(values))
+                values = np.convolve(values, np.ones(window) / window, mode="full")[: len(values)]
+                values[: window - 1] /= np.arange(1, window) / window  # the first rows: mean of what there is
+                ax.plot(steps, values, color=color, lw=0.8, alpha=0.6, label=f"{name} (training)")
+            else:
+                ax.plot(steps, values, color=color, lw=2.0, marker="o", ms=4, label=f"{name} (evaluation)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlim(left=0)
+    ax.set_xlabel("PPO steps")
+    ax.set_ylabel("success rate")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
     if title:
         ax.set_title(title, fontsize=10)
     fig.tight_layout()

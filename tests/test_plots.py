@@ -254,3 +254,25 @@ def test_log_images_skips_loggers_without_images(tmp_path):
 
     path = plots.save_figure(plots.barcode_figure([0], [0], [0]), tmp_path / "b.png")
     assert plots.log_images([CSVLogger(tmp_path)], "val/barcodes", [path]) == 0
+
+
+def test_success_curves_smooth_the_training_rate_and_join_the_evaluations():
+    rows = [{"steps": 100, "train_success_rate": 0.0}, {"steps": 200, "train_success_rate": 1.0},
+            {"steps": 300, "train_success_rate": 1.0, "eval_success_rate": 0.5},
+            {"steps": 400, "train_success_rate": 0.0, "eval_success_rate": None},
+            {"steps": 500, "train_success_rate": 1.0, "eval_success_rate": 0.9}]
+    fig = plots.success_curve_figure({"subtask 0": rows, "subtask 1": rows[:2]}, smooth=2, title="t")
+    lines = {line.get_label(): line for line in fig.axes[0].get_lines()}
+    assert set(lines) == {"subtask 0 (training)", "subtask 0 (evaluation)", "subtask 1 (training)"}
+    # a running mean over 2 rollouts; the first row is its own mean
+    np.testing.assert_allclose(lines["subtask 0 (training)"].get_ydata(), [0.0, 0.5, 1.0, 0.5, 0.5])
+    np.testing.assert_allclose(lines["subtask 0 (evaluation)"].get_xdata(), [300, 500])
+    np.testing.assert_allclose(lines["subtask 0 (evaluation)"].get_ydata(), [0.5, 0.9])
+    assert lines["subtask 0 (training)"].get_color() != lines["subtask 1 (training)"].get_color()
+
+
+def test_success_curves_reject_no_curves_and_a_bad_window():
+    with pytest.raises(ValueError, match="at least one"):
+        plots.success_curve_figure({})
+    with pytest.raises(ValueError, match="smooth"):
+        plots.success_curve_figure({"a": [{"steps": 1, "train_success_rate": 0.0}]}, smooth=0)

@@ -23,7 +23,7 @@ from lfo.envs.reacher import MultiReacherEnv
 from lfo.models.components.reward_net import LearnedReward, TimeOrderNet
 from lfo.models.reward_module import RewardPairwiseModule
 from lfo.rl.chain import SubtaskPolicy, run_chained
-from lfo.rl.ppo import (PPOSettings, load_policy, observations_from_states, subtask_env_factory,
+from lfo.rl.ppo import (PPOSettings, load_policy, read_curve, observations_from_states, subtask_env_factory,
                         subtask_target, train_ppo)
 from lfo.rl.wrappers import LearnedRewardVecEnv, LearnedRewardWrapper, RenderFrame
 
@@ -340,6 +340,12 @@ def test_tiny_ppo_runs_through_the_callback(expert_videos, tmp_path):
         assert key in metrics, key
     assert (tmp_path / "ppo" / "final" / "results.json").is_file()
     assert (tmp_path / "ppo" / "final" / "ppo_subtask_0" / "progress.csv").is_file()
+    results = json.loads((tmp_path / "ppo" / "final" / "results.json").read_text())
+    assert results["success_curves"] == "success_curves.png"
+    assert (tmp_path / "ppo" / "final" / "success_curves.png").stat().st_size > 0
+    # the curve each policy wrote reads back as the run recorded it
+    curve = read_curve(tmp_path / "ppo" / "final" / "ppo_gt_subtask_1")
+    assert [row["steps"] for row in curve] == [32.0, 64.0] and "train_success_rate" in curve[0]
 
 
 def test_configs_compose_and_run_reward_training_with_ppo_evaluation(expert_videos, tmp_path):
@@ -406,3 +412,11 @@ def test_behavior_cloning_fits_the_demo_actions(expert_videos):
     assert error() < 0.5 * before
     with pytest.raises(ValueError, match="state-action pairs"):
         demo_subtask_pairs(TASK, 0)
+
+
+def test_read_curve_errors_name_the_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="curve.csv"):
+        read_curve(tmp_path)
+    (tmp_path / "curve.csv").write_text("success\n0.5\n")
+    with pytest.raises(ValueError, match="'steps'"):
+        read_curve(tmp_path / "curve.csv")

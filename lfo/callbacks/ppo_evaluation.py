@@ -16,8 +16,10 @@ Metrics (into the loggers and ``trainer.callback_metrics``, hence ``metrics.json
 ``ppo/success_rate`` and ``ppo/true_return`` (means over subtasks), per subtask
 ``ppo/success_rate_subtask_<k>``, ``ppo/true_return_subtask_<k>``, ``ppo/steps_per_s``; with
 ``gt_reward`` the same under ``ppo_gt/``; with ``chain_trials`` ``ppo/whole_task_success``.
-Files: ``<output_dir>/ppo/<tag>/subtask_<k>/{progress.csv,curve.csv}`` and
-``<output_dir>/ppo/<tag>/results.json`` (tag = ``epoch_<e>`` or ``final``).
+Files: ``<output_dir>/ppo/<tag>/subtask_<k>/{progress.csv,curve.csv}``,
+``<output_dir>/ppo/<tag>/results.json`` (tag = ``epoch_<e>`` or ``final``) and
+``<output_dir>/ppo/<tag>/success_curves.png``: every policy's success against PPO steps (the kept
+restart's, with restarts), also to a WandbLogger as ``ppo_curves/<tag>``.
 
 Rollout videos (``rollout_videos`` episodes per policy, 0: none; :mod:`lfo.rl.rollouts`):
 ``<output_dir>/ppo/<tag>/<prefix>_subtask_<k>/rollouts/episode_<i>.{mp4,png,gif}`` and, with
@@ -34,6 +36,7 @@ import lightning as L
 import torch
 
 from lfo import runs
+from lfo.plots import log_images, save_figure, success_curve_figure
 from lfo.rl.chain import SubtaskPolicy, whole_task_trials
 from lfo.rl.ppo import (
     CHAINED_SEED_OFFSET,
@@ -143,7 +146,7 @@ class PPOEvaluation(L.Callback):
         was_training = pl_module.training
         metrics: dict[str, float] = {}
         results: dict = {"settings": settings_dict(self.settings), "subtasks": {}, "reward_weights": reward_weights}
-        policies = []
+        policies, curves = [], {}
         conditions = [("ppo", True)] + ([("ppo_gt", False)] if self.gt_reward else [])
         try:
             for prefix, learned in conditions:
@@ -165,6 +168,7 @@ class PPOEvaluation(L.Callback):
                         "steps": int(run.model.num_timesteps),
                         **({"restarts": run.restarts} if run.restarts else {}),
                     }
+                    curves[name] = run.curve
                     policy = SubtaskPolicy(run.model, run.obs_rms)
                     if self.rollout_videos:
                         rollouts = record_episodes(policy, make_env, self.rollout_videos,
@@ -188,6 +192,10 @@ class PPOEvaluation(L.Callback):
         finally:
             pl_module.train(was_training)
         results["metrics"] = metrics
+        figure = save_figure(success_curve_figure(curves, title=f"PPO success against steps ({tag})"),
+                             root / "success_curves.png")
+        log_images(trainer.loggers, f"ppo_curves/{tag}", [figure], step=trainer.global_step)
+        results["success_curves"] = figure.name
         root.mkdir(parents=True, exist_ok=True)
         tmp = root / ".results.json.tmp"
         tmp.write_text(json.dumps(results, indent=2) + "\n")

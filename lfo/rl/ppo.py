@@ -570,6 +570,21 @@ def write_curve(curve: list[dict], path: Path) -> None:
     tmp.replace(path)
 
 
+def read_curve(path: str | Path) -> list[dict]:
+    """The rows :func:`write_curve` wrote (``path``: a ``curve.csv`` or the policy folder holding
+    one); unmeasured cells are None."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "curve.csv"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no success curve (train_ppo writes curve.csv beside policy.zip)")
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows or "steps" not in rows[0]:
+        raise ValueError(f"{path}: expected a header starting with 'steps' and at least one row")
+    return [{key: (float(value) if value not in ("", None) else None) for key, value in row.items()} for row in rows]
+
+
 def settings_dict(settings: PPOSettings) -> dict:
     values = asdict(settings)
     values["net_arch"] = list(values["net_arch"])
