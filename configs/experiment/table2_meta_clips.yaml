@@ -1,14 +1,17 @@
 # @package _global_
 # The paper's method with Table I panel A's meta-learning column as the localizer (beyond the
-# paper), four seeds, within the issue's 3e5 PPO steps per policy:
+# paper), four seeds:
 #   python train.py experiment=table2_meta_clips
 # On top of experiment=table2_classifier_clips: the clips are localized by head-only second-order
 # MAML (600 iterations from the 10 000-step classifier, trained as experiment=table1_a's column;
-# tested with one view, the one the clips are localized with), its best checkpoint by validation;
-# one PPO run per policy (no restarts) with the entropy bonus.
+# tested with one view, the one the clips are localized with), its best checkpoint by validation.
+# PPO as table2_classifier_clips': two restarts kept by learned return, with the entropy bonus
+# (6e5 steps per policy).
 # Those clips are nearly as clean as the ground truth: 0.5 % of wrong-step clips and 1.5 % ending
 # outside the completion radius, against 4.7 % and 7 % for the classifier's (docs/results.md,
-# Table II, fourteenth session).
+# Table II, fourteenth session). With them, two restarts against one (3e5 steps) gave 0.73 / 0.39
+# per subtask and 0.30 on the whole task against 0.64 / 0.30 / 0.16, four seeds; the learned
+# return kept the better run in all 8 choices (fifteenth session).
 defaults:
   - table2_classifier_clips
   - _self_
@@ -17,9 +20,6 @@ task_name: table2_meta_clips
 
 suite:
   name: table2_meta_clips
-  ppo_steps: 300000
-  # one PPO run per policy; the reward columns' overrides are table2_classifier_clips'
-  ppo_restarts: 1
   columns:
     localizer:
       - model=maml_cnn3d_head
