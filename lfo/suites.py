@@ -40,6 +40,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from lfo import paper, runs
+from lfo.rl.ppo import PPOSettings
 from lfo.training import train
 
 
@@ -159,12 +160,12 @@ def table1_rows(panel: str, results: dict[str, dict[str, float]]) -> dict[str, d
 
 
 def ppo_steps(column_cfg: DictConfig | None) -> int | None:
-    """PPO steps spent per subtask policy of a column (its PPOEvaluation callback's budget): each of
-    ``ppo.restarts`` runs trains ``ppo.total_timesteps`` before the best is kept, and all count."""
+    """PPO steps spent per subtask policy of a column (its PPOEvaluation callback's budget), every
+    restart counted (:attr:`lfo.rl.ppo.PPOSettings.steps_per_policy`)."""
     callback = (column_cfg.get("callbacks") or {}).get("ppo_evaluation") if column_cfg is not None else None
     if callback is None:
         return None
-    return int(callback.ppo.total_timesteps) * int(callback.ppo.get("restarts") or 1)
+    return PPOSettings.from_dict(OmegaConf.to_container(callback.ppo, resolve=True)).steps_per_policy
 
 
 def table2_body(suite: DictConfig, results: dict[str, dict[str, float]], steps: dict[str, int | None]) -> dict:

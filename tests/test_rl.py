@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import lightning as L
 import numpy as np
@@ -263,6 +263,28 @@ def test_restarts_keep_the_policy_with_the_highest_training_return(tmp_path):
     assert np.allclose(model.predict(obs, deterministic=True)[0], run.model.predict(obs, deterministic=True)[0])
     with pytest.raises(ValueError, match="restarts"):
         PPOSettings(restarts=0)
+
+
+def test_restarts_chosen_early_train_only_the_kept_one_on_as_if_never_paused(tmp_path):
+    settings = PPOSettings(total_timesteps=128, n_steps=32, n_minibatches=2, n_epochs=1, n_envs=1,
+                           eval_episodes=0, max_episode_steps=20, restarts=2, restart_select_at=64, seed=6,
+                           progress_bar=False)
+    assert settings.steps_per_policy == 128 + 64
+    make_env = subtask_env_factory(TASK, 0, settings.max_episode_steps)
+    run = train_ppo(settings, make_env, _random_reward(), output_dir=tmp_path)
+    record = json.loads((tmp_path / "restarts.json").read_text())
+    kept = next(r for r in record if r["kept"])
+    # seed 6 keeps its first restart: it waited while the second trained, so the pause is tested
+    assert kept["seed"] == 6 and [r["steps"] for r in record] == [128, 64]
+    assert kept["training_return"] == max(r["training_return"] for r in record)  # the returns at 64 steps
+    # the kept restart went on exactly as an uninterrupted run of its seed
+    alone = train_ppo(replace(settings, restarts=1, restart_select_at=0, seed=kept["seed"]), make_env,
+                      _random_reward(), output_dir=None)
+    for ours, theirs in zip(run.model.policy.parameters(), alone.model.policy.parameters()):
+        torch.testing.assert_close(ours, theirs)
+    assert [row["steps"] for row in run.curve] == [row["steps"] for row in alone.curve]
+    with pytest.raises(ValueError, match="restart_select_at"):
+        PPOSettings(total_timesteps=100, restart_select_at=200)
 
 
 # ---- chained execution -------------------------------------------------------------------------------

@@ -127,7 +127,9 @@ def test_callback_writes_rollouts_and_logs_videos_to_offline_wandb(tmp_path, mon
     assert len(videos) == 5
     assert sum(v.startswith("videos/ppo_rollouts/final/ppo_subtask_0/videos") for v in videos) == 2
     assert sum(v.startswith("videos/ppo_rollouts/final/whole_task/videos") for v in videos) == 1
-    assert len(list((media / "images").rglob("*.png"))) == 5  # the filmstrips
+    images = sorted(p.relative_to(media / "images").as_posix() for p in (media / "images").rglob("*.png"))
+    assert len(images) == 6  # the 5 filmstrips and the success curves
+    assert sum(image.startswith("ppo_curves/final") for image in images) == 1, images
 
 
 def test_rollout_videos_zero_writes_none(tmp_path):

@@ -56,3 +56,7 @@ ppo_evaluation:
     # beyond the paper: train this many policies per subtask (seeds seed, seed + 1, ...) and keep the one
     # whose last training episodes earned the most learned reward (restarts.json in its folder)
     restarts: 1
+    # with restarts: choose at this many steps and train only the kept one on (0: all to the end).
+    # At 2e5 of 3e5 the choice was the final one in 8 of 8 pairs (docs/results.md, Table II,
+    # fifteenth session)
+    restart_select_at: 0

@@ -20,6 +20,7 @@ import copy
 import csv
 import json
 import pickle
+import random
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -94,6 +95,10 @@ class PPOSettings:
     # beyond the paper: train this many policies (seeds seed, seed + 1, ...) and keep the one whose
     # last training episodes earned the most of the reward it trains on (no ground truth is used)
     restarts: int = 1
+    # with restarts: choose among them at this many steps and train only the kept one on to
+    # total_timesteps (0: every restart trains to total_timesteps). The kept run is the same as an
+    # uninterrupted run of its seed; only the choice is made earlier
+    restart_select_at: int = 0
 
     @classmethod
     def from_dict(cls, values: dict | None) -> "PPOSettings":
@@ -113,8 +118,17 @@ class PPOSettings:
             raise ValueError(f"ppo.subtask_start: expected one of {SUBTASK_STARTS}, got {self.subtask_start!r}")
         if self.restarts < 1:
             raise ValueError(f"ppo.restarts: expected at least 1, got {self.restarts}")
+        if not 0 <= self.restart_select_at <= self.total_timesteps:
+            raise ValueError(f"ppo.restart_select_at: expected 0 (off) up to total_timesteps "
+                             f"({self.total_timesteps}), got {self.restart_select_at}")
         if self.reward_batching not in ("rollout", "step"):
             raise ValueError(f"ppo.reward_batching: expected 'rollout' or 'step', got {self.reward_batching!r}")
+
+    @property
+    def steps_per_policy(self) -> int:
+        """Env steps spent on one policy, all restarts counted (the kept one trains to the end)."""
+        select_at = self.restart_select_at or self.total_timesteps
+        return self.total_timesteps + (self.restarts - 1) * select_at
 
     @property
     def batch_size(self) -> int:
@@ -433,8 +447,12 @@ class PPORun:
     @property
     def training_return(self) -> float:
         """Mean return of the last (up to 100) training episodes under the reward PPO trains on."""
-        episodes = list(self.model.ep_info_buffer)
-        return float(np.mean([e["r"] for e in episodes])) if episodes else float("-inf")
+        return _training_return(self.model)
+
+
+def _training_return(model: PPO) -> float:
+    episodes = list(model.ep_info_buffer or [])
+    return float(np.mean([e["r"] for e in episodes])) if episodes else float("-inf")
 
 
 def sb3_logger(output_dir: str | Path | None) -> Logger:
@@ -452,7 +470,9 @@ def train_ppo(settings: PPOSettings, make_env: Callable[[], gym.Env], reward: Le
 
     With ``settings.restarts`` > 1, each restart trains in ``output_dir/restart_<i>`` with seed
     ``settings.seed + i``; the one with the highest :attr:`PPORun.training_return` is kept,
-    evaluated and saved in ``output_dir``, and ``restarts.json`` there lists them all."""
+    evaluated and saved in ``output_dir``, and ``restarts.json`` there lists them all. With
+    ``settings.restart_select_at``, the restarts are compared at that many steps, and only the
+    kept one trains on to ``total_timesteps``."""
     threads = torch.get_num_threads()
     if settings.torch_threads > 0:
         torch.set_num_threads(settings.torch_threads)
@@ -465,60 +485,103 @@ def train_ppo(settings: PPOSettings, make_env: Callable[[], gym.Env], reward: Le
 
 
 def _best_of_restarts(settings, make_env, reward, output_dir, bc_pairs, evaluate) -> PPORun:
-    trained = []
+    select_at = settings.restart_select_at or settings.total_timesteps
+    trainings = []
     for i in range(settings.restarts):
         restart = replace(settings, seed=settings.seed + i, restarts=1)
         folder = Path(output_dir) / f"restart_{i}" if output_dir is not None else None
-        trained.append(_train_ppo(restart, make_env, reward, folder, bc_pairs, evaluate=False))
-    kept = max(range(len(trained)), key=lambda i: trained[i].training_return)
-    best = trained[kept]
-    best.restarts = [{"seed": settings.seed + i, "training_return": run.training_return, "kept": i == kept}
-                     for i, run in enumerate(trained)]
+        training = _PPOTraining(restart, make_env, reward, folder, bc_pairs)
+        training.learn_to(select_at)
+        trainings.append(training)
+    returns = [training.training_return for training in trainings]
+    kept = max(range(len(trainings)), key=lambda i: returns[i])
+    trainings[kept].learn_to(settings.total_timesteps)
+    finished = [_evaluate_and_save(training.finish(), training.settings, make_env, training.output_dir, evaluate=False)
+                for training in trainings]
+    best = finished[kept]
+    best.restarts = [{"seed": settings.seed + i, "training_return": returns[i], "steps": int(run.model.num_timesteps),
+                      "kept": i == kept} for i, run in enumerate(finished)]
     if output_dir is not None:
         runs.atomic_write_text(Path(output_dir) / "restarts.json", json.dumps(best.restarts, indent=2) + "\n")
     return _evaluate_and_save(best, settings, make_env, output_dir, evaluate)
 
 
 def _train_ppo(settings, make_env, reward, output_dir, bc_pairs, evaluate) -> PPORun:
-    defer = reward is not None and settings.reward_batching == "rollout"
-    venv = make_vec_env(make_env, settings.n_envs, reward, settings.seed, settings.normalize_obs,
-                        settings.normalize_reward, settings.gamma, settings.vec_env, defer_reward=defer)
-    model = PPO(
-        "MlpPolicy",
-        venv,
-        rollout_buffer_class=LearnedRewardRolloutBuffer if defer else None,
-        n_steps=settings.n_steps,
-        batch_size=settings.batch_size,
-        n_epochs=settings.n_epochs,
-        gamma=settings.gamma,
-        gae_lambda=settings.gae_lambda,
-        ent_coef=settings.ent_coef,
-        learning_rate=settings.learning_rate,
-        clip_range=settings.clip_range,
-        policy_kwargs={"net_arch": {"pi": list(settings.net_arch), "vf": list(settings.net_arch)},
-                       "activation_fn": torch.nn.Tanh},
-        device=settings.device,
-        seed=settings.seed,
-        verbose=0,
-    )
-    if defer:
-        normalizer = ReturnNormalizer(settings.n_envs, settings.gamma) if settings.normalize_reward else None
-        model.rollout_buffer.attach(unwrap_vec_wrapper(venv, LearnedRewardVecEnv), normalizer)
-    model.set_logger(sb3_logger(output_dir))
-    if bc_pairs is not None and settings.bc_epochs > 0:
-        observations, actions = bc_pairs
-        if isinstance(venv, VecNormalize) and venv.norm_obs:
-            venv.obs_rms.update(observations)  # start the statistics from the demo
-            observations = normalize(observations, venv.obs_rms)
-        behavior_clone(model, observations, actions, settings.bc_epochs, settings.bc_lr,
-                       settings.bc_batch_size, settings.seed)
-    progress = TrainingProgress(make_env, settings.curve_every, settings.curve_episodes, settings.seed)
-    start = time.perf_counter()
-    model.learn(total_timesteps=settings.total_timesteps, callback=progress, progress_bar=settings.progress_bar)
-    wall_s = time.perf_counter() - start
-    run = PPORun(model, observation_normalizer(venv), progress.curve, wall_s, model.num_timesteps / wall_s)
-    venv.close()
-    return _evaluate_and_save(run, settings, make_env, output_dir, evaluate)
+    training = _PPOTraining(settings, make_env, reward, output_dir, bc_pairs)
+    training.learn_to(settings.total_timesteps)
+    return _evaluate_and_save(training.finish(), settings, make_env, output_dir, evaluate)
+
+
+class _PPOTraining:
+    """One PPO policy in training (its model, envs and progress callback), which can pause and go on.
+
+    Between :meth:`learn_to` calls it keeps the global random streams it draws from (torch's,
+    numpy's and Python's: action noise, minibatch order), so a training paused while another
+    trains goes on exactly as if it had never stopped."""
+
+    def __init__(self, settings: PPOSettings, make_env, reward, output_dir, bc_pairs):
+        self.settings, self.output_dir = settings, output_dir
+        defer = reward is not None and settings.reward_batching == "rollout"
+        self.venv = make_vec_env(make_env, settings.n_envs, reward, settings.seed, settings.normalize_obs,
+                                 settings.normalize_reward, settings.gamma, settings.vec_env, defer_reward=defer)
+        self.model = PPO(
+            "MlpPolicy",
+            self.venv,
+            rollout_buffer_class=LearnedRewardRolloutBuffer if defer else None,
+            n_steps=settings.n_steps,
+            batch_size=settings.batch_size,
+            n_epochs=settings.n_epochs,
+            gamma=settings.gamma,
+            gae_lambda=settings.gae_lambda,
+            ent_coef=settings.ent_coef,
+            learning_rate=settings.learning_rate,
+            clip_range=settings.clip_range,
+            policy_kwargs={"net_arch": {"pi": list(settings.net_arch), "vf": list(settings.net_arch)},
+                           "activation_fn": torch.nn.Tanh},
+            device=settings.device,
+            seed=settings.seed,
+            verbose=0,
+        )
+        if defer:
+            normalizer = ReturnNormalizer(settings.n_envs, settings.gamma) if settings.normalize_reward else None
+            self.model.rollout_buffer.attach(unwrap_vec_wrapper(self.venv, LearnedRewardVecEnv), normalizer)
+        self.model.set_logger(sb3_logger(output_dir))
+        if bc_pairs is not None and settings.bc_epochs > 0:
+            observations, actions = bc_pairs
+            if isinstance(self.venv, VecNormalize) and self.venv.norm_obs:
+                self.venv.obs_rms.update(observations)  # start the statistics from the demo
+                observations = normalize(observations, self.venv.obs_rms)
+            behavior_clone(self.model, observations, actions, settings.bc_epochs, settings.bc_lr,
+                           settings.bc_batch_size, settings.seed)
+        self.progress = TrainingProgress(make_env, settings.curve_every, settings.curve_episodes, settings.seed)
+        self.wall_s = 0.0
+        self._random_state = None
+
+    def learn_to(self, steps: int) -> None:
+        """Train on until ``steps`` env steps in all (whole rollouts: it may pass them by one)."""
+        remaining = steps - self.model.num_timesteps
+        if remaining <= 0:
+            return
+        if self._random_state is not None:
+            torch_state, numpy_state, python_state = self._random_state
+            torch.set_rng_state(torch_state)
+            np.random.set_state(numpy_state)
+            random.setstate(python_state)
+        start = time.perf_counter()
+        self.model.learn(total_timesteps=remaining, callback=self.progress, progress_bar=self.settings.progress_bar,
+                         reset_num_timesteps=self.model.num_timesteps == 0)
+        self.wall_s += time.perf_counter() - start
+        self._random_state = (torch.get_rng_state(), np.random.get_state(), random.getstate())
+
+    @property
+    def training_return(self) -> float:
+        return _training_return(self.model)
+
+    def finish(self) -> PPORun:
+        run = PPORun(self.model, observation_normalizer(self.venv), self.progress.curve, self.wall_s,
+                     self.model.num_timesteps / max(self.wall_s, 1e-9))
+        self.venv.close()
+        return run
 
 
 def final_evaluation(policy, make_env: Callable[[], gym.Env], obs_rms: RunningMeanStd | None,
