@@ -17,8 +17,6 @@ registered in pyplot's figure manager.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -230,17 +228,12 @@ def _agg_figure(**kwargs) -> Figure:
 
 
 def save_figure(fig: Figure, path: str | Path, dpi: int = 100) -> Path:
-    """Write `fig` as PNG to `path` (atomically: temporary name, then rename)."""
+    """Write `fig` as PNG to `path` (atomically: temporary name, then rename; `lfo.runs.atomic_file`)."""
+    from lfo.runs import atomic_file  # lightning and hydra load only when a figure is saved
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
-    os.close(fd)
-    try:
+    with atomic_file(path, suffix=".png") as tmp:
         fig.savefig(tmp, format="png", dpi=dpi)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 

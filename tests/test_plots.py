@@ -1,5 +1,6 @@
 """Barcode and cumulative-reward figures, PNG saving, and the segmentation-plot callback in a real Trainer."""
 
+import os
 from pathlib import Path
 
 import cv2
@@ -76,6 +77,9 @@ def test_save_figure_writes_a_png_and_leaves_pyplot_alone(tmp_path):
     assert image is not None and image.ndim == 3 and image.shape[0] > 50
     assert [p.name for p in path.parent.iterdir()] == ["barcode.png"]
     assert plt.get_fignums() == [] and matplotlib.get_backend() == backend
+    umask = os.umask(0)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask  # as open() would make it, not owner-only
 
 
 def test_save_figure_leaves_nothing_behind_on_failure(tmp_path, monkeypatch):
@@ -84,7 +88,7 @@ def test_save_figure_leaves_nothing_behind_on_failure(tmp_path, monkeypatch):
     def broken_replace(src, dst):
         raise OSError("disk full")
 
-    monkeypatch.setattr(plots.os, "replace", broken_replace)
+    monkeypatch.setattr(os, "replace", broken_replace)
     with pytest.raises(OSError):
         plots.save_figure(fig, tmp_path / "barcode.png")
     assert list(tmp_path.iterdir()) == []

@@ -1,6 +1,7 @@
 """The run plumbing: atomic files, metrics.json, and the module class recorded in checkpoints."""
 
 import json
+import os
 
 import lightning as L
 import pytest
@@ -41,6 +42,9 @@ def _fit(tmp_path, module):
 def test_atomic_write_leaves_no_partial_file(tmp_path, monkeypatch):
     target = tmp_path / "out.json"
     runs.atomic_write_text(target, "old")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert target.stat().st_mode & 0o777 == 0o666 & ~umask  # readable as open() makes files, not owner-only
 
     def broken_replace(src, dst):
         raise OSError("disk full")
