@@ -515,9 +515,9 @@ def _train_ppo(settings, make_env, reward, output_dir, bc_pairs, evaluate) -> PP
 class _PPOTraining:
     """One PPO policy in training (its model, envs and progress callback), which can pause and go on.
 
-    Between :meth:`learn_to` calls it keeps the global random streams it draws from (torch's,
-    numpy's and Python's: action noise, minibatch order), so a training paused while another
-    trains goes on exactly as if it had never stopped."""
+    Between :meth:`learn_to` calls it keeps the global random streams it draws from (torch's, on
+    the CPU and any GPU, numpy's and Python's: action noise, minibatch order), so a training paused
+    while another trains goes on exactly as if it had never stopped."""
 
     def __init__(self, settings: PPOSettings, make_env, reward, output_dir, bc_pairs):
         self.settings, self.output_dir = settings, output_dir
@@ -563,15 +563,18 @@ class _PPOTraining:
         if remaining <= 0:
             return
         if self._random_state is not None:
-            torch_state, numpy_state, python_state = self._random_state
+            torch_state, cuda_states, numpy_state, python_state = self._random_state
             torch.set_rng_state(torch_state)
+            if cuda_states:
+                torch.cuda.set_rng_state_all(cuda_states)
             np.random.set_state(numpy_state)
             random.setstate(python_state)
         start = time.perf_counter()
         self.model.learn(total_timesteps=remaining, callback=self.progress, progress_bar=self.settings.progress_bar,
                          reset_num_timesteps=self.model.num_timesteps == 0)
         self.wall_s += time.perf_counter() - start
-        self._random_state = (torch.get_rng_state(), np.random.get_state(), random.getstate())
+        cuda_states = torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []
+        self._random_state = (torch.get_rng_state(), cuda_states, np.random.get_state(), random.getstate())
 
     @property
     def training_return(self) -> float:
