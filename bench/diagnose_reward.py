@@ -11,6 +11,11 @@ For each subtask of a reward checkpoint, in the task's PPO env (privileged state
 - ``local``: along short continuous joint sweeps (60 poses over 1 rad, about a policy step
   apart), the correlation of the per-step learned reward with the per-step decrease of distance
   and the share of steps where their signs agree: what PPO's advantages see.
+- ``goal_neighbourhood``: on a polar grid of fingertip positions around the target (radii up to
+  12 cm, 12 directions, poses by inverse kinematics), where the potential peaks: its distance to
+  the target, and the cosine between the peak's offset and the direction to the task's other
+  target (for subtask 1, where its clips come from: near +1 says the potential peaks on the way
+  in, short of the target).
 
     .venv/bin/python bench/diagnose_reward.py --ckpt RUN/checkpoints/last.ckpt [--episodes 20] [--json out.json]
 """
@@ -24,6 +29,7 @@ import numpy as np
 from scipy.stats import spearmanr
 
 from lfo.envs.experts import ReachingExpert
+from lfo.envs.reacher import InverseKinematics
 from lfo.models.components.reward_net import LearnedReward
 from lfo.models.reward_module import RewardPairwiseModule
 from lfo.rl.ppo import make_task_env, subtask_target
@@ -87,6 +93,34 @@ def local_sweeps(reward, env, episodes: int, rng: np.random.Generator) -> dict:
     return {"corr_step_reward_progress": float(np.nanmean(correlations)), "sign_agreement": float(np.mean(agreements))}
 
 
+def goal_neighbourhood(reward, env, episodes: int, rng: np.random.Generator,
+                       radii=(0.0, 0.02, 0.04, 0.06, 0.09, 0.12), directions: int = 12) -> dict:
+    solver = InverseKinematics(env.n_joints)
+    peak_distance, peak_cosine = [], []
+    for episode in range(episodes):
+        env.reset(seed=400 + episode)
+        target = env.target_positions[env.current_target]
+        others = [q for i, q in enumerate(env.target_positions) if i != env.current_target]
+        frames, offsets = [env.render()], []
+        for radius in radii:
+            for angle in np.linspace(0.0, 2 * np.pi, directions, endpoint=False) if radius else [0.0]:
+                point = target + radius * np.array([np.cos(angle), np.sin(angle)])
+                env.set_arm_pose(solver.solve(point, rng.uniform(-np.pi, np.pi, env.n_joints)))
+                if np.linalg.norm(env.fingertip - point) > 0.005:  # out of reach
+                    continue
+                frames.append(env.render())
+                offsets.append(point - target)
+        values = potential(reward, frames)[1:]
+        offset = offsets[int(np.argmax(values))]
+        peak_distance.append(float(np.linalg.norm(offset)))
+        if others and np.linalg.norm(offset) > 0:
+            toward = others[0] - target
+            peak_cosine.append(float(offset @ toward / (np.linalg.norm(offset) * np.linalg.norm(toward))))
+    return {"peak_distance_median": float(np.median(peak_distance)),
+            "peak_within_0.05": float(np.mean(np.asarray(peak_distance) < 0.05)),
+            "peak_cosine_to_other_target_mean": float(np.mean(peak_cosine)) if peak_cosine else float("nan")}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ckpt", required=True, help="a model=reward_pairwise checkpoint")
@@ -106,7 +140,8 @@ def main() -> None:
         try:
             results["subtasks"][k] = {"expert": expert_paths(reward, env, args.episodes),
                                       "random_states": random_states(reward, env, args.episodes, rng),
-                                      "local": local_sweeps(reward, env, args.episodes, rng)}
+                                      "local": local_sweeps(reward, env, args.episodes, rng),
+                                      "goal_neighbourhood": goal_neighbourhood(reward, env, args.episodes, rng)}
         finally:
             env.close()
         print(json.dumps({"subtask": k, **results["subtasks"][k]}), flush=True)
