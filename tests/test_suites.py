@@ -116,10 +116,8 @@ def test_table2_meta_clips_localizes_with_table1_a_meta_learning_at_its_best_che
     for name in ("localizer_clips", "gt_segmentation_bc"):
         ppo = columns[name][1].callbacks.ppo_evaluation
         assert ppo.ppo.restarts == 2 and ppo.ppo.ent_coef == 0.01 and ppo.ppo.total_timesteps == 300_000
-        assert ppo_steps(columns[name][1]) == 600_000
         # the losing restart stops at restart_select_at: only its steps until then count
-        ppo.ppo.restart_select_at = 200_000
-        assert ppo_steps(columns[name][1]) == 500_000
+        assert ppo.ppo.restart_select_at == 200_000 and ppo_steps(columns[name][1]) == 500_000
     _, classifier_clips = _columns(["experiment=table2_classifier_clips"], tmp_path)
     assert classifier_clips["localizer_clips"][1].data.localizer_ckpt.endswith("/checkpoints/last.ckpt")
 

@@ -18,8 +18,10 @@ suite:
   seeds: [0, 1, 2, 3]
   # per restart: 6e5 PPO steps per policy in all, which the record reports (the paper: 1e6)
   ppo_steps: 300000
-  # PPO runs per policy, the best kept by learned return (ppo.restarts)
+  # PPO runs per policy, the best kept by learned return (ppo.restarts), chosen at this many steps
+  # (ppo.restart_select_at; 0: every restart runs to the end, as the ninth session measured)
   ppo_restarts: 2
+  ppo_restart_select_at: 0
   columns:
     localizer: null
   # the clips are localized by the classifier column
@@ -35,8 +37,12 @@ suite:
                       data.near_pair_fraction=0.5, data.localizer_boundary_trim=24,
                       callbacks.ppo_evaluation.behavior_cloning=true, callbacks.ppo_evaluation.ppo.bc_epochs=200,
                       callbacks.ppo_evaluation.ppo.subtask_start=previous_target,
-                      "callbacks.ppo_evaluation.ppo.restarts=${suite.ppo_restarts}", callbacks.ppo_evaluation.ppo.ent_coef=0.01]
+                      "callbacks.ppo_evaluation.ppo.restarts=${suite.ppo_restarts}",
+                      "callbacks.ppo_evaluation.ppo.restart_select_at=${suite.ppo_restart_select_at}",
+                      callbacks.ppo_evaluation.ppo.ent_coef=0.01]
     gt_segmentation_bc: [model.order_head=difference, model.ensemble=3, data.off_demo_frames=4000,
                          data.near_pair_fraction=0.5, callbacks.ppo_evaluation.chain_trials=300,
                          callbacks.ppo_evaluation.ppo.subtask_start=previous_target,
-                         "callbacks.ppo_evaluation.ppo.restarts=${suite.ppo_restarts}", callbacks.ppo_evaluation.ppo.ent_coef=0.01]
+                         "callbacks.ppo_evaluation.ppo.restarts=${suite.ppo_restarts}",
+                      "callbacks.ppo_evaluation.ppo.restart_select_at=${suite.ppo_restart_select_at}",
+                      callbacks.ppo_evaluation.ppo.ent_coef=0.01]

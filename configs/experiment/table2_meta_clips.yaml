@@ -5,13 +5,14 @@
 # On top of experiment=table2_classifier_clips: the clips are localized by head-only second-order
 # MAML (600 iterations from the 10 000-step classifier, trained as experiment=table1_a's column;
 # tested with one view, the one the clips are localized with), its best checkpoint by validation.
-# PPO as table2_classifier_clips': two restarts kept by learned return, with the entropy bonus
-# (6e5 steps per policy).
+# PPO as table2_classifier_clips': two restarts kept by learned return, with the entropy bonus,
+# the choice made at 2e5 of the 3e5 steps (5e5 steps per policy).
 # Those clips are nearly as clean as the ground truth: 0.5 % of wrong-step clips and 1.5 % ending
 # outside the completion radius, against 4.7 % and 7 % for the classifier's (docs/results.md,
 # Table II, fourteenth session). With them, two restarts against one (3e5 steps) gave 0.73 / 0.39
 # per subtask and 0.30 on the whole task against 0.64 / 0.30 / 0.16, four seeds; the learned
-# return kept the better run in all 8 choices (fifteenth session).
+# return kept the better run in all 8 choices, and at 2e5 steps it already made the same choices
+# (fifteenth session; seed 0 run so gave the same numbers).
 defaults:
   - table2_classifier_clips
   - _self_
@@ -20,6 +21,7 @@ task_name: table2_meta_clips
 
 suite:
   name: table2_meta_clips
+  ppo_restart_select_at: 200000
   columns:
     localizer:
       - model=maml_cnn3d_head
