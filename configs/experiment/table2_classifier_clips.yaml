@@ -44,5 +44,5 @@ suite:
                          data.near_pair_fraction=0.5, callbacks.ppo_evaluation.chain_trials=300,
                          callbacks.ppo_evaluation.ppo.subtask_start=previous_target,
                          "callbacks.ppo_evaluation.ppo.restarts=${suite.ppo_restarts}",
-                      "callbacks.ppo_evaluation.ppo.restart_select_at=${suite.ppo_restart_select_at}",
-                      callbacks.ppo_evaluation.ppo.ent_coef=0.01]
+                         "callbacks.ppo_evaluation.ppo.restart_select_at=${suite.ppo_restart_select_at}",
+                         callbacks.ppo_evaluation.ppo.ent_coef=0.01]
