@@ -198,7 +198,7 @@ def success_curve_figure(
         color = f"C{i % 10}"
         for key, kind in (("train_success_rate", "training"), ("eval_success_rate", "evaluation")):
             points = [(float(row["steps"]), float(row[key])) for row in rows
-                      if row.get(key) is not None and row.get(key) != "" and np.isfinite(float(row[key]))]
+                      if row.get(key) is not None and np.isfinite(float(row[key]))]
             if not points:
                 continue
             steps, values = np.array(points).T

@@ -126,9 +126,8 @@ def keep_best_checkpoint(trainer: L.Trainer, path: Path, final: Path) -> None:
     path = Path(path)
     source = best_checkpoint(trainer) or str(final)
     if trainer.is_global_zero:
-        temporary = path.with_name(f".{path.name}.tmp")
-        shutil.copyfile(source, temporary)
-        os.replace(temporary, path)
+        with atomic_file(path) as temporary:
+            shutil.copyfile(source, temporary)
     trainer.strategy.barrier()
 
 

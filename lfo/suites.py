@@ -40,7 +40,6 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from lfo import paper, runs
-from lfo.rl.ppo import PPOSettings
 from lfo.training import train
 
 
@@ -165,6 +164,8 @@ def ppo_steps(column_cfg: DictConfig | None) -> int | None:
     callback = (column_cfg.get("callbacks") or {}).get("ppo_evaluation") if column_cfg is not None else None
     if callback is None:
         return None
+    from lfo.rl.ppo import PPOSettings  # SB3 and pybullet load only for suites with PPO, not at every start
+
     return PPOSettings.from_dict(OmegaConf.to_container(callback.ppo, resolve=True)).steps_per_policy
 
 

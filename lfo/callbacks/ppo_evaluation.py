@@ -196,10 +196,7 @@ class PPOEvaluation(L.Callback):
                              root / "success_curves.png")
         log_images(trainer.loggers, f"ppo_curves/{tag}", [figure], step=trainer.global_step)
         results["success_curves"] = figure.name
-        root.mkdir(parents=True, exist_ok=True)
-        tmp = root / ".results.json.tmp"
-        tmp.write_text(json.dumps(results, indent=2) + "\n")
-        tmp.replace(root / "results.json")
+        runs.atomic_write_text(root / "results.json", json.dumps(results, indent=2) + "\n")
         self.results[tag] = results
         return metrics
 

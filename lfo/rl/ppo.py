@@ -495,12 +495,19 @@ def _best_of_restarts(settings, make_env, reward, output_dir, bc_pairs, evaluate
         trainings.append(training)
     returns = [training.training_return for training in trainings]
     kept = max(range(len(trainings)), key=lambda i: returns[i])
+
+    def finish(training: _PPOTraining) -> PPORun:
+        return _evaluate_and_save(training.finish(), training.settings, make_env, training.output_dir, evaluate=False)
+
+    # the others are saved and their envs closed before the kept one trains on
+    for i, training in enumerate(trainings):
+        if i != kept:
+            finish(training)
     trainings[kept].learn_to(settings.total_timesteps)
-    finished = [_evaluate_and_save(training.finish(), training.settings, make_env, training.output_dir, evaluate=False)
-                for training in trainings]
-    best = finished[kept]
-    best.restarts = [{"seed": settings.seed + i, "training_return": returns[i], "steps": int(run.model.num_timesteps),
-                      "kept": i == kept} for i, run in enumerate(finished)]
+    best = finish(trainings[kept])
+    best.restarts = [{"seed": settings.seed + i, "training_return": returns[i],
+                      "steps": int(training.model.num_timesteps), "kept": i == kept}
+                     for i, training in enumerate(trainings)]
     if output_dir is not None:
         runs.atomic_write_text(Path(output_dir) / "restarts.json", json.dumps(best.restarts, indent=2) + "\n")
     return _evaluate_and_save(best, settings, make_env, output_dir, evaluate)
@@ -609,10 +616,8 @@ def save_policy(run: PPORun, directory: Path) -> None:
     """``policy.zip`` (SB3) and ``obs_rms.pkl`` (the observation statistics the policy expects)."""
     directory.mkdir(parents=True, exist_ok=True)
     run.model.save(directory / "policy.zip")
-    tmp = directory / ".obs_rms.pkl.tmp"
-    with open(tmp, "wb") as f:
+    with runs.atomic_file(directory / "obs_rms.pkl") as tmp, open(tmp, "wb") as f:
         pickle.dump(run.obs_rms, f)
-    tmp.replace(directory / "obs_rms.pkl")
 
 
 def load_policy(directory: str | Path, device: str = "cpu") -> tuple[PPO, RunningMeanStd | None]:
@@ -626,14 +631,11 @@ def load_policy(directory: str | Path, device: str = "cpu") -> tuple[PPO, Runnin
 
 
 def write_curve(curve: list[dict], path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
     columns = sorted({k for row in curve for k in row}, key=lambda k: (k != "steps", k))
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", newline="") as f:
+    with runs.atomic_file(path) as tmp, open(tmp, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=columns)
         writer.writeheader()
         writer.writerows(curve)
-    tmp.replace(path)
 
 
 def read_curve(path: str | Path) -> list[dict]:
