@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import tempfile
@@ -285,6 +286,25 @@ def test_restarts_chosen_early_train_only_the_kept_one_on_as_if_never_paused(tmp
     assert [row["steps"] for row in run.curve] == [row["steps"] for row in alone.curve]
     with pytest.raises(ValueError, match="restart_select_at"):
         PPOSettings(total_timesteps=100, restart_select_at=200)
+
+
+def test_entropy_bonus_falls_on_its_schedule_and_reaches_the_updates(tmp_path):
+    settings = PPOSettings(total_timesteps=128, n_steps=32, n_minibatches=2, n_epochs=1, n_envs=1, eval_episodes=0,
+                           max_episode_steps=20, ent_coef=0.04, ent_coef_final=0.0, ent_coef_decay_steps=64, seed=0,
+                           progress_bar=False)
+    assert [settings.ent_coef_at(s) for s in (0, 32, 64, 100)] == [0.04, 0.02, 0.0, 0.0]
+    assert replace(settings, ent_coef_decay_steps=0).ent_coef_at(64) == pytest.approx(0.02)  # over total_timesteps
+    assert replace(settings, ent_coef_final=None).ent_coef_at(100) == 0.04
+    make_env = subtask_env_factory(TASK, 0, settings.max_episode_steps)
+    run = train_ppo(settings, make_env, _random_reward(), output_dir=tmp_path)
+    with open(tmp_path / "progress.csv", newline="") as f:
+        logged = [float(row["train/ent_coef"]) for row in csv.DictReader(f)]
+    assert logged == pytest.approx([0.02, 0.0, 0.0, 0.0]) and run.model.ent_coef == 0.0
+    # the coefficient reaches PPO's loss: a constant bonus trains other weights from the same seed
+    constant = train_ppo(replace(settings, ent_coef_final=None), make_env, _random_reward(), output_dir=None)
+    assert not all(torch.equal(a, b) for a, b in zip(run.model.policy.parameters(), constant.model.policy.parameters()))
+    with pytest.raises(ValueError, match="ent_coef_decay_steps"):
+        PPOSettings(ent_coef_decay_steps=-1)
 
 
 # ---- chained execution -------------------------------------------------------------------------------

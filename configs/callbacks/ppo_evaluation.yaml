@@ -31,6 +31,10 @@ ppo_evaluation:
     gae_lambda: 0.95
     gamma: 0.99
     ent_coef: 0.0
+    # beyond the paper: the bonus falls linearly to ent_coef_final over the first ent_coef_decay_steps
+    # (0: all of total_timesteps), then stays there (null: constant ent_coef)
+    ent_coef_final: null
+    ent_coef_decay_steps: 0
     learning_rate: 3.0e-4
     clip_range: 0.2
     net_arch: [64, 64]

@@ -32,7 +32,7 @@ import torch
 from gymnasium.wrappers import TimeLimit
 from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.logger import Logger, configure
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import (DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor, VecNormalize,
@@ -64,6 +64,12 @@ class PPOSettings:
     gae_lambda: float = 0.95
     gamma: float = 0.99
     ent_coef: float = 0.0
+    # beyond the paper: the entropy bonus falls linearly from ent_coef to ent_coef_final over the
+    # first ent_coef_decay_steps env steps (0: over total_timesteps), then stays (None: constant).
+    # The bonus keeps the action noise near 1 on [-1, 1] torques, which helps the search but not
+    # holding still at the goal (docs/results.md, Table II, sixteenth session)
+    ent_coef_final: float | None = None
+    ent_coef_decay_steps: int = 0
     learning_rate: float = 3e-4
     clip_range: float = 0.2
     net_arch: Sequence[int] = (64, 64)
@@ -121,8 +127,18 @@ class PPOSettings:
         if not 0 <= self.restart_select_at <= self.total_timesteps:
             raise ValueError(f"ppo.restart_select_at: expected 0 (off) up to total_timesteps "
                              f"({self.total_timesteps}), got {self.restart_select_at}")
+        if self.ent_coef_decay_steps < 0:
+            raise ValueError(f"ppo.ent_coef_decay_steps: expected >= 0 (0: over total_timesteps), got {self.ent_coef_decay_steps}")
         if self.reward_batching not in ("rollout", "step"):
             raise ValueError(f"ppo.reward_batching: expected 'rollout' or 'step', got {self.reward_batching!r}")
+
+    def ent_coef_at(self, steps: int) -> float:
+        """The entropy coefficient of the update after ``steps`` env steps."""
+        if self.ent_coef_final is None:
+            return self.ent_coef
+        span = self.ent_coef_decay_steps or self.total_timesteps
+        fraction = min(1.0, steps / span) if span > 0 else 1.0
+        return self.ent_coef + fraction * (self.ent_coef_final - self.ent_coef)
 
     @property
     def steps_per_policy(self) -> int:
@@ -375,6 +391,23 @@ class TrainingProgress(BaseCallback):
         self._true_returns, self._successes = self._true_returns[-100:], []
 
 
+class EntropySchedule(BaseCallback):
+    """Sets PPO's entropy coefficient before each update from the env steps so far
+    (:meth:`PPOSettings.ent_coef_at`), and logs it as ``train/ent_coef``. A function of the step
+    count only, so a training paused and resumed follows the same schedule."""
+
+    def __init__(self, settings: PPOSettings):
+        super().__init__()
+        self.settings = settings
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        self.model.ent_coef = self.settings.ent_coef_at(self.num_timesteps)
+        self.logger.record("train/ent_coef", self.model.ent_coef)
+
+
 # ---- behavioural cloning -----------------------------------------------------------------------
 def observations_from_states(states: np.ndarray, target: int, n_joints: int = 2) -> np.ndarray:
     """Policy observations for goal ``target`` from stored states (``MultiReacherEnv.get_state``
@@ -561,6 +594,7 @@ class _PPOTraining:
             behavior_clone(self.model, observations, actions, settings.bc_epochs, settings.bc_lr,
                            settings.bc_batch_size, settings.seed)
         self.progress = TrainingProgress(make_env, settings.curve_every, settings.curve_episodes, settings.seed)
+        self.callbacks = [self.progress] + ([EntropySchedule(settings)] if settings.ent_coef_final is not None else [])
         self.wall_s = 0.0
         self._random_state = None
 
@@ -577,7 +611,7 @@ class _PPOTraining:
             np.random.set_state(numpy_state)
             random.setstate(python_state)
         start = time.perf_counter()
-        self.model.learn(total_timesteps=remaining, callback=self.progress, progress_bar=self.settings.progress_bar,
+        self.model.learn(total_timesteps=remaining, callback=CallbackList(self.callbacks), progress_bar=self.settings.progress_bar,
                          reset_num_timesteps=self.model.num_timesteps == 0)
         self.wall_s += time.perf_counter() - start
         cuda_states = torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []
