@@ -7,6 +7,7 @@ import json
 import os
 import tempfile
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import lightning as L
 import numpy as np
@@ -24,8 +25,8 @@ from lfo.envs.reacher import MultiReacherEnv
 from lfo.models.components.reward_net import LearnedReward, TimeOrderNet
 from lfo.models.reward_module import RewardPairwiseModule
 from lfo.rl.chain import SubtaskPolicy, run_chained
-from lfo.rl.ppo import (PPOSettings, load_policy, read_curve, observations_from_states, subtask_env_factory,
-                        subtask_target, train_ppo)
+from lfo.rl.ppo import (PPORun, PPOSettings, load_policy, observations_from_states, read_curve, save_policy,
+                        subtask_env_factory, subtask_target, train_ppo)
 from lfo.rl.wrappers import LearnedRewardVecEnv, LearnedRewardWrapper, RenderFrame
 
 COLORS = (10, 11)
@@ -244,6 +245,19 @@ def test_tiny_ppo_learned_and_true_reward_leave_no_sb3_temp_folders(tmp_path):
     assert np.allclose(model.predict(obs, deterministic=True)[0], learned.model.predict(obs, deterministic=True)[0])
     after = {p for p in os.listdir(tempfile.gettempdir()) if p.startswith("SB3-")}
     assert after == before
+
+
+def test_a_failed_policy_save_leaves_the_previous_files_whole(tmp_path):
+    class FailingModel:
+        def save(self, path):
+            Path(path).write_bytes(b"half a zip")
+            raise OSError("disk full")
+
+    (tmp_path / "policy.zip").write_bytes(b"the previous policy")
+    with pytest.raises(OSError, match="disk full"):
+        save_policy(PPORun(FailingModel(), None, [], 0.0, 0.0), tmp_path)
+    assert (tmp_path / "policy.zip").read_bytes() == b"the previous policy"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["policy.zip"]
 
 
 def test_restarts_keep_the_policy_with_the_highest_training_return(tmp_path):

@@ -648,8 +648,9 @@ def _evaluate_and_save(run: PPORun, settings: PPOSettings, make_env, output_dir,
 
 def save_policy(run: PPORun, directory: Path) -> None:
     """``policy.zip`` (SB3) and ``obs_rms.pkl`` (the observation statistics the policy expects)."""
-    directory.mkdir(parents=True, exist_ok=True)
-    run.model.save(directory / "policy.zip")
+    # SB3 would add ".zip" to a temporary name without it
+    with runs.atomic_file(directory / "policy.zip", suffix=".zip") as tmp:
+        run.model.save(tmp)
     with runs.atomic_file(directory / "obs_rms.pkl") as tmp, open(tmp, "wb") as f:
         pickle.dump(run.obs_rms, f)
 
