@@ -131,12 +131,14 @@ def _potential_reward() -> LearnedReward:
     return LearnedReward(TimeOrderNet(order_head="difference"), form="potential", goal_frame=goal)
 
 
-@pytest.mark.parametrize("make_reward", [_random_reward, _potential_reward], ids=["progress", "potential"])
-def test_deferred_rollout_rewards_equal_the_per_step_ones(make_reward):
+@pytest.mark.parametrize("make_reward,speed_cost", [(_random_reward, 0.0), (_potential_reward, 0.0), (_random_reward, 0.01)],
+                         ids=["progress", "potential", "progress-with-joint-speed-cost"])
+def test_deferred_rollout_rewards_equal_the_per_step_ones(make_reward, speed_cost):
     reward = make_reward()
     n_envs = 2
     stacks = {defer: LearnedRewardVecEnv(DummyVecEnv([lambda: RenderFrame(_subtask_env(max_steps=7 + i))
-                                                      for i in range(n_envs)]), reward, defer=defer)
+                                                      for i in range(n_envs)]), reward, defer=defer,
+                                         joint_speed_cost=speed_cost)
               for defer in (False, True)}
     for venv in stacks.values():
         venv.seed(3)
@@ -157,6 +159,29 @@ def test_deferred_rollout_rewards_equal_the_per_step_ones(make_reward):
     assert np.array_equal(np.concatenate([first_dones, second_dones]), np.stack(dones))
     assert np.stack(dones).sum() >= 4 and not np.any(np.stack(deferred_zeros))
     assert len(stacks[True].recorded.frames) <= 2 * n_envs  # only o_0 and the latest frame are kept
+    for venv in stacks.values():
+        venv.close()
+
+
+def test_joint_speed_cost_charges_the_squared_joint_speeds_after_each_step():
+    reward = _random_reward()
+    stacks = {cost: LearnedRewardVecEnv(DummyVecEnv([lambda: RenderFrame(_subtask_env(max_steps=5))]), reward,
+                                        joint_speed_cost=cost) for cost in (0.0, 0.5)}
+    for venv in stacks.values():
+        venv.seed(2)
+        venv.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(12):  # across two auto-resets: the cost is the finished episode's last state's
+        actions = rng.uniform(-1, 1, size=(1, 2)).astype(np.float32)
+        _, free, _, _ = stacks[0.0].step(actions)
+        _, charged, done, info = stacks[0.5].step(actions)
+        speeds = stacks[0.5].venv.envs[0].unwrapped.get_state()[2:4]
+        if done[0]:
+            speeds = info[0]["terminal_observation"][[6, 8]]
+        assert np.sum(speeds ** 2) > 0
+        assert charged[0] == pytest.approx(free[0] - 0.5 * np.sum(speeds ** 2), rel=1e-5, abs=1e-6)
+    with pytest.raises(ValueError, match="joint_speed_cost"):
+        LearnedRewardVecEnv(DummyVecEnv([lambda: RenderFrame(_subtask_env())]), reward, joint_speed_cost=-1.0)
     for venv in stacks.values():
         venv.close()
 

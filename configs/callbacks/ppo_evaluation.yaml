@@ -35,6 +35,9 @@ ppo_evaluation:
     # (0: all of total_timesteps), then stays there (null: constant ent_coef)
     ent_coef_final: null
     ent_coef_decay_steps: 0
+    # beyond the paper: the learned reward also loses this times the squared joint speeds (sum, rad/s)
+    # per step, so spinning the undamped arm through the goal does not pay (0: off)
+    joint_speed_cost: 0.0
     learning_rate: 3.0e-4
     clip_range: 0.2
     net_arch: [64, 64]

@@ -228,6 +228,12 @@ class _BulletClient(bullet_client.BulletClient):
             pass
 
 
+def observation_joint_velocities(obs: np.ndarray) -> np.ndarray:
+    """Joint velocities ``(..., n_joints)`` from policy observations ``(..., 5 + 2 n_joints)``
+    (:meth:`MultiReacherEnv._observation`'s layout: θ̇0 at 6, then each further joint's angle, velocity)."""
+    return np.asarray(obs)[..., 6::2]
+
+
 class MultiReacherEnv(gym.Env):
     """Reach ``goal_sequence``'s targets in order; observation for the current goal.
 

@@ -70,6 +70,10 @@ class PPOSettings:
     # holding still at the goal (docs/results.md, Table II, sixteenth session)
     ent_coef_final: float | None = None
     ent_coef_decay_steps: int = 0
+    # beyond the paper: each learned-reward step also loses this times the sum of squared joint
+    # speeds (rad/s); the undamped arm's joint 0 is otherwise free to spin through the goal
+    # (lfo.rl.wrappers; docs/results.md, Table II, sixteenth session). Not applied to the env's reward
+    joint_speed_cost: float = 0.0
     learning_rate: float = 3e-4
     clip_range: float = 0.2
     net_arch: Sequence[int] = (64, 64)
@@ -217,7 +221,8 @@ def subtask_env_factory(task: dict, subtask: int, max_episode_steps: int = 150,
 
 def make_vec_env(make_env: Callable[[], gym.Env], n_envs: int, reward: LearnedReward | None,
                  seed: int, normalize_obs: bool = True, normalize_reward: bool = False,
-                 gamma: float = 0.99, vec_env: str = "dummy", defer_reward: bool = False) -> VecEnv:
+                 gamma: float = 0.99, vec_env: str = "dummy", defer_reward: bool = False,
+                 joint_speed_cost: float = 0.0) -> VecEnv:
     """The training stack (see :mod:`lfo.rl.wrappers` for why the monitor sits where it does).
 
     ``defer_reward``: the learned reward is computed per rollout by :class:`LearnedRewardRolloutBuffer`,
@@ -225,7 +230,7 @@ def make_vec_env(make_env: Callable[[], gym.Env], n_envs: int, reward: LearnedRe
     vec_class = VEC_ENVS[vec_env]
     if reward is not None:
         venv = vec_class([lambda: RenderFrame(make_env()) for _ in range(n_envs)])
-        venv = LearnedRewardVecEnv(venv, reward, defer=defer_reward)
+        venv = LearnedRewardVecEnv(venv, reward, defer=defer_reward, joint_speed_cost=joint_speed_cost)
     else:
         venv = vec_class([make_env for _ in range(n_envs)])
     venv.seed(seed)
@@ -563,7 +568,8 @@ class _PPOTraining:
         self.settings, self.output_dir = settings, output_dir
         defer = reward is not None and settings.reward_batching == "rollout"
         self.venv = make_vec_env(make_env, settings.n_envs, reward, settings.seed, settings.normalize_obs,
-                                 settings.normalize_reward, settings.gamma, settings.vec_env, defer_reward=defer)
+                                 settings.normalize_reward, settings.gamma, settings.vec_env, defer_reward=defer,
+                                 joint_speed_cost=settings.joint_speed_cost)
         self.model = PPO(
             "MlpPolicy",
             self.venv,

@@ -13,6 +13,9 @@ Per step: R_t from the embeddings of o_0 (the episode's first frame), o_t and o_
 embeds one frame per env.
 ``info["true_reward"]`` holds the env's own reward of the step; at the end of an episode
 ``info["episode_true_return"]`` holds its sum (the env's return, for logging beside the learned one).
+With ``joint_speed_cost`` c > 0 (beyond the paper), each step's reward also loses c · Σ θ̇², the
+squared joint speeds after the step: the arm has no damping, so a spin costs nothing to keep up, and
+policies on the learned reward have learned to swing joint 0 through the goal round after round.
 
 Wrapping order for PPO (:func:`lfo.rl.ppo.make_vec_env`)::
 
@@ -31,6 +34,7 @@ import numpy as np
 import torch
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
+from lfo.envs.reacher import observation_joint_velocities
 from lfo.models.components.reward_net import LearnedReward
 
 
@@ -128,16 +132,19 @@ class RolloutFrames:
         self.last = np.arange(n_envs)  # index of each env's latest frame
         self.steps: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (anchor, before, after)
         self.dones: list[np.ndarray] = []
+        self.costs: list[np.ndarray] = []  # per step, what is subtracted from the learned reward
 
     def _append(self, frames: np.ndarray) -> np.ndarray:
         start = len(self.frames)
         self.frames.extend(frames)
         return np.arange(start, start + len(frames))
 
-    def step(self, step_frames: np.ndarray, dones: np.ndarray, reset_frames: np.ndarray | None) -> None:
+    def step(self, step_frames: np.ndarray, dones: np.ndarray, reset_frames: np.ndarray | None,
+             costs: np.ndarray | None = None) -> None:
         after = self._append(step_frames)
         self.steps.append((self.anchor.copy(), self.last.copy(), after))
         self.dones.append(dones.copy())
+        self.costs.append(np.zeros(len(dones), np.float32) if costs is None else costs)
         self.last = after.copy()
         finished = np.flatnonzero(dones)
         if finished.size:
@@ -153,15 +160,16 @@ class RolloutFrames:
         frames = np.stack(self.frames)
         embeddings = torch.cat([reward.embed_frames(frames[i : i + chunk]) for i in range(0, len(frames), chunk)])
         anchor, before, after = (torch.as_tensor(np.stack(column), device=embeddings.device) for column in zip(*self.steps))
-        rewards = reward.step_rewards(embeddings[anchor], embeddings[before], embeddings[after])
+        rewards = reward.step_rewards(embeddings[anchor], embeddings[before], embeddings[after]).cpu().numpy()
+        rewards = (rewards - np.stack(self.costs)).astype(np.float32)
         dones = np.stack(self.dones)
         keep = np.unique(np.concatenate([self.anchor, self.last]))
         remap = {int(old): new for new, old in enumerate(keep)}
         self.frames = [frames[i] for i in keep]
         self.anchor = np.array([remap[int(i)] for i in self.anchor])
         self.last = np.array([remap[int(i)] for i in self.last])
-        self.steps, self.dones = [], []
-        return rewards.cpu().numpy().astype(np.float32), dones
+        self.steps, self.dones, self.costs = [], [], []
+        return rewards, dones
 
 
 class LearnedRewardVecEnv(VecEnvWrapper):
@@ -173,12 +181,15 @@ class LearnedRewardVecEnv(VecEnvWrapper):
     :meth:`rollout_rewards`. The sub-envs must be wrapped in :class:`RenderFrame` (so each step's
     frame, the terminal one included, is at hand after the step)."""
 
-    def __init__(self, venv: VecEnv, reward: LearnedReward, defer: bool = False):
+    def __init__(self, venv: VecEnv, reward: LearnedReward, defer: bool = False, joint_speed_cost: float = 0.0):
         super().__init__(venv)
         for render_mode in venv.get_attr("render_mode"):
             _check_renders(render_mode)
+        if joint_speed_cost < 0:
+            raise ValueError(f"joint_speed_cost: expected >= 0, got {joint_speed_cost}")
         self.reward = reward
         self.defer = bool(defer)
+        self.joint_speed_cost = float(joint_speed_cost)
         self.tracker = None if self.defer else ProgressTracker(reward, venv.num_envs)
         self.recorded: RolloutFrames | None = None
         self.true_returns = np.zeros(venv.num_envs)
@@ -205,13 +216,16 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         finished = np.flatnonzero(dones)
         # the sub-envs already auto-reset: their reset_frame is the new episode's first frame
         reset_frames = self._frames("reset_frame", finished) if finished.size else None
+        costs = self._speed_costs(obs, dones, infos) if self.joint_speed_cost else None
         if self.defer:
             if self.recorded is None:
                 raise RuntimeError("reset() the environment before step()")
-            self.recorded.step(step_frames, dones, reset_frames)
+            self.recorded.step(step_frames, dones, reset_frames, costs)
             rewards = np.zeros(self.num_envs, dtype=np.float32)
         else:
             rewards = self.tracker.advance(step_frames)
+            if costs is not None:
+                rewards = rewards - costs
             if finished.size:
                 self.tracker.start(reset_frames, finished)
         self.true_returns += true_rewards
@@ -221,6 +235,11 @@ class LearnedRewardVecEnv(VecEnvWrapper):
                 info["episode_true_return"] = float(self.true_returns[i])
         self.true_returns[finished] = 0.0
         return obs, rewards, dones, infos
+
+    def _speed_costs(self, obs: np.ndarray, dones: np.ndarray, infos: list[dict]) -> np.ndarray:
+        # a finished episode's last observation is in its info: obs already holds the next episode's first
+        after = np.array([info["terminal_observation"] if done else o for o, done, info in zip(obs, dones, infos)])
+        return (self.joint_speed_cost * np.sum(observation_joint_velocities(after) ** 2, axis=-1)).astype(np.float32)
 
     def rollout_rewards(self) -> tuple[np.ndarray, np.ndarray]:
         """Deferred mode: ``(T, n_envs)`` learned rewards and dones of the steps since the last call."""
