@@ -12,7 +12,8 @@ Along each episode the learned potential (the cumulative learned reward from the
 PPO's return adds up) is read at the closest approach and at the end. ``reward_prefers_the_end`` is
 the share of failed episodes where it is higher at the end: there the reward itself led the policy
 away (a spurious maximum); where it is lower, the reward said the goal was better and PPO did not
-learn to stay.
+learn to stay. ``joint0_turns_median`` (all episodes) is how many full turns the base joint makes
+per episode: it is unlimited and the arm undamped, so a policy can spin it through the goal.
 
     .venv/bin/python bench/diagnose_policy_failures.py --ckpt RUN/checkpoints/best.ckpt \\
         --policies RUN/ppo/final/ppo_subtask_0 RUN/ppo/final/ppo_subtask_1 [--episodes 40] [--json out.json]
@@ -42,17 +43,20 @@ def subtask_of(folder: str) -> int:
     return int(match.group(1))
 
 
-def run_episode(model, obs_rms, env, seed: int) -> tuple[bool, np.ndarray, np.ndarray]:
-    """One deterministic episode: success, the fingertip's distance to the target and the frames."""
+def run_episode(model, obs_rms, env, seed: int) -> tuple[bool, np.ndarray, np.ndarray, float]:
+    """One deterministic episode: success, the fingertip's distance to the target, the frames and
+    the base joint's full turns."""
     obs, info = env.reset(seed=seed)
-    frames, distances, done = [env.render()], [info["distance"]], False
+    frames, distances, angles, done = [env.render()], [info["distance"]], [np.arctan2(obs[5], obs[4])], False
     while not done:
         action, _ = model.predict(normalize(obs[None], obs_rms), deterministic=True)
         obs, _, terminated, truncated, info = env.step(action[0])
         frames.append(env.render())
         distances.append(info["distance"])
+        angles.append(np.arctan2(obs[5], obs[4]))  # the observation's cos, sin of joint 0
         done = terminated or truncated
-    return bool(info["is_success"]), np.asarray(distances), np.stack(frames)
+    turns = float(np.sum(np.abs(np.diff(np.unwrap(angles)))) / (2 * np.pi))
+    return bool(info["is_success"]), np.asarray(distances), np.stack(frames), turns
 
 
 def failure_class(distances: np.ndarray, radius: float) -> str:
@@ -62,9 +66,10 @@ def failure_class(distances: np.ndarray, radius: float) -> str:
 
 
 def diagnose(model, obs_rms, env, reward, episodes: int, seed: int, radius: float) -> dict:
-    failures = []
+    failures, turns = [], []
     for episode in range(episodes):
-        success, distances, frames = run_episode(model, obs_rms, env, seed + episode)
+        success, distances, frames, episode_turns = run_episode(model, obs_rms, env, seed + episode)
+        turns.append(episode_turns)
         if success:
             continue
         potential = reward.cumulative_reward(frames[None])[0].cpu().numpy()
@@ -72,7 +77,8 @@ def diagnose(model, obs_rms, env, reward, episodes: int, seed: int, radius: floa
         failures.append({"class": failure_class(distances, radius), "closest": float(distances[closest]),
                          "end": float(distances[-1]), "potential_closest": float(potential[closest]),
                          "potential_end": float(potential[-1])})
-    summary = {"episodes": episodes, "success_rate": 1.0 - len(failures) / episodes, "failures": len(failures)}
+    summary = {"episodes": episodes, "success_rate": 1.0 - len(failures) / episodes, "failures": len(failures),
+               "joint0_turns_median": float(np.median(turns))}
     if failures:
         summary.update({name: sum(f["class"] == name for f in failures) / len(failures) for name in FAILURE_CLASSES})
         summary["closest_median"] = float(np.median([f["closest"] for f in failures]))
