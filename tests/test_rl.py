@@ -182,6 +182,8 @@ def test_joint_speed_cost_charges_the_squared_joint_speeds_after_each_step():
         assert charged[0] == pytest.approx(free[0] - 0.5 * np.sum(speeds ** 2), rel=1e-5, abs=1e-6)
     with pytest.raises(ValueError, match="joint_speed_cost"):
         LearnedRewardVecEnv(DummyVecEnv([lambda: RenderFrame(_subtask_env())]), reward, joint_speed_cost=-1.0)
+    with pytest.raises(ValueError, match="ppo.joint_speed_cost"):
+        PPOSettings(joint_speed_cost=-0.1)  # before any training
     for venv in stacks.values():
         venv.close()
 

@@ -66,8 +66,9 @@ class PPOSettings:
     ent_coef: float = 0.0
     # beyond the paper: the entropy bonus falls linearly from ent_coef to ent_coef_final over the
     # first ent_coef_decay_steps env steps (0: over total_timesteps), then stays (None: constant).
-    # The bonus keeps the action noise near 1 on [-1, 1] torques, which helps the search but not
-    # holding still at the goal (docs/results.md, Table II, sixteenth session)
+    # A constant 0.01 keeps the action noise near 1 on [-1, 1] torques; falling to 0 by 2e5 of 3e5
+    # steps gave the best single runs, not a better four-seed mean (docs/results.md, Table II,
+    # sixteenth session)
     ent_coef_final: float | None = None
     ent_coef_decay_steps: int = 0
     # beyond the paper: each learned-reward step also loses this times the sum of squared joint
@@ -131,6 +132,8 @@ class PPOSettings:
         if not 0 <= self.restart_select_at <= self.total_timesteps:
             raise ValueError(f"ppo.restart_select_at: expected 0 (off) up to total_timesteps "
                              f"({self.total_timesteps}), got {self.restart_select_at}")
+        if self.joint_speed_cost < 0:
+            raise ValueError(f"ppo.joint_speed_cost: expected >= 0 (0: off), got {self.joint_speed_cost}")
         if self.ent_coef_decay_steps < 0:
             raise ValueError(f"ppo.ent_coef_decay_steps: expected >= 0 (0: over total_timesteps), got {self.ent_coef_decay_steps}")
         if self.reward_batching not in ("rollout", "step"):
