@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from lfo import runs
+from lfo.envs.experts import joints_from_observation
 from lfo.models.reward_module import RewardPairwiseModule
 from lfo.rl.ppo import SUBTASK_STARTS, load_policy, normalize, subtask_env_factory
 
@@ -43,17 +44,21 @@ def subtask_of(folder: str) -> int:
     return int(match.group(1))
 
 
+def base_angle(obs: np.ndarray) -> float:
+    return float(joints_from_observation(obs, 1)[1][0])
+
+
 def run_episode(model, obs_rms, env, seed: int) -> tuple[bool, np.ndarray, np.ndarray, float]:
     """One deterministic episode: success, the fingertip's distance to the target, the frames and
     the base joint's full turns."""
     obs, info = env.reset(seed=seed)
-    frames, distances, angles, done = [env.render()], [info["distance"]], [np.arctan2(obs[5], obs[4])], False
+    frames, distances, angles, done = [env.render()], [info["distance"]], [base_angle(obs)], False
     while not done:
         action, _ = model.predict(normalize(obs[None], obs_rms), deterministic=True)
         obs, _, terminated, truncated, info = env.step(action[0])
         frames.append(env.render())
         distances.append(info["distance"])
-        angles.append(np.arctan2(obs[5], obs[4]))  # the observation's cos, sin of joint 0
+        angles.append(base_angle(obs))
         done = terminated or truncated
     turns = float(np.sum(np.abs(np.diff(np.unwrap(angles)))) / (2 * np.pi))
     return bool(info["is_success"]), np.asarray(distances), np.stack(frames), turns

@@ -18,7 +18,8 @@ import math
 
 import numpy as np
 
-from lfo.envs.reacher import MAX_TORQUE, InverseKinematics, arm_geometry, link_mass_properties, wrap_angle
+from lfo.envs.reacher import (MAX_TORQUE, InverseKinematics, arm_geometry, link_mass_properties,
+                              observation_joint_velocities, wrap_angle)
 
 
 def joints_from_observation(obs: np.ndarray, n_joints: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -26,8 +27,7 @@ def joints_from_observation(obs: np.ndarray, n_joints: int) -> tuple[np.ndarray,
     obs = np.asarray(obs, dtype=np.float64)
     goal = obs[0:2]
     angles = [math.atan2(obs[5], obs[4])] + list(obs[7::2][: n_joints - 1])
-    velocities = [obs[6]] + list(obs[8::2][: n_joints - 1])
-    return goal, np.array(angles), np.array(velocities)
+    return goal, np.array(angles), observation_joint_velocities(obs)[:n_joints]
 
 
 def mass_matrix(angles: np.ndarray, n_joints: int) -> np.ndarray:
