@@ -11,7 +11,8 @@ import torch
 
 from lfo.data import clips as C
 from lfo.data.reward_datamodule import RewardClipDataModule
-from lfo.models.components.reward_net import LearnedReward, TimeOrderEnsemble, TimeOrderNet, frames_to_input
+from lfo.models.components.reward_net import (EMBEDDERS, KeypointEmbedder, LearnedReward, TimeOrderEnsemble,
+                                              TimeOrderNet, frames_to_input)
 from lfo.models.reward_module import RewardPairwiseModule
 
 
@@ -159,13 +160,15 @@ def _datamodule(videos, **kwargs) -> RewardClipDataModule:
     return RewardClipDataModule(**{**defaults, **kwargs})
 
 
-@pytest.mark.parametrize("order_head", ["concat", "difference"])
-def test_g_learns_the_order_of_a_synthetic_monotone_sequence(tmp_path, order_head):
+@pytest.mark.parametrize("order_head, embedder", [("concat", "paper"), ("difference", "paper"),
+                                                  ("difference", "keypoints")])
+def test_g_learns_the_order_of_a_synthetic_monotone_sequence(tmp_path, order_head, embedder):
     rng = np.random.default_rng(0)
     videos = [moving_square_video(rng) for _ in range(10)]
     L.seed_everything(0)
     datamodule = _datamodule(videos)
-    module = RewardPairwiseModule(n_subtasks=2, order_head=order_head)
+    module = RewardPairwiseModule(n_subtasks=2, order_head=order_head, embedder=embedder)
+    assert isinstance(module.nets[0].embedder, EMBEDDERS[embedder])
     trainer = L.Trainer(max_steps=120, accelerator="cpu", logger=False, enable_checkpointing=False,
                         enable_progress_bar=False, enable_model_summary=False, default_root_dir=tmp_path)
     trainer.fit(module, datamodule=datamodule)
@@ -549,10 +552,12 @@ def test_end_of_training_writes_the_cumulative_reward_figure_and_logs_it_to_wand
     assert list((run_dir / "files" / "media" / "images" / "reward").rglob("cumulative*.png"))
 
 
-def test_inference_embedder_matches_the_network_with_batchnorm_statistics():
-    """The folded, functional embedder of LearnedReward gives g's own embeddings (eval mode)."""
+@pytest.mark.parametrize("embedder", ["paper", "keypoints"])
+def test_inference_embedder_matches_the_network_with_batchnorm_statistics(embedder):
+    """LearnedReward's embedder (for the paper's CNN: folded and functional) gives g's own
+    embeddings in eval mode, for an ensemble too."""
     torch.manual_seed(0)
-    net = TimeOrderNet()
+    net = TimeOrderNet(embedder=embedder)
     for module in net.modules():
         if isinstance(module, torch.nn.BatchNorm2d):  # non-trivial running statistics and affine
             module.running_mean.uniform_(-0.5, 0.5)
@@ -566,6 +571,39 @@ def test_inference_embedder_matches_the_network_with_batchnorm_statistics():
         expected = net.embed(frames.movedim(-1, -3).float() / 255.0)
     assert torch.allclose(reward.embed_frames(frames), expected, atol=1e-5)
     assert not torch.allclose(reward.embed_frames(frames), reward.embed_frames(frames.flip(1)))
+    ensemble = TimeOrderEnsemble([net, TimeOrderNet(embedder=embedder).eval()])
+    with torch.no_grad():
+        expected = ensemble.embed(frames.movedim(-1, -3).float() / 255.0)
+    assert torch.allclose(LearnedReward(ensemble).embed_frames(frames), expected, atol=1e-5)
+    with pytest.raises(ValueError, match="model.embedder"):
+        TimeOrderNet(embedder="resnet")
+
+
+def test_keypoint_positions_follow_a_blob_by_less_than_a_pixel():
+    """The spatial softmax's expected position moves with the map it reads, and a sub-pixel move of
+    a soft blob moves it the same way: what the paper's 2x2 grid cannot resolve. The convs are
+    replaced by 4x4 pooling, so each colour channel's map is the blurred image itself."""
+    embedder = KeypointEmbedder(keypoints=3).eval()
+    embedder.convs = torch.nn.AvgPool2d(4)
+    ys, xs = torch.meshgrid(torch.arange(64.0), torch.arange(64.0), indexing="ij")
+
+    def blob(cx: float, cy: float = 32.0) -> torch.Tensor:
+        image = torch.exp(-((xs - cx) ** 2 + (ys - cy) ** 2) / (2 * 3.0**2))
+        return image.expand(3, 64, 64)[None]
+
+    with torch.no_grad():
+        embedder.log_temperature.fill_(2.0)  # most of each map's mass on the blob
+        left, right, far = (embedder.positions(blob(cx))[0] for cx in (30.0, 30.5, 44.0))
+        below = embedder.positions(blob(30.0, 40.0))[0]
+        assert embedder(blob(30.0)).shape == (1, 32)
+    moved = right - left
+    assert (moved[:, 0] > 0).all() and (moved[:, 0] > 5 * moved[:, 1].abs()).all()
+    assert ((far[:, 0] - left[:, 0]) > 10 * moved[:, 0]).all()
+    assert (below[:, 1] > left[:, 1] + 0.1).all() and torch.allclose(below[:, 0], left[:, 0], atol=1e-4)
+    # too sharp a softmax is an argmax again: the half-pixel move no longer shows
+    embedder.log_temperature.data.fill_(5.0)
+    with torch.no_grad():
+        assert (embedder.positions(blob(30.5))[0] - embedder.positions(blob(30.0))[0]).abs().max() < 0.1 * moved[:, 0].min()
 
 
 def test_pair_augmentation_applies_one_symmetry_to_both_frames_and_keeps_the_order():

@@ -16,6 +16,9 @@ model:
   # how g joins the two frames: concat (the paper) | difference (g(o, o') = h(o') - h(o), a
   # per-frame progress score; the reward is then a potential of the current frame alone)
   order_head: concat
+  # how g sees one frame: paper (REFERENCE §4's CNN, down to a 2x2 grid) | keypoints (beyond the
+  # paper: a spatial softmax gives the expected image positions of 16 learned features)
+  embedder: paper
   # g's per subtask (beyond the paper: > 1 is an ensemble of independently initialised g's, each
   # trained on its own loss; the reward is their mean)
   ensemble: 1

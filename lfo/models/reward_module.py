@@ -50,6 +50,7 @@ class RewardPairwiseModule(L.LightningModule):
         embed_dim: int = 32,
         hidden_dim: int = 32,
         order_head: str = "concat",
+        embedder: str = "paper",
         ensemble: int = 1,
         reward_form: str = "progress",
         reward_scale: float = 1.0,
@@ -68,7 +69,7 @@ class RewardPairwiseModule(L.LightningModule):
             raise ValueError(f"model.ensemble must be an integer >= 1 (g's per subtask), got {ensemble!r}")
 
         def subtask_net() -> TimeOrderNet | TimeOrderEnsemble:
-            members = [TimeOrderNet(image_size, embed_dim, hidden_dim, order_head) for _ in range(ensemble)]
+            members = [TimeOrderNet(image_size, embed_dim, hidden_dim, order_head, embedder) for _ in range(ensemble)]
             return members[0] if ensemble == 1 else TimeOrderEnsemble(members)
 
         self.nets = nn.ModuleList(subtask_net() for _ in range(n_subtasks))

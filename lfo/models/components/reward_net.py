@@ -11,6 +11,8 @@ Frames enter as ``(..., H, W, 3)`` uint8 (what ``env.render()`` and the video st
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -57,8 +59,56 @@ class FrameEmbedder(nn.Module):
             flat = self.convs(torch.zeros(2, 3, image_size, image_size)).flatten(1).shape[1]
         self.fc = nn.Sequential(nn.Linear(flat, 32), nn.ReLU(inplace=True), nn.Linear(32, embed_dim))
 
+        self.embed_dim = embed_dim
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.fc(self.convs(x).flatten(1))
+
+    def for_inference(self) -> nn.Module:
+        return InferenceEmbedder(self)
+
+
+class KeypointEmbedder(nn.Module):
+    """One frame -> an embedding through ``keypoints`` expected image positions (beyond the paper).
+
+    The paper's first conv (3->8 k7 s4), conv 8->16 k3 (BN, ReLU), conv 16->K k3, all on a 16x16
+    grid; a spatial softmax turns each of the K maps into the expected (x, y) of its activation,
+    in [-1, 1]; FC 2K->32 ReLU, FC 32->embed_dim.
+    Why: the paper's embedder ends on a 2x2 grid, and one policy step moves the fingertip under a
+    third of a pixel (docs/results.md); an expected position moves continuously with what it tracks,
+    so a sub-pixel step still changes the embedding, and g can place its peak on the target.
+    """
+
+    def __init__(self, image_size: int = 64, embed_dim: int = EMBED_DIM, keypoints: int = 16):
+        super().__init__()
+        self.convs = nn.Sequential(
+            _conv_bn_relu(3, 8, 7, 4),
+            _conv_bn_relu(8, 16, 3, 1),
+            nn.Conv2d(16, keypoints, 3, padding=1),
+        )
+        with torch.no_grad():
+            height, width = self.convs(torch.zeros(2, 3, image_size, image_size)).shape[-2:]
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, height), torch.linspace(-1, 1, width), indexing="ij")
+        self.register_buffer("grid", torch.stack([xs.flatten(), ys.flatten()], dim=-1), persistent=False)
+        # a learned sharpness of the softmax (log scale, starts at 1)
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+        self.fc = nn.Sequential(nn.Linear(2 * keypoints, 32), nn.ReLU(inplace=True), nn.Linear(32, embed_dim))
+        self.embed_dim = embed_dim
+
+    def positions(self, x: torch.Tensor) -> torch.Tensor:
+        """``(N, 3, H, W)`` frames -> ``(N, K, 2)``: each map's expected (x, y) under its softmax."""
+        maps = self.convs(x).flatten(2)  # (N, K, h*w)
+        return torch.softmax(maps * self.log_temperature.exp(), dim=-1) @ self.grid
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc(self.positions(x).flatten(1))
+
+    def for_inference(self) -> nn.Module:
+        # eval mode (BatchNorm's running statistics); LearnedReward keeps it there
+        return copy.deepcopy(self).eval()
+
+
+EMBEDDERS = {"paper": FrameEmbedder, "keypoints": KeypointEmbedder}
 
 
 class InferenceEmbedder(nn.Module):
@@ -101,12 +151,14 @@ class TimeOrderNet(nn.Module):
     ORDER_HEADS = ("concat", "difference")
 
     def __init__(self, image_size: int = 64, embed_dim: int = EMBED_DIM, hidden_dim: int = 32,
-                 order_head: str = "concat"):
+                 order_head: str = "concat", embedder: str = "paper"):
         super().__init__()
         if order_head not in self.ORDER_HEADS:
             raise ValueError(f"model.order_head must be one of {self.ORDER_HEADS}, got {order_head!r}")
+        if embedder not in EMBEDDERS:
+            raise ValueError(f"model.embedder must be one of {tuple(EMBEDDERS)}, got {embedder!r}")
         self.order_head_kind = order_head
-        self.embedder = FrameEmbedder(image_size, embed_dim)
+        self.embedder = EMBEDDERS[embedder](image_size, embed_dim)
         inputs = 2 * embed_dim if order_head == "concat" else embed_dim
         self.order_head = nn.Sequential(nn.Linear(inputs, hidden_dim), nn.ReLU(inplace=True), nn.Linear(hidden_dim, 1))
 
@@ -133,7 +185,7 @@ class TimeOrderNet(nn.Module):
         return [self]
 
     def inference_embedder(self) -> nn.Module:
-        return InferenceEmbedder(self.embedder)
+        return self.embedder.for_inference()
 
 
 class TimeOrderEnsemble(nn.Module):
@@ -147,7 +199,7 @@ class TimeOrderEnsemble(nn.Module):
         if len(members) < 2:
             raise ValueError(f"an ensemble needs at least 2 members, got {len(members)}")
         self.nets = nn.ModuleList(members)
-        self.embed_dim = members[0].embedder.fc[-1].out_features
+        self.embed_dim = members[0].embedder.embed_dim
 
     @property
     def members(self) -> list[TimeOrderNet]:
@@ -164,7 +216,7 @@ class TimeOrderEnsemble(nn.Module):
         return torch.stack([net(frames_a, frames_b) for net in self.nets]).mean(0)
 
     def inference_embedder(self) -> nn.Module:
-        return _ConcatEmbedders([InferenceEmbedder(net.embedder) for net in self.nets])
+        return _ConcatEmbedders([net.inference_embedder() for net in self.nets])
 
 
 class _ConcatEmbedders(nn.Module):
