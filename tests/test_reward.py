@@ -592,7 +592,7 @@ def test_keypoint_positions_follow_a_blob_by_less_than_a_pixel():
         return image.expand(3, 64, 64)[None]
 
     with torch.no_grad():
-        embedder.log_temperature.fill_(2.0)  # most of each map's mass on the blob
+        embedder.log_sharpness.fill_(2.0)  # most of each map's mass on the blob
         left, right, far = (embedder.positions(blob(cx))[0] for cx in (30.0, 30.5, 44.0))
         below = embedder.positions(blob(30.0, 40.0))[0]
         assert embedder(blob(30.0)).shape == (1, 32)
@@ -601,7 +601,7 @@ def test_keypoint_positions_follow_a_blob_by_less_than_a_pixel():
     assert ((far[:, 0] - left[:, 0]) > 10 * moved[:, 0]).all()
     assert (below[:, 1] > left[:, 1] + 0.1).all() and torch.allclose(below[:, 0], left[:, 0], atol=1e-4)
     # too sharp a softmax is an argmax again: the half-pixel move no longer shows
-    embedder.log_temperature.data.fill_(5.0)
+    embedder.log_sharpness.data.fill_(5.0)
     with torch.no_grad():
         assert (embedder.positions(blob(30.5))[0] - embedder.positions(blob(30.0))[0]).abs().max() < 0.1 * moved[:, 0].min()
 

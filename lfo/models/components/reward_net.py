@@ -58,7 +58,6 @@ class FrameEmbedder(nn.Module):
         with torch.no_grad():
             flat = self.convs(torch.zeros(2, 3, image_size, image_size)).flatten(1).shape[1]
         self.fc = nn.Sequential(nn.Linear(flat, 32), nn.ReLU(inplace=True), nn.Linear(32, embed_dim))
-
         self.embed_dim = embed_dim
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -90,15 +89,15 @@ class KeypointEmbedder(nn.Module):
             height, width = self.convs(torch.zeros(2, 3, image_size, image_size)).shape[-2:]
         ys, xs = torch.meshgrid(torch.linspace(-1, 1, height), torch.linspace(-1, 1, width), indexing="ij")
         self.register_buffer("grid", torch.stack([xs.flatten(), ys.flatten()], dim=-1), persistent=False)
-        # a learned sharpness of the softmax (log scale, starts at 1)
-        self.log_temperature = nn.Parameter(torch.zeros(()))
+        # the softmax's learned sharpness (an inverse temperature), on a log scale; starts at 1
+        self.log_sharpness = nn.Parameter(torch.zeros(()))
         self.fc = nn.Sequential(nn.Linear(2 * keypoints, 32), nn.ReLU(inplace=True), nn.Linear(32, embed_dim))
         self.embed_dim = embed_dim
 
     def positions(self, x: torch.Tensor) -> torch.Tensor:
         """``(N, 3, H, W)`` frames -> ``(N, K, 2)``: each map's expected (x, y) under its softmax."""
         maps = self.convs(x).flatten(2)  # (N, K, h*w)
-        return torch.softmax(maps * self.log_temperature.exp(), dim=-1) @ self.grid
+        return torch.softmax(maps * self.log_sharpness.exp(), dim=-1) @ self.grid
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.fc(self.positions(x).flatten(1))
