@@ -25,6 +25,10 @@ from lfo.models.components.reward_net import LearnedReward
 from lfo.models.reward_module import RewardPairwiseModule
 from lfo.rl.ppo import make_task_env, subtask_target
 
+# the random-pose scenes of bench/diagnose_reward.py's random_states probe (bench/ is on sys.path
+# when a script in it runs)
+from diagnose_reward import random_pose_scene  # noqa: E402
+
 
 def member_potentials(members: list[LearnedReward], frames: list[np.ndarray]) -> np.ndarray:
     """``(members, poses)``: each member's potential of every frame after the first."""
@@ -54,12 +58,7 @@ def main() -> None:
         near, correlation = {s: [] for s in args.k}, {s: [] for s in args.k}
         try:
             for scene in range(args.scenes):
-                env.reset(seed=200 + scene)
-                frames, distances = [env.render()], []
-                for _ in range(args.poses):
-                    env.set_arm_pose([rng.uniform(-np.pi, np.pi), rng.uniform(-3.0, 3.0)])
-                    frames.append(env.render())
-                    distances.append(env.goal_distance)
+                frames, distances = random_pose_scene(env, scene, rng, args.poses)
                 values = member_potentials(members, frames)
                 for spread in args.k:
                     pessimistic = values.mean(0) - spread * values.std(0)

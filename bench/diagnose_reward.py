@@ -56,15 +56,22 @@ def expert_paths(reward, env, episodes: int) -> dict:
     return {"spearman_time": float(np.nanmean(with_time)), "spearman_neg_distance": float(np.nanmean(with_distance))}
 
 
+def random_pose_scene(env, scene: int, rng: np.random.Generator, poses: int = 64) -> tuple[list, list]:
+    """Scene ``scene`` (reset seed 200 + scene) and ``poses`` random arm poses in it: the frames
+    (the reset frame first) and each pose's fingertip distance to the target."""
+    env.reset(seed=200 + scene)
+    frames, distances = [env.render()], []
+    for _ in range(poses):
+        env.set_arm_pose([rng.uniform(-np.pi, np.pi), rng.uniform(-3.0, 3.0)])
+        frames.append(env.render())
+        distances.append(env.goal_distance)
+    return frames, distances
+
+
 def random_states(reward, env, episodes: int, rng: np.random.Generator, poses: int = 64) -> dict:
     correlations, argmax_distance = [], []
     for episode in range(episodes):
-        env.reset(seed=200 + episode)
-        frames, distances = [env.render()], []
-        for _ in range(poses):
-            env.set_arm_pose([rng.uniform(-np.pi, np.pi), rng.uniform(-3.0, 3.0)])
-            frames.append(env.render())
-            distances.append(env.goal_distance)
+        frames, distances = random_pose_scene(env, episode, rng, poses)
         values = potential(reward, frames)[1:]
         correlations.append(spearmanr(values, -np.asarray(distances)).correlation)
         argmax_distance.append(distances[int(np.argmax(values))])

@@ -243,7 +243,8 @@ class LearnedReward(nn.Module):
     once per frame and ``step_rewards(anchor, before, after)`` on embeddings.
 
     ``scale`` multiplies every reward (a tunable the paper left at 1). The reward is a frozen copy:
-    frames are embedded by an :class:`InferenceEmbedder` folded from ``net`` when it is built.
+    frames are embedded by ``net``'s inference copy of its embedder, made when the reward is built
+    (for the paper's CNN an :class:`InferenceEmbedder`, BatchNorm folded into the convs).
     """
 
     FORMS = ("progress", "potential")
