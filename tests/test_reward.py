@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import lightning as L
+from lightning.pytorch.callbacks import ModelCheckpoint
 import numpy as np
 import pytest
 import torch
@@ -390,6 +391,26 @@ def test_too_few_clips_is_a_clear_error_before_training():
         _datamodule(videos).setup()
     with pytest.raises(ValueError, match="min_clips=2"):
         _datamodule(videos, clip_source="single_demo", min_clips=2).setup()
+
+
+def test_single_demo_with_a_pair_metric_monitor_is_a_clear_error_before_training(tmp_path):
+    """single_demo has no held-out clips, so val/pair_acc is never logged: a checkpoint monitored on
+    it would fail at the first validation, after training started."""
+    rng = np.random.default_rng(6)
+    videos = [moving_square_video(rng) for _ in range(10)]
+
+    def fit(monitor):
+        checkpoint = ModelCheckpoint(dirpath=tmp_path / str(monitor), monitor=monitor, mode="max")
+        trainer = L.Trainer(max_steps=2, accelerator="cpu", logger=False, callbacks=[checkpoint], limit_val_batches=1,
+                            enable_progress_bar=False, enable_model_summary=False, default_root_dir=tmp_path)
+        module = RewardPairwiseModule(n_subtasks=2, figure=False)
+        trainer.fit(module, datamodule=_datamodule(videos, clip_source="single_demo", demo_index=4))
+        return module
+
+    with pytest.raises(ValueError, match="monitor=val/pair_acc is never logged: data.clip_source=single_demo"):
+        fit("val/pair_acc")
+    assert fit(None).global_step == 2  # the final weights, as experiment=table2 sets it
+    assert fit("val/spearman_own").global_step == 2
 
 
 def test_datamodule_sources_and_bad_config():

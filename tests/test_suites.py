@@ -43,6 +43,9 @@ def test_table2_columns_compose_with_the_suite_budgets(tmp_path):
     assert columns["gt_segmentation"][1].callbacks.ppo_evaluation.gt_reward is True
     assert columns["localizer_clips"][1].callbacks.ppo_evaluation.chain_trials == 300
     assert columns["gt_segmentation_bc"][1].callbacks.ppo_evaluation.behavior_cloning is True
+    # the single demo leaves no validation pairs to choose g's checkpoint by
+    assert columns["single_demo"][1].callbacks.model_checkpoint.monitor is None
+    assert columns["gt_segmentation"][1].callbacks.model_checkpoint.monitor == "val/pair_acc"
     # every reward source of the record names a column that exists
     assert set(paper.TABLE2) <= set(cfg.suite.sources)
     assert {spec.column for spec in cfg.suite.sources.values()} <= set(columns)

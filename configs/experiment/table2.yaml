@@ -92,6 +92,8 @@ suite:
       - model=reward_pairwise
       - data=reward_clips
       - data.clip_source=single_demo
+      # no held-out clips, so no val/pair_acc to choose a checkpoint by: PPO gets the final weights
+      - checkpoint_monitor=null
       - "callbacks=[default,ppo_evaluation]"
       - trainer.max_steps=1500
       - callbacks.ppo_evaluation.ppo.total_timesteps=${suite.ppo_steps}

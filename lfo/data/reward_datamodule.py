@@ -349,10 +349,16 @@ class RewardClipDataModule(L.LightningDataModule):
         return DataLoader(dataset, batch_size=hp.batch_size, sampler=sampler, num_workers=hp.num_workers,
                           persistent_workers=hp.num_workers > 0)
 
+    @property
+    def has_val_pairs(self) -> bool:
+        """Whether validation has pairs of the clip source (so val/pair_acc and val/loss are logged):
+        not for ``single_demo``, whose only clips are the demo's, all in training."""
+        return self.hparams.val_pairs > 0 and all(self.val_clips)
+
     def _eval_loaders(self) -> list[DataLoader]:
         hp = self.hparams
         loaders = []
-        if hp.val_pairs > 0 and all(self.val_clips):
+        if self.has_val_pairs:
             pairs = C.FramePairDataset(self._frames, self.val_clips, hp.val_pairs, seed=hp.seed + 1)
             loaders.append(DataLoader(pairs, batch_size=hp.batch_size, num_workers=hp.num_workers))
         if self.quality_segments:

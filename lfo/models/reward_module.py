@@ -91,6 +91,15 @@ class RewardPairwiseModule(L.LightningModule):
                     f"(data.n_subtasks / the demo's goal sequence); set them equal"
                 )
             self.task_info = dict(info)
+        if stage == "fit" and datamodule is not None and not getattr(datamodule, "has_val_pairs", True):
+            monitor = getattr(self.trainer.checkpoint_callback, "monitor", None)
+            # logged only from validation pairs (_log_epoch)
+            if monitor in ("val/loss", "val/pair_acc"):
+                raise ValueError(
+                    f"callbacks.model_checkpoint.monitor={monitor} is never logged: data.clip_source="
+                    f"{datamodule.hparams.clip_source} leaves no held-out clips for validation pairs; set "
+                    f"checkpoint_monitor=null (keep the final weights)"
+                )
 
     def reward(self, subtask: int, scale: float | None = None) -> LearnedReward:
         """A frozen copy of subtask ``subtask``'s g as a :class:`LearnedReward` (on this module's
