@@ -1,12 +1,12 @@
 """PPO env steps per second with the learned reward vs the ground-truth reward, in ONE run.
 
     .venv/bin/python bench/bench_ppo_reward.py [--steps 8192] [--n-envs 1 2] [--vec-env dummy|subproc]
-        [--batching rollout step] [--reward-ckpt R.ckpt] [--json out.json]
+        [--batching rollout step] [--reward-threads 0 2] [--reward-ckpt R.ckpt] [--json out.json]
 
 For each ``--n-envs`` value: the same PPO (REFERENCE §4 settings, ``n_steps`` 2048 per env) on
 subtask 0 of a two-target task, once with the env's reward and once per ``--batching`` mode of the
 learned reward (every step rendered; g on all envs' frames once per step, or on a whole rollout's
-frames at its end), alternating, so all see the same machine load. The learned reward is the given reward checkpoint's subtask 0, or an untrained g
+frames at its end, on one thread or on each of ``--reward-threads``), alternating, so all see the same machine load. The learned reward is the given reward checkpoint's subtask 0, or an untrained g
 (the cost does not depend on the weights). Also times the parts of one step in isolation: env
 step, render, g on a batch of ``n_envs`` frames. Target: learned/ground-truth >= 0.6.
 """
@@ -61,6 +61,10 @@ def time_parts(reward: LearnedReward, n_envs: int, repeats: int = 300) -> dict[s
     return {"env_step_ms": step_ms, "render_ms": render_ms, f"g_batch{n_envs}_ms": g_ms}
 
 
+def variant_name(batching: str, reward_threads: int) -> str:
+    return batching if reward_threads == 0 else f"{batching}_threads{reward_threads}"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=8192, help="PPO env steps per measurement")
@@ -70,6 +74,8 @@ def main() -> None:
                         help="vector env of the learned-reward condition (ground truth: always dummy, its fastest)")
     parser.add_argument("--batching", nargs="+", default=["rollout", "step"], choices=["rollout", "step"],
                         help="ppo.reward_batching modes of the learned reward to time")
+    parser.add_argument("--reward-threads", type=int, nargs="+", default=[0],
+                        help="ppo.reward_threads of the rollout-batched learned reward (0: one thread, as PPO)")
     parser.add_argument("--reward-ckpt", default=None)
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
@@ -80,9 +86,12 @@ def main() -> None:
     torch.set_num_threads(1)
     for n_envs in args.n_envs:
         gt_settings = PPOSettings(total_timesteps=args.steps, n_envs=n_envs, n_steps=2048, eval_episodes=0, seed=0)
+        variants = [(mode, threads) for mode in args.batching
+                    for threads in (args.reward_threads if mode == "rollout" else [0])]
         conditions = [("ground_truth", None, gt_settings)] + [
-            (f"learned_{mode}", reward, PPOSettings(**{**vars(gt_settings), "vec_env": args.vec_env, "reward_batching": mode}))
-            for mode in args.batching
+            (f"learned_{variant_name(mode, threads)}", reward,
+             PPOSettings(**{**vars(gt_settings), "vec_env": args.vec_env, "reward_batching": mode, "reward_threads": threads}))
+            for mode, threads in variants
         ]
         speeds = {name: [] for name, _, _ in conditions}
         for _ in range(args.repeats):
@@ -92,11 +101,11 @@ def main() -> None:
         row = {"n_envs": n_envs, "learned_vec_env": args.vec_env,
                **{f"{name}_steps_per_s": float(np.median(v)) for name, v in speeds.items()},
                **time_parts(reward, n_envs)}
-        for mode in args.batching:
+        modes = [variant_name(*variant) for variant in variants]
+        for mode in modes:
             row[f"ratio_{mode}"] = row[f"learned_{mode}_steps_per_s"] / row["ground_truth_steps_per_s"]
         results["rows"].append(row)
         print(json.dumps(row), flush=True)
-    modes = args.batching
     print("| n_envs | ground truth steps/s | " + " | ".join(f"learned ({m}) steps/s | ratio ({m})" for m in modes)
           + " | env step ms | render ms | g ms (per step call) |")
     print("|---|---|" + "---|---|" * len(modes) + "---|---|---|")

@@ -575,8 +575,8 @@ def test_end_of_training_writes_the_cumulative_reward_figure_and_logs_it_to_wand
 
 @pytest.mark.parametrize("embedder", ["paper", "keypoints"])
 def test_inference_embedder_matches_the_network_with_batchnorm_statistics(embedder):
-    """LearnedReward's embedder (for the paper's CNN: folded and functional) gives g's own
-    embeddings in eval mode, for an ensemble too."""
+    """LearnedReward's embedder (BatchNorm and the keypoint sharpness folded, functional) gives g's
+    own embeddings in eval mode, for an ensemble too."""
     torch.manual_seed(0)
     net = TimeOrderNet(embedder=embedder)
     for module in net.modules():
@@ -585,6 +585,8 @@ def test_inference_embedder_matches_the_network_with_batchnorm_statistics(embedd
             module.running_var.uniform_(0.5, 2.0)
             module.weight.data.uniform_(0.5, 1.5)
             module.bias.data.uniform_(-0.2, 0.2)
+    if embedder == "keypoints":
+        net.embedder.log_sharpness.data.fill_(0.7)
     net.eval()
     frames = torch.randint(0, 256, (5, 64, 64, 3), dtype=torch.uint8)
     reward = LearnedReward(net)

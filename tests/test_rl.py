@@ -209,6 +209,25 @@ def test_rollout_batched_reward_trains_ppo_exactly_as_the_per_step_one(tmp_path)
 def test_reward_batching_setting_is_checked():
     with pytest.raises(ValueError, match="reward_batching"):
         PPOSettings(reward_batching="episode")
+    with pytest.raises(ValueError, match="ppo.reward_threads"):
+        PPOSettings(reward_threads=-1)
+
+
+def test_reward_threads_apply_to_g_on_the_rollout_only(tmp_path, monkeypatch):
+    seen = []
+    rollout_rewards = LearnedRewardVecEnv.rollout_rewards
+
+    def recording(self):
+        seen.append(torch.get_num_threads())
+        return rollout_rewards(self)
+
+    monkeypatch.setattr(LearnedRewardVecEnv, "rollout_rewards", recording)
+    before = torch.get_num_threads()
+    settings = PPOSettings(total_timesteps=96, n_steps=48, n_minibatches=4, n_epochs=1, eval_episodes=0,
+                           max_episode_steps=20, torch_threads=1, reward_threads=2, progress_bar=False)
+    train_ppo(settings, subtask_env_factory(TASK, 0, 20), _random_reward(), output_dir=tmp_path)
+    assert seen == [2, 2]  # one call per rollout, on reward_threads
+    assert torch.get_num_threads() == before
 
 
 # ---- PPO pieces ---------------------------------------------------------------------------------------

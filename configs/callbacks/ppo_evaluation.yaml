@@ -57,6 +57,8 @@ ppo_evaluation:
     bc_batch_size: 64
     device: cpu
     torch_threads: 1
+    # threads for g on each rollout's frames (0: torch_threads); more only on an otherwise idle machine
+    reward_threads: 0
     # SB3's rich progress bar over the PPO steps
     progress_bar: true
     seed: ${seed}

@@ -100,6 +100,9 @@ class PPOSettings:
     # CPU threads for torch while PPO runs (restored after): with tiny nets and batches, more
     # threads mostly wait on each other (1 was ~18x faster than 2 for g on a busy 2-core machine)
     torch_threads: int = 1
+    # CPU threads for g on a whole rollout's frames (reward_batching=rollout), the one large batch of
+    # the run (0: torch_threads). More than 1 pays only on an otherwise idle machine
+    reward_threads: int = 0
     # SB3's rich progress bar over the PPO steps
     progress_bar: bool = True
     seed: int = 0
@@ -127,6 +130,8 @@ class PPOSettings:
             raise ValueError(f"ppo.vec_env: expected one of {sorted(VEC_ENVS)}, got {self.vec_env!r}")
         if self.subtask_start not in SUBTASK_STARTS:
             raise ValueError(f"ppo.subtask_start: expected one of {SUBTASK_STARTS}, got {self.subtask_start!r}")
+        if self.reward_threads < 0:
+            raise ValueError(f"ppo.reward_threads: expected 0 (torch_threads) or more, got {self.reward_threads}")
         if self.restarts < 1:
             raise ValueError(f"ppo.restarts: expected at least 1, got {self.restarts}")
         if not 0 <= self.restart_select_at <= self.total_timesteps:
@@ -277,15 +282,23 @@ class LearnedRewardRolloutBuffer(RolloutBuffer):
     learned_reward_env: LearnedRewardVecEnv | None = None
     normalizer: ReturnNormalizer | None = None
 
-    def attach(self, learned_reward_env: LearnedRewardVecEnv, normalizer: ReturnNormalizer | None) -> None:
+    def attach(self, learned_reward_env: LearnedRewardVecEnv, normalizer: ReturnNormalizer | None,
+               reward_threads: int = 0) -> None:
         self.learned_reward_env, self.normalizer = learned_reward_env, normalizer
+        self.reward_threads = reward_threads
         self._running_returns = np.zeros(self.n_envs)
         self.episode_returns: list[float] = []
 
     def compute_returns_and_advantage(self, last_values: torch.Tensor, dones: np.ndarray) -> None:
         if self.learned_reward_env is None:
             raise RuntimeError("LearnedRewardRolloutBuffer: attach() a deferred LearnedRewardVecEnv first")
-        rewards, step_dones = self.learned_reward_env.rollout_rewards()
+        threads = torch.get_num_threads()
+        if self.reward_threads > 0:
+            torch.set_num_threads(self.reward_threads)
+        try:
+            rewards, step_dones = self.learned_reward_env.rollout_rewards()
+        finally:
+            torch.set_num_threads(threads)
         if rewards.shape != self.rewards.shape:
             raise RuntimeError(
                 f"the learned-reward env recorded {rewards.shape[0]} steps of {rewards.shape[1]} envs, the "
@@ -593,7 +606,8 @@ class _PPOTraining:
         )
         if defer:
             normalizer = ReturnNormalizer(settings.n_envs, settings.gamma) if settings.normalize_reward else None
-            self.model.rollout_buffer.attach(unwrap_vec_wrapper(self.venv, LearnedRewardVecEnv), normalizer)
+            self.model.rollout_buffer.attach(unwrap_vec_wrapper(self.venv, LearnedRewardVecEnv), normalizer,
+                                             settings.reward_threads)
         self.model.set_logger(sb3_logger(output_dir))
         if bc_pairs is not None and settings.bc_epochs > 0:
             observations, actions = bc_pairs

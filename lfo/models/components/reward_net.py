@@ -11,8 +11,6 @@ Frames enter as ``(..., H, W, 3)`` uint8 (what ``env.render()`` and the video st
 
 from __future__ import annotations
 
-import copy
-
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -63,9 +61,6 @@ class FrameEmbedder(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.fc(self.convs(x).flatten(1))
 
-    def for_inference(self) -> nn.Module:
-        return InferenceEmbedder(self)
-
 
 class KeypointEmbedder(nn.Module):
     """One frame -> an embedding through ``keypoints`` expected image positions (beyond the paper).
@@ -96,43 +91,61 @@ class KeypointEmbedder(nn.Module):
 
     def positions(self, x: torch.Tensor) -> torch.Tensor:
         """``(N, 3, H, W)`` frames -> ``(N, K, 2)``: each map's expected (x, y) under its softmax."""
-        maps = self.convs(x).flatten(2)  # (N, K, h*w)
-        return torch.softmax(maps * self.log_sharpness.exp(), dim=-1) @ self.grid
+        return expected_positions(self.convs(x) * self.log_sharpness.exp(), self.grid)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.fc(self.positions(x).flatten(1))
 
-    def for_inference(self) -> nn.Module:
-        # eval mode (BatchNorm's running statistics); LearnedReward keeps it there
-        return copy.deepcopy(self).eval()
+
+def expected_positions(maps: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """``(N, K, h, w)`` maps -> ``(N, K, 2)``: the expected grid position under each map's softmax."""
+    return torch.softmax(maps.flatten(2), dim=-1) @ grid
 
 
 EMBEDDERS = {"paper": FrameEmbedder, "keypoints": KeypointEmbedder}
 
 
+def _folded_conv(conv: nn.Conv2d, norm: nn.BatchNorm2d | None, scale: torch.Tensor | float = 1.0):
+    """``scale * norm(conv(x))`` (BatchNorm with its running statistics) as one conv's weight and bias."""
+    bias = conv.bias if conv.bias is not None else torch.zeros(conv.out_channels)
+    weight, shift = conv.weight, bias
+    if norm is not None:
+        factor = norm.weight / torch.sqrt(norm.running_var + norm.eps)
+        weight, shift = weight * factor[:, None, None, None], (bias - norm.running_mean) * factor + norm.bias
+    return (weight * scale).detach().clone(), (shift * scale).detach().clone()
+
+
 class InferenceEmbedder(nn.Module):
-    """A frozen :class:`FrameEmbedder` for inference: each BatchNorm (running statistics) folded into
-    its conv, and a functional forward. Same outputs, less per-call overhead, which dominates on one
-    64x64 frame per call (1.3x faster there, docs/benchmarks.md). The folded
+    """A frozen :class:`FrameEmbedder` or :class:`KeypointEmbedder` for inference: each BatchNorm
+    (running statistics) folded into its conv, the keypoint softmax's sharpness into the last conv,
+    and a functional forward. Same outputs, less work per frame (docs/benchmarks.md). The folded
     weights are non-persistent buffers, so ``.to(device)`` moves them."""
 
-    def __init__(self, embedder: FrameEmbedder):
+    def __init__(self, embedder: FrameEmbedder | KeypointEmbedder):
         super().__init__()
-        self.conv_shapes = []
-        for i, (conv, norm, _) in enumerate(embedder.convs):
-            scale = norm.weight / torch.sqrt(norm.running_var + norm.eps)
-            bias = conv.bias if conv.bias is not None else torch.zeros_like(norm.running_mean)
-            self.register_buffer(f"conv{i}_weight", (conv.weight * scale[:, None, None, None]).detach().clone(), persistent=False)
-            self.register_buffer(f"conv{i}_bias", ((bias - norm.running_mean) * scale + norm.bias).detach().clone(), persistent=False)
-            self.conv_shapes.append((conv.stride, conv.padding))
+        self.conv_shapes = []  # per conv: stride, padding, and whether a ReLU follows
+        layers = list(embedder.convs)
+        for i, layer in enumerate(layers):
+            conv, norm = (layer[0], layer[1]) if isinstance(layer, nn.Sequential) else (layer, None)
+            last_of_keypoints = isinstance(embedder, KeypointEmbedder) and i == len(layers) - 1
+            scale = embedder.log_sharpness.exp() if last_of_keypoints else 1.0
+            weight, bias = _folded_conv(conv, norm, scale)
+            self.register_buffer(f"conv{i}_weight", weight, persistent=False)
+            self.register_buffer(f"conv{i}_bias", bias, persistent=False)
+            self.conv_shapes.append((conv.stride, conv.padding, isinstance(layer, nn.Sequential)))
+        self.register_buffer("grid", embedder.grid.clone() if isinstance(embedder, KeypointEmbedder) else None,
+                             persistent=False)
         for i, linear in enumerate(m for m in embedder.fc if isinstance(m, nn.Linear)):
             self.register_buffer(f"fc{i}_weight", linear.weight.detach().clone(), persistent=False)
             self.register_buffer(f"fc{i}_bias", linear.bias.detach().clone(), persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        for i, (stride, padding) in enumerate(self.conv_shapes):
-            x = F.relu(F.conv2d(x, getattr(self, f"conv{i}_weight"), getattr(self, f"conv{i}_bias"), stride, padding))
-        x = F.relu(F.linear(x.flatten(1), self.fc0_weight, self.fc0_bias))
+        for i, (stride, padding, relu) in enumerate(self.conv_shapes):
+            x = F.conv2d(x, getattr(self, f"conv{i}_weight"), getattr(self, f"conv{i}_bias"), stride, padding)
+            if relu:
+                x = F.relu_(x)
+        features = expected_positions(x, self.grid) if self.grid is not None else x
+        x = F.relu_(F.linear(features.flatten(1), self.fc0_weight, self.fc0_bias))
         return F.linear(x, self.fc1_weight, self.fc1_bias)
 
 
@@ -184,7 +197,7 @@ class TimeOrderNet(nn.Module):
         return [self]
 
     def inference_embedder(self) -> nn.Module:
-        return self.embedder.for_inference()
+        return InferenceEmbedder(self.embedder)
 
 
 class TimeOrderEnsemble(nn.Module):
@@ -244,7 +257,7 @@ class LearnedReward(nn.Module):
 
     ``scale`` multiplies every reward (a tunable the paper left at 1). The reward is a frozen copy:
     frames are embedded by ``net``'s inference copy of its embedder, made when the reward is built
-    (for the paper's CNN an :class:`InferenceEmbedder`, BatchNorm folded into the convs).
+    (an :class:`InferenceEmbedder` per member: BatchNorm folded into the convs).
     """
 
     FORMS = ("progress", "potential")
