@@ -125,6 +125,29 @@ def test_table2_meta_clips_localizes_with_table1_a_meta_learning_at_its_best_che
     assert classifier_clips["localizer_clips"][1].data.localizer_ckpt.endswith("/checkpoints/last.ckpt")
 
 
+def test_table2_keypoints_gives_every_paper_source_the_same_recipe(tmp_path):
+    cfg, columns = _columns(["experiment=table2_keypoints"], tmp_path)
+    assert list(columns) == ["localizer_classifier", "localizer", "gt_segmentation", "localizer_clips",
+                             "single_demo", "unsegmented"]
+    assert {k for k, v in cfg.suite.sources.items() if v is not None} == set(paper.TABLE2)
+    assert list(cfg.suite.seeds) == [0, 1, 2, 3]
+    assert columns["localizer"][1].model.inner_params == "head"  # table2_meta_clips' localizer
+    sources = {"gt_segmentation": "gt", "localizer_clips": "localizer", "single_demo": "single_demo",
+               "unsegmented": "unsegmented"}
+    for name, clip_source in sources.items():
+        column = columns[name][1]
+        assert column.data.clip_source == clip_source
+        assert column.model.embedder == "keypoints" and column.model.ensemble == 3
+        ppo = column.callbacks.ppo_evaluation
+        assert ppo.behavior_cloning is True and ppo.ppo.subtask_start == "previous_target"
+        assert ppo.ppo.joint_speed_cost == 0.002 and ppo.ppo.ent_coef == 0.01
+        assert ppo.ppo.restarts == 2 and ppo_steps(column) == 600_000  # both restarts to 3e5
+    assert columns["gt_segmentation"][1].callbacks.ppo_evaluation.gt_reward is True
+    assert columns["single_demo"][1].callbacks.model_checkpoint.monitor is None
+    assert columns["localizer_clips"][1].data.localizer_boundary_trim == 24
+    assert columns["localizer_clips"][1].callbacks.ppo_evaluation.chain_trials == 300
+
+
 def test_table2_body_reads_each_source_from_its_column_and_prefix(tmp_path):
     cfg, _ = _columns(["experiment=table2", "suite.ppo_steps=500"], tmp_path)
     results = {
