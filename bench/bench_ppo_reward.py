@@ -1,12 +1,14 @@
 """PPO env steps per second with the learned reward vs the ground-truth reward, in ONE run.
 
     .venv/bin/python bench/bench_ppo_reward.py [--steps 8192] [--n-envs 1 2] [--vec-env dummy|subproc]
-        [--batching rollout step] [--reward-threads 0 2] [--reward-ckpt R.ckpt] [--json out.json]
+        [--batching rollout step] [--reward-threads 0 2] [--embed-ahead] [--reward-ckpt R.ckpt]
+        [--json out.json]
 
 For each ``--n-envs`` value: the same PPO (REFERENCE §4 settings, ``n_steps`` 2048 per env) on
 subtask 0 of a two-target task, once with the env's reward and once per ``--batching`` mode of the
 learned reward (every step rendered; g on all envs' frames once per step, or on a whole rollout's
-frames at its end, on one thread or on each of ``--reward-threads``), alternating, so all see the same machine load. The learned reward is the given reward checkpoint's subtask 0, or an untrained g
+frames at its end, on one thread or on each of ``--reward-threads``, or with ``--embed-ahead`` in a
+worker thread while the rollout runs), alternating, so all see the same machine load. The learned reward is the given reward checkpoint's subtask 0, or an untrained g
 (the cost does not depend on the weights). Also times the parts of one step in isolation: env
 step, render, g on a batch of ``n_envs`` frames. Target: learned/ground-truth >= 0.6.
 """
@@ -61,8 +63,8 @@ def time_parts(reward: LearnedReward, n_envs: int, repeats: int = 300) -> dict[s
     return {"env_step_ms": step_ms, "render_ms": render_ms, f"g_batch{n_envs}_ms": g_ms}
 
 
-def variant_name(batching: str, reward_threads: int) -> str:
-    return batching if reward_threads == 0 else f"{batching}_threads{reward_threads}"
+def variant_name(batching: str, reward_threads: int, embed_ahead: bool) -> str:
+    return batching + (f"_threads{reward_threads}" if reward_threads else "") + ("_ahead" if embed_ahead else "")
 
 
 def main() -> None:
@@ -76,6 +78,8 @@ def main() -> None:
                         help="ppo.reward_batching modes of the learned reward to time")
     parser.add_argument("--reward-threads", type=int, nargs="+", default=[0],
                         help="ppo.reward_threads of the rollout-batched learned reward (0: one thread, as PPO)")
+    parser.add_argument("--embed-ahead", action="store_true",
+                        help="also time the rollout-batched reward with ppo.embed_ahead (g in a worker thread)")
     parser.add_argument("--reward-ckpt", default=None)
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
@@ -86,12 +90,15 @@ def main() -> None:
     torch.set_num_threads(1)
     for n_envs in args.n_envs:
         gt_settings = PPOSettings(total_timesteps=args.steps, n_envs=n_envs, n_steps=2048, eval_episodes=0, seed=0)
-        variants = [(mode, threads) for mode in args.batching
+        variants = [(mode, threads, False) for mode in args.batching
                     for threads in (args.reward_threads if mode == "rollout" else [0])]
+        if args.embed_ahead and "rollout" in args.batching:
+            variants.append(("rollout", 0, True))
         conditions = [("ground_truth", None, gt_settings)] + [
-            (f"learned_{variant_name(mode, threads)}", reward,
-             PPOSettings(**{**vars(gt_settings), "vec_env": args.vec_env, "reward_batching": mode, "reward_threads": threads}))
-            for mode, threads in variants
+            (f"learned_{variant_name(*variant)}", reward,
+             PPOSettings(**{**vars(gt_settings), "vec_env": args.vec_env, "reward_batching": variant[0],
+                            "reward_threads": variant[1], "embed_ahead": variant[2]}))
+            for variant in variants
         ]
         speeds = {name: [] for name, _, _ in conditions}
         for _ in range(args.repeats):

@@ -131,14 +131,18 @@ def _potential_reward() -> LearnedReward:
     return LearnedReward(TimeOrderNet(order_head="difference"), form="potential", goal_frame=goal)
 
 
-@pytest.mark.parametrize("make_reward,speed_cost", [(_random_reward, 0.0), (_potential_reward, 0.0), (_random_reward, 0.01)],
-                         ids=["progress", "potential", "progress-with-joint-speed-cost"])
-def test_deferred_rollout_rewards_equal_the_per_step_ones(make_reward, speed_cost):
+@pytest.mark.parametrize("make_reward,speed_cost,embed_ahead",
+                         [(_random_reward, 0.0, False), (_potential_reward, 0.0, False), (_random_reward, 0.01, False),
+                          (_random_reward, 0.0, True)],
+                         ids=["progress", "potential", "progress-with-joint-speed-cost", "progress-embedded-ahead"])
+def test_deferred_rollout_rewards_equal_the_per_step_ones(make_reward, speed_cost, embed_ahead):
     reward = make_reward()
     n_envs = 2
+    # embedded ahead: in a worker thread, chunks of 4 frames, while the steps go on
     stacks = {defer: LearnedRewardVecEnv(DummyVecEnv([lambda: RenderFrame(_subtask_env(max_steps=7 + i))
                                                       for i in range(n_envs)]), reward, defer=defer,
-                                         joint_speed_cost=speed_cost)
+                                         joint_speed_cost=speed_cost, embed_ahead=embed_ahead and defer,
+                                         embed_chunk=4)
               for defer in (False, True)}
     for venv in stacks.values():
         venv.seed(3)
@@ -147,6 +151,8 @@ def test_deferred_rollout_rewards_equal_the_per_step_ones(make_reward, speed_cos
     per_step, deferred_zeros, dones = [], [], []
     for step in range(25):  # episodes of 7 and 8 steps: several resets inside the "rollout"
         if step == 12:  # a rollout boundary in the middle of episodes
+            # 2 first frames, 12 steps of 2 envs, 2 resets: 28 frames, 7 chunks embedded ahead
+            assert len(stacks[True].recorded.embedded) == (7 if embed_ahead else 0)
             first, first_dones = stacks[True].rollout_rewards()
         actions = rng.uniform(-1, 1, size=(n_envs, 2)).astype(np.float32)
         _, r_step, d_step, _ = stacks[False].step(actions)

@@ -59,6 +59,8 @@ ppo_evaluation:
     torch_threads: 1
     # threads for g on each rollout's frames (0: torch_threads); more only on an otherwise idle machine
     reward_threads: 0
+    # embed each rollout's frames in a worker thread while it runs (a second core for g)
+    embed_ahead: false
     # SB3's rich progress bar over the PPO steps
     progress_bar: true
     seed: ${seed}

@@ -103,6 +103,9 @@ class PPOSettings:
     # CPU threads for g on a whole rollout's frames (reward_batching=rollout), the one large batch of
     # the run (0: torch_threads). More than 1 pays only on an otherwise idle machine
     reward_threads: int = 0
+    # with reward_batching=rollout: embed the rollout's frames in a worker thread while it runs, so
+    # g uses a second CPU core beside the env and the policy (off: all at the rollout's end)
+    embed_ahead: bool = False
     # SB3's rich progress bar over the PPO steps
     progress_bar: bool = True
     seed: int = 0
@@ -230,15 +233,17 @@ def subtask_env_factory(task: dict, subtask: int, max_episode_steps: int = 150,
 def make_vec_env(make_env: Callable[[], gym.Env], n_envs: int, reward: LearnedReward | None,
                  seed: int, normalize_obs: bool = True, normalize_reward: bool = False,
                  gamma: float = 0.99, vec_env: str = "dummy", defer_reward: bool = False,
-                 joint_speed_cost: float = 0.0) -> VecEnv:
+                 joint_speed_cost: float = 0.0, embed_ahead: bool = False) -> VecEnv:
     """The training stack (see :mod:`lfo.rl.wrappers` for why the monitor sits where it does).
 
     ``defer_reward``: the learned reward is computed per rollout by :class:`LearnedRewardRolloutBuffer`,
-    which then also normalises it, so VecNormalize here normalises observations only."""
+    which then also normalises it, so VecNormalize here normalises observations only; with
+    ``embed_ahead`` its frames are embedded in a worker thread while the rollout runs."""
     vec_class = VEC_ENVS[vec_env]
     if reward is not None:
         venv = vec_class([lambda: RenderFrame(make_env()) for _ in range(n_envs)])
-        venv = LearnedRewardVecEnv(venv, reward, defer=defer_reward, joint_speed_cost=joint_speed_cost)
+        venv = LearnedRewardVecEnv(venv, reward, defer=defer_reward, joint_speed_cost=joint_speed_cost,
+                                   embed_ahead=embed_ahead and defer_reward)
     else:
         venv = vec_class([make_env for _ in range(n_envs)])
     venv.seed(seed)
@@ -585,7 +590,7 @@ class _PPOTraining:
         defer = reward is not None and settings.reward_batching == "rollout"
         self.venv = make_vec_env(make_env, settings.n_envs, reward, settings.seed, settings.normalize_obs,
                                  settings.normalize_reward, settings.gamma, settings.vec_env, defer_reward=defer,
-                                 joint_speed_cost=settings.joint_speed_cost)
+                                 joint_speed_cost=settings.joint_speed_cost, embed_ahead=settings.embed_ahead)
         self.model = PPO(
             "MlpPolicy",
             self.venv,

@@ -29,6 +29,8 @@ records. The true return is logged beside it as ``rollout/ep_true_rew_mean``.
 
 from __future__ import annotations
 
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
+
 import gymnasium as gym
 import numpy as np
 import torch
@@ -123,20 +125,32 @@ class LearnedRewardWrapper(gym.Wrapper):
 class RolloutFrames:
     """The frames of the steps since the last :meth:`LearnedRewardVecEnv.rollout_rewards`, with, per
     step and env, which stored frames are its o_0, o_t and o_{t+1}: enough to compute every reward
-    of a rollout in a few large batches instead of one call of g per step."""
+    of a rollout in a few large batches of ``chunk`` frames instead of one call of g per step.
 
-    def __init__(self, first_frames: np.ndarray):
+    With an ``executor`` (one worker thread), each full chunk is embedded there as soon as it is
+    recorded, while the rollout goes on: g then runs on a second CPU core beside the env and the
+    policy, and only the last, partial chunk is left for the end."""
+
+    def __init__(self, first_frames: np.ndarray, reward: LearnedReward, chunk: int = 1024,
+                 executor: Executor | None = None):
         n_envs = len(first_frames)
-        self.frames: list[np.ndarray] = list(first_frames)
+        self.reward, self.chunk, self.executor = reward, chunk, executor
+        self.frames: list[np.ndarray] = []
+        self.embedded: list[Future] = []  # the executor's embeddings of frames[:len(embedded) * chunk]
         self.anchor = np.arange(n_envs)  # index of each env's o_0
         self.last = np.arange(n_envs)  # index of each env's latest frame
         self.steps: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (anchor, before, after)
         self.dones: list[np.ndarray] = []
         self.costs: list[np.ndarray] = []  # per step, what is subtracted from the learned reward
+        self._append(first_frames)
 
     def _append(self, frames: np.ndarray) -> np.ndarray:
         start = len(self.frames)
         self.frames.extend(frames)
+        done = len(self.embedded) * self.chunk
+        if self.executor is not None and len(self.frames) - done >= self.chunk:
+            batch = np.stack(self.frames[done : done + self.chunk])
+            self.embedded.append(self.executor.submit(self.reward.embed_frames, batch))
         return np.arange(start, start + len(frames))
 
     def step(self, step_frames: np.ndarray, dones: np.ndarray, reset_frames: np.ndarray | None,
@@ -152,20 +166,22 @@ class RolloutFrames:
             self.anchor[finished] = new
             self.last[finished] = new
 
-    def rewards(self, reward: LearnedReward, chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+    def rewards(self) -> tuple[np.ndarray, np.ndarray]:
         """``(T, n_envs)`` rewards and dones of the recorded steps; keeps only what the next steps need."""
         if not self.steps:
             n_envs = len(self.anchor)
             return np.zeros((0, n_envs), np.float32), np.zeros((0, n_envs), bool)
         frames = np.stack(self.frames)
-        embeddings = torch.cat([reward.embed_frames(frames[i : i + chunk]) for i in range(0, len(frames), chunk)])
+        done = len(self.embedded) * self.chunk
+        embeddings = torch.cat([future.result() for future in self.embedded] + [
+            self.reward.embed_frames(frames[i : i + self.chunk]) for i in range(done, len(frames), self.chunk)])
         anchor, before, after = (torch.as_tensor(np.stack(column), device=embeddings.device) for column in zip(*self.steps))
-        rewards = reward.step_rewards(embeddings[anchor], embeddings[before], embeddings[after]).cpu().numpy()
+        rewards = self.reward.step_rewards(embeddings[anchor], embeddings[before], embeddings[after]).cpu().numpy()
         rewards = (rewards - np.stack(self.costs)).astype(np.float32)
         dones = np.stack(self.dones)
         keep = np.unique(np.concatenate([self.anchor, self.last]))
         remap = {int(old): new for new, old in enumerate(keep)}
-        self.frames = [frames[i] for i in keep]
+        self.frames, self.embedded = [frames[i] for i in keep], []
         self.anchor = np.array([remap[int(i)] for i in self.anchor])
         self.last = np.array([remap[int(i)] for i in self.last])
         self.steps, self.dones, self.costs = [], [], []
@@ -179,16 +195,22 @@ class LearnedRewardVecEnv(VecEnvWrapper):
     Deferred, :meth:`step_wait` returns zero rewards and keeps the frames; whoever needs the
     rewards (PPO, before its advantages: :class:`lfo.rl.ppo.LearnedRewardRolloutBuffer`) calls
     :meth:`rollout_rewards`. The sub-envs must be wrapped in :class:`RenderFrame` (so each step's
-    frame, the terminal one included, is at hand after the step)."""
+    frame, the terminal one included, is at hand after the step). With ``embed_ahead`` (deferred
+    only) the frames are embedded in a worker thread during the rollout (:class:`RolloutFrames`)."""
 
-    def __init__(self, venv: VecEnv, reward: LearnedReward, defer: bool = False, joint_speed_cost: float = 0.0):
+    def __init__(self, venv: VecEnv, reward: LearnedReward, defer: bool = False, joint_speed_cost: float = 0.0,
+                 embed_ahead: bool = False, embed_chunk: int = 1024):
         super().__init__(venv)
         for render_mode in venv.get_attr("render_mode"):
             _check_renders(render_mode)
         if joint_speed_cost < 0:
             raise ValueError(f"joint_speed_cost: expected >= 0, got {joint_speed_cost}")
+        if embed_ahead and not defer:
+            raise ValueError("embed_ahead embeds a rollout's frames while it runs: it needs defer=True")
         self.reward = reward
         self.defer = bool(defer)
+        self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lfo-reward") if embed_ahead else None
+        self.embed_chunk = int(embed_chunk)
         self.joint_speed_cost = float(joint_speed_cost)
         self.tracker = None if self.defer else ProgressTracker(reward, venv.num_envs)
         self.recorded: RolloutFrames | None = None
@@ -204,7 +226,7 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         obs = self.venv.reset()
         frames = self._frames("reset_frame")
         if self.defer:
-            self.recorded = RolloutFrames(frames)
+            self.recorded = RolloutFrames(frames, self.reward, self.embed_chunk, self.executor)
         else:
             self.tracker.start(frames)
         self.true_returns[:] = 0.0
@@ -245,4 +267,9 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         """Deferred mode: ``(T, n_envs)`` learned rewards and dones of the steps since the last call."""
         if not self.defer or self.recorded is None:
             raise RuntimeError("rollout_rewards() needs LearnedRewardVecEnv(defer=True) after reset()")
-        return self.recorded.rewards(self.reward)
+        return self.recorded.rewards()
+
+    def close(self) -> None:
+        if self.executor is not None:
+            self.executor.shutdown(wait=True)
+        super().close()
