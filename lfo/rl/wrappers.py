@@ -6,7 +6,8 @@ Two wrappers share one bookkeeping class (:class:`ProgressTracker`):
   ``check_env``;
 - :class:`LearnedRewardVecEnv` (SB3 ``VecEnvWrapper``): every sub-env's frame goes through g in
   ONE batch per step, or (``defer=True``, what PPO uses) the frames of a whole rollout go through
-  g in a few batches of 1 024 at its end: on a CPU, g on one small frame is mostly per-call overhead.
+  g in a few batches of 1 024 at its end (``embed_ahead``: in a worker thread as each batch fills):
+  on a CPU, g on one small frame is mostly per-call overhead.
 
 Per step: R_t from the embeddings of o_0 (the episode's first frame), o_t and o_{t+1}
 (:meth:`LearnedReward.step_rewards`); o_t's is remembered from the previous step, so each step
