@@ -104,7 +104,8 @@ class PPOSettings:
     # the run (0: torch_threads). More than 1 pays only on an otherwise idle machine
     reward_threads: int = 0
     # with reward_batching=rollout: embed the rollout's frames in a worker thread while it runs, so
-    # g uses a second CPU core beside the env and the policy (off: all at the rollout's end)
+    # g can use a second CPU core beside the env and the policy (off: all at the rollout's end).
+    # On the 2-core CPU the gain was within the noise (docs/benchmarks.md)
     embed_ahead: bool = False
     # SB3's rich progress bar over the PPO steps
     progress_bar: bool = True
