@@ -217,6 +217,8 @@ def test_reward_batching_setting_is_checked():
         PPOSettings(reward_batching="episode")
     with pytest.raises(ValueError, match="ppo.reward_threads"):
         PPOSettings(reward_threads=-1)
+    with pytest.raises(ValueError, match="ppo.embed_ahead"):
+        PPOSettings(embed_ahead=True, reward_batching="step")
 
 
 def test_reward_threads_apply_to_g_on_the_rollout_only(tmp_path, monkeypatch):

@@ -23,6 +23,7 @@ import pickle
 import random
 import time
 from collections.abc import Callable, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
@@ -136,6 +137,8 @@ class PPOSettings:
             raise ValueError(f"ppo.subtask_start: expected one of {SUBTASK_STARTS}, got {self.subtask_start!r}")
         if self.reward_threads < 0:
             raise ValueError(f"ppo.reward_threads: expected 0 (torch_threads) or more, got {self.reward_threads}")
+        if self.embed_ahead and self.reward_batching != "rollout":
+            raise ValueError("ppo.embed_ahead embeds a rollout's frames while it runs: it needs ppo.reward_batching=rollout")
         if self.restarts < 1:
             raise ValueError(f"ppo.restarts: expected at least 1, got {self.restarts}")
         if not 0 <= self.restart_select_at <= self.total_timesteps:
@@ -244,7 +247,7 @@ def make_vec_env(make_env: Callable[[], gym.Env], n_envs: int, reward: LearnedRe
     if reward is not None:
         venv = vec_class([lambda: RenderFrame(make_env()) for _ in range(n_envs)])
         venv = LearnedRewardVecEnv(venv, reward, defer=defer_reward, joint_speed_cost=joint_speed_cost,
-                                   embed_ahead=embed_ahead and defer_reward)
+                                   embed_ahead=embed_ahead)
     else:
         venv = vec_class([make_env for _ in range(n_envs)])
     venv.seed(seed)
@@ -298,13 +301,8 @@ class LearnedRewardRolloutBuffer(RolloutBuffer):
     def compute_returns_and_advantage(self, last_values: torch.Tensor, dones: np.ndarray) -> None:
         if self.learned_reward_env is None:
             raise RuntimeError("LearnedRewardRolloutBuffer: attach() a deferred LearnedRewardVecEnv first")
-        threads = torch.get_num_threads()
-        if self.reward_threads > 0:
-            torch.set_num_threads(self.reward_threads)
-        try:
+        with torch_threads(self.reward_threads):
             rewards, step_dones = self.learned_reward_env.rollout_rewards()
-        finally:
-            torch.set_num_threads(threads)
         if rewards.shape != self.rewards.shape:
             raise RuntimeError(
                 f"the learned-reward env recorded {rewards.shape[0]} steps of {rewards.shape[1]} envs, the "
@@ -533,15 +531,22 @@ def train_ppo(settings: PPOSettings, make_env: Callable[[], gym.Env], reward: Le
     evaluated and saved in ``output_dir``, and ``restarts.json`` there lists them all. With
     ``settings.restart_select_at``, the restarts are compared at that many steps, and only the
     kept one trains on to ``total_timesteps``."""
-    threads = torch.get_num_threads()
-    if settings.torch_threads > 0:
-        torch.set_num_threads(settings.torch_threads)
-    try:
+    with torch_threads(settings.torch_threads):
         if settings.restarts == 1:
             return _train_ppo(settings, make_env, reward, output_dir, bc_pairs, evaluate)
         return _best_of_restarts(settings, make_env, reward, output_dir, bc_pairs, evaluate)
-    finally:
+
+
+@contextmanager
+def torch_threads(threads: int):
+    """torch's CPU thread count set to ``threads`` inside the block (0: left as it is), restored after."""
+    before = torch.get_num_threads()
+    if threads > 0:
         torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _best_of_restarts(settings, make_env, reward, output_dir, bc_pairs, evaluate) -> PPORun:

@@ -172,17 +172,17 @@ class RolloutFrames:
         if not self.steps:
             n_envs = len(self.anchor)
             return np.zeros((0, n_envs), np.float32), np.zeros((0, n_envs), bool)
-        frames = np.stack(self.frames)
         done = len(self.embedded) * self.chunk
         embeddings = torch.cat([future.result() for future in self.embedded] + [
-            self.reward.embed_frames(frames[i : i + self.chunk]) for i in range(done, len(frames), self.chunk)])
+            self.reward.embed_frames(np.stack(self.frames[i : i + self.chunk]))
+            for i in range(done, len(self.frames), self.chunk)])
         anchor, before, after = (torch.as_tensor(np.stack(column), device=embeddings.device) for column in zip(*self.steps))
         rewards = self.reward.step_rewards(embeddings[anchor], embeddings[before], embeddings[after]).cpu().numpy()
         rewards = (rewards - np.stack(self.costs)).astype(np.float32)
         dones = np.stack(self.dones)
         keep = np.unique(np.concatenate([self.anchor, self.last]))
         remap = {int(old): new for new, old in enumerate(keep)}
-        self.frames, self.embedded = [frames[i] for i in keep], []
+        self.frames, self.embedded = [self.frames[i] for i in keep], []
         self.anchor = np.array([remap[int(i)] for i in self.anchor])
         self.last = np.array([remap[int(i)] for i in self.last])
         self.steps, self.dones, self.costs = [], [], []
