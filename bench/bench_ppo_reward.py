@@ -1,14 +1,14 @@
 """PPO env steps per second with the learned reward vs the ground-truth reward, in ONE run.
 
     .venv/bin/python bench/bench_ppo_reward.py [--steps 8192] [--n-envs 1 2] [--vec-env dummy|subproc]
-        [--batching rollout step] [--reward-threads 0 2] [--embed-ahead] [--reward-ckpt R.ckpt]
+        [--batching rollout step] [--reward-threads 0 2] [--embed-ahead [thread] [process]] [--reward-ckpt R.ckpt]
         [--json out.json]
 
 For each ``--n-envs`` value: the same PPO (REFERENCE §4 settings, ``n_steps`` 2048 per env) on
 subtask 0 of a two-target task, once with the env's reward and once per ``--batching`` mode of the
 learned reward (every step rendered; g on all envs' frames once per step, or on a whole rollout's
 frames at its end, on one thread or on each of ``--reward-threads``, or with ``--embed-ahead`` in a
-worker thread while the rollout runs), alternating, so all see the same machine load. The learned reward is the given reward checkpoint's subtask 0, or an untrained g
+worker thread or process while the rollout runs), alternating, so all see the same machine load. The learned reward is the given reward checkpoint's subtask 0, or an untrained g
 (the cost does not depend on the weights). Also times the parts of one step in isolation: env
 step, render, g on a batch of ``n_envs`` frames. Target: learned/ground-truth >= 0.6.
 """
@@ -63,8 +63,10 @@ def time_parts(reward: LearnedReward, n_envs: int, repeats: int = 300) -> dict[s
     return {"env_step_ms": step_ms, "render_ms": render_ms, f"g_batch{n_envs}_ms": g_ms}
 
 
-def variant_name(batching: str, reward_threads: int, embed_ahead: bool) -> str:
-    return batching + (f"_threads{reward_threads}" if reward_threads else "") + ("_ahead" if embed_ahead else "")
+def variant_name(batching: str, reward_threads: int, embed_worker: str | None) -> str:
+    """``embed_worker``: ppo.embed_worker with ppo.embed_ahead on, None for off."""
+    name = batching + (f"_threads{reward_threads}" if reward_threads else "")
+    return name + {None: "", "thread": "_ahead", "process": "_ahead_process"}[embed_worker]
 
 
 def main() -> None:
@@ -78,8 +80,11 @@ def main() -> None:
                         help="ppo.reward_batching modes of the learned reward to time")
     parser.add_argument("--reward-threads", type=int, nargs="+", default=[0],
                         help="ppo.reward_threads of the rollout-batched learned reward (0: one thread, as PPO)")
-    parser.add_argument("--embed-ahead", action="store_true",
-                        help="also time the rollout-batched reward with ppo.embed_ahead (g in a worker thread)")
+    parser.add_argument("--embed-ahead", nargs="*", default=None, choices=["thread", "process"],
+                        help="also time the rollout-batched reward with ppo.embed_ahead, g in a worker of each "
+                             "kind given (ppo.embed_worker; no kind: thread)")
+    parser.add_argument("--embed-chunk", type=int, default=PPOSettings.embed_chunk,
+                        help="ppo.embed_chunk: frames per call of g when embedding ahead")
     parser.add_argument("--reward-ckpt", default=None)
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
@@ -90,14 +95,15 @@ def main() -> None:
     torch.set_num_threads(1)
     for n_envs in args.n_envs:
         gt_settings = PPOSettings(total_timesteps=args.steps, n_envs=n_envs, n_steps=2048, eval_episodes=0, seed=0)
-        variants = [(mode, threads, False) for mode in args.batching
+        variants = [(mode, threads, None) for mode in args.batching
                     for threads in (args.reward_threads if mode == "rollout" else [0])]
-        if args.embed_ahead and "rollout" in args.batching:
-            variants.append(("rollout", 0, True))
+        if args.embed_ahead is not None and "rollout" in args.batching:
+            variants += [("rollout", 0, worker) for worker in (args.embed_ahead or ["thread"])]
         conditions = [("ground_truth", None, gt_settings)] + [
             (f"learned_{variant_name(*variant)}", reward,
              PPOSettings(**{**vars(gt_settings), "vec_env": args.vec_env, "reward_batching": variant[0],
-                            "reward_threads": variant[1], "embed_ahead": variant[2]}))
+                            "reward_threads": variant[1], "embed_ahead": variant[2] is not None,
+                            "embed_worker": variant[2] or "thread", "embed_chunk": args.embed_chunk}))
             for variant in variants
         ]
         speeds = {name: [] for name, _, _ in conditions}

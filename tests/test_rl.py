@@ -132,17 +132,18 @@ def _potential_reward() -> LearnedReward:
 
 
 @pytest.mark.parametrize("make_reward,speed_cost,embed_ahead",
-                         [(_random_reward, 0.0, False), (_potential_reward, 0.0, False), (_random_reward, 0.01, False),
-                          (_random_reward, 0.0, True)],
-                         ids=["progress", "potential", "progress-with-joint-speed-cost", "progress-embedded-ahead"])
+                         [(_random_reward, 0.0, None), (_potential_reward, 0.0, None), (_random_reward, 0.01, None),
+                          (_random_reward, 0.0, "thread"), (_potential_reward, 0.01, "process")],
+                         ids=["progress", "potential", "progress-with-joint-speed-cost", "progress-embedded-ahead",
+                              "potential-embedded-ahead-in-a-process"])
 def test_deferred_rollout_rewards_equal_the_per_step_ones(make_reward, speed_cost, embed_ahead):
     reward = make_reward()
     n_envs = 2
-    # embedded ahead: in a worker thread, chunks of 4 frames, while the steps go on
+    # embedded ahead: in a worker thread or process, chunks of 4 frames, while the steps go on
     stacks = {defer: LearnedRewardVecEnv(DummyVecEnv([lambda: RenderFrame(_subtask_env(max_steps=7 + i))
                                                       for i in range(n_envs)]), reward, defer=defer,
-                                         joint_speed_cost=speed_cost, embed_ahead=embed_ahead and defer,
-                                         embed_chunk=4)
+                                         joint_speed_cost=speed_cost, embed_ahead=bool(embed_ahead) and defer,
+                                         embed_chunk=4, embed_worker=embed_ahead or "thread")
               for defer in (False, True)}
     for venv in stacks.values():
         venv.seed(3)
@@ -219,6 +220,10 @@ def test_reward_batching_setting_is_checked():
         PPOSettings(reward_threads=-1)
     with pytest.raises(ValueError, match="ppo.embed_ahead"):
         PPOSettings(embed_ahead=True, reward_batching="step")
+    with pytest.raises(ValueError, match="ppo.embed_worker"):
+        PPOSettings(embed_ahead=True, embed_worker="fork")
+    with pytest.raises(ValueError, match="ppo.embed_chunk"):
+        PPOSettings(embed_ahead=True, embed_chunk=0)
 
 
 def test_reward_threads_apply_to_g_on_the_rollout_only(tmp_path, monkeypatch):

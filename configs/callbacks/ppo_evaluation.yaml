@@ -59,8 +59,12 @@ ppo_evaluation:
     torch_threads: 1
     # threads for g on each rollout's frames (0: torch_threads); more only on an otherwise idle machine
     reward_threads: 0
-    # embed each rollout's frames in a worker thread while it runs (a second core for g)
+    # embed each rollout's frames in a worker while it runs (a second core for g)
     embed_ahead: false
+    # that worker: thread | process (CPU only; its own GIL)
+    embed_worker: thread
+    # frames per call of g when embedding ahead (the rollout's end waits for the last chunk)
+    embed_chunk: 256
     # SB3's rich progress bar over the PPO steps
     progress_bar: true
     seed: ${seed}

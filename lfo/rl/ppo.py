@@ -43,7 +43,7 @@ from lfo import runs
 from lfo.envs.colors import color_rgb
 from lfo.envs.reacher import MultiReacherEnv
 from lfo.models.components.reward_net import LearnedReward
-from lfo.rl.wrappers import LearnedRewardVecEnv, RenderFrame
+from lfo.rl.wrappers import EMBED_WORKERS, LearnedRewardVecEnv, RenderFrame
 
 
 VEC_ENVS = {"dummy": DummyVecEnv, "subproc": SubprocVecEnv}
@@ -104,10 +104,15 @@ class PPOSettings:
     # CPU threads for g on a whole rollout's frames (reward_batching=rollout), the one large batch of
     # the run (0: torch_threads). More than 1 pays only on an otherwise idle machine
     reward_threads: int = 0
-    # with reward_batching=rollout: embed the rollout's frames in a worker thread while it runs, so
-    # g can use a second CPU core beside the env and the policy (off: all at the rollout's end).
-    # On the 2-core CPU the gain was within the noise (docs/benchmarks.md)
+    # with reward_batching=rollout: embed the rollout's frames in a worker while it runs, so g can
+    # use a second CPU core beside the env and the policy (off: all at the rollout's end)
     embed_ahead: bool = False
+    # embed_ahead's worker: thread (shares this process's GIL; its gain was within the noise on the
+    # 2-core CPU) | process (CPU only: a spawned process with its own GIL), docs/benchmarks.md
+    embed_worker: str = "thread"
+    # frames per call of g when embedding ahead: the rollout's end waits for the last chunk, so
+    # smaller chunks leave less of g unhidden (256 frames cost no more per frame than 1 024)
+    embed_chunk: int = 256
     # SB3's rich progress bar over the PPO steps
     progress_bar: bool = True
     seed: int = 0
@@ -137,6 +142,10 @@ class PPOSettings:
             raise ValueError(f"ppo.subtask_start: expected one of {SUBTASK_STARTS}, got {self.subtask_start!r}")
         if self.reward_threads < 0:
             raise ValueError(f"ppo.reward_threads: expected 0 (torch_threads) or more, got {self.reward_threads}")
+        if self.embed_worker not in EMBED_WORKERS:
+            raise ValueError(f"ppo.embed_worker: expected one of {EMBED_WORKERS}, got {self.embed_worker!r}")
+        if self.embed_chunk < 1:
+            raise ValueError(f"ppo.embed_chunk: expected >= 1 frames, got {self.embed_chunk}")
         if self.embed_ahead and self.reward_batching != "rollout":
             raise ValueError("ppo.embed_ahead embeds a rollout's frames while it runs: it needs ppo.reward_batching=rollout")
         if self.restarts < 1:
@@ -237,17 +246,20 @@ def subtask_env_factory(task: dict, subtask: int, max_episode_steps: int = 150,
 def make_vec_env(make_env: Callable[[], gym.Env], n_envs: int, reward: LearnedReward | None,
                  seed: int, normalize_obs: bool = True, normalize_reward: bool = False,
                  gamma: float = 0.99, vec_env: str = "dummy", defer_reward: bool = False,
-                 joint_speed_cost: float = 0.0, embed_ahead: bool = False) -> VecEnv:
+                 joint_speed_cost: float = 0.0, embed_ahead: bool = False, embed_worker: str = "thread",
+                 embed_threads: int = 1, embed_chunk: int = 1024) -> VecEnv:
     """The training stack (see :mod:`lfo.rl.wrappers` for why the monitor sits where it does).
 
     ``defer_reward``: the learned reward is computed per rollout by :class:`LearnedRewardRolloutBuffer`,
     which then also normalises it, so VecNormalize here normalises observations only; with
-    ``embed_ahead`` its frames are embedded in a worker thread while the rollout runs."""
+    ``embed_ahead`` its frames are embedded while the rollout runs, ``embed_chunk`` at a time, in a
+    worker thread or process (``embed_worker``) with ``embed_threads`` torch threads."""
     vec_class = VEC_ENVS[vec_env]
     if reward is not None:
         venv = vec_class([lambda: RenderFrame(make_env()) for _ in range(n_envs)])
         venv = LearnedRewardVecEnv(venv, reward, defer=defer_reward, joint_speed_cost=joint_speed_cost,
-                                   embed_ahead=embed_ahead)
+                                   embed_ahead=embed_ahead, embed_chunk=embed_chunk, embed_worker=embed_worker,
+                                   embed_threads=embed_threads)
     else:
         venv = vec_class([make_env for _ in range(n_envs)])
     venv.seed(seed)
@@ -596,7 +608,11 @@ class _PPOTraining:
         defer = reward is not None and settings.reward_batching == "rollout"
         self.venv = make_vec_env(make_env, settings.n_envs, reward, settings.seed, settings.normalize_obs,
                                  settings.normalize_reward, settings.gamma, settings.vec_env, defer_reward=defer,
-                                 joint_speed_cost=settings.joint_speed_cost, embed_ahead=settings.embed_ahead)
+                                 joint_speed_cost=settings.joint_speed_cost, embed_ahead=settings.embed_ahead,
+                                 embed_worker=settings.embed_worker,
+                                 embed_threads=settings.reward_threads or settings.torch_threads,
+                                 # without embed_ahead the rollout's end embeds all in batches of 1 024
+                                 embed_chunk=settings.embed_chunk if settings.embed_ahead else 1024)
         self.model = PPO(
             "MlpPolicy",
             self.venv,

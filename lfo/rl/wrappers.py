@@ -6,8 +6,8 @@ Two wrappers share one bookkeeping class (:class:`ProgressTracker`):
   ``check_env``;
 - :class:`LearnedRewardVecEnv` (SB3 ``VecEnvWrapper``): every sub-env's frame goes through g in
   ONE batch per step, or (``defer=True``, what PPO uses) the frames of a whole rollout go through
-  g in a few batches of 1 024 at its end (``embed_ahead``: in a worker thread as each batch fills):
-  on a CPU, g on one small frame is mostly per-call overhead.
+  g in a few batches of 1 024 at its end (``embed_ahead``: in a worker thread or process as each
+  batch fills, :class:`EmbeddingWorker`): on a CPU, g on one small frame is mostly per-call overhead.
 
 Per step: R_t from the embeddings of o_0 (the episode's first frame), o_t and o_{t+1}
 (:meth:`LearnedReward.step_rewards`); o_t's is remembered from the previous step, so each step
@@ -30,7 +30,8 @@ records. The true return is logged beside it as ``rollout/ep_true_rew_mean``.
 
 from __future__ import annotations
 
-from concurrent.futures import Executor, Future, ThreadPoolExecutor
+import multiprocessing
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 
 import gymnasium as gym
 import numpy as np
@@ -123,21 +124,70 @@ class LearnedRewardWrapper(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
+EMBED_WORKERS = ("thread", "process")
+_PROCESS_REWARD: LearnedReward | None = None  # in an EmbeddingWorker's process: its copy of the reward
+
+
+def _start_embedding_process(reward: LearnedReward, threads: int) -> None:
+    global _PROCESS_REWARD
+    torch.set_num_threads(max(1, threads))
+    _PROCESS_REWARD = reward
+
+
+def _embed_in_process(frames: np.ndarray) -> np.ndarray:
+    return _PROCESS_REWARD.embed_frames(frames).numpy()
+
+
+class EmbeddingWorker:
+    """Embeds chunks of a rollout's frames with g while the rollout goes on (``ppo.embed_ahead``).
+
+    - ``thread``: a worker thread of this process. g's convs release the GIL, but the worker's
+      Python between them waits for it while the env and the policy step;
+    - ``process`` (CPU only): a spawned process with its own copy of the reward and its own GIL;
+      each chunk travels there and its embeddings come back pickled (12 MB per 1 024 frames of 64×64).
+
+    :meth:`submit` returns a future of the chunk's embeddings (a tensor or an array)."""
+
+    def __init__(self, reward: LearnedReward, kind: str = "thread", threads: int = 1):
+        if kind not in EMBED_WORKERS:
+            raise ValueError(f"embedding worker: expected one of {EMBED_WORKERS}, got {kind!r}")
+        self.reward, self.kind = reward, kind
+        if kind == "thread":
+            self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lfo-reward")
+            return
+        if reward.device.type != "cpu":
+            raise ValueError(f"an embedding worker process runs g on the CPU; this reward is on {reward.device} "
+                             "(use the thread worker, or no worker: on a GPU g is not the bottleneck)")
+        # spawn, not fork: a forked child of a process with torch's threads (or CUDA) can deadlock
+        self.executor = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                                            initializer=_start_embedding_process, initargs=(reward, threads))
+        # start it now (seconds: it imports torch), while PPO is set up, not at the first chunk
+        self.executor.submit(int)
+
+    def submit(self, frames: np.ndarray) -> Future:
+        if self.kind == "thread":
+            return self.executor.submit(self.reward.embed_frames, frames)
+        return self.executor.submit(_embed_in_process, frames)
+
+    def close(self) -> None:
+        self.executor.shutdown(wait=True)
+
+
 class RolloutFrames:
     """The frames of the steps since the last :meth:`LearnedRewardVecEnv.rollout_rewards`, with, per
     step and env, which stored frames are its o_0, o_t and o_{t+1}: enough to compute every reward
     of a rollout in a few large batches of ``chunk`` frames instead of one call of g per step.
 
-    With an ``executor`` (one worker thread), each full chunk is embedded there as soon as it is
+    With a ``worker`` (:class:`EmbeddingWorker`), each full chunk is embedded there as soon as it is
     recorded, while the rollout goes on: g then runs on a second CPU core beside the env and the
     policy, and only the last, partial chunk is left for the end."""
 
     def __init__(self, first_frames: np.ndarray, reward: LearnedReward, chunk: int = 1024,
-                 executor: Executor | None = None):
+                 worker: EmbeddingWorker | None = None):
         n_envs = len(first_frames)
-        self.reward, self.chunk, self.executor = reward, chunk, executor
+        self.reward, self.chunk, self.worker = reward, chunk, worker
         self.frames: list[np.ndarray] = []
-        self.embedded: list[Future] = []  # the executor's embeddings of frames[:len(embedded) * chunk]
+        self.embedded: list[Future] = []  # the worker's embeddings of frames[:len(embedded) * chunk]
         self.anchor = np.arange(n_envs)  # index of each env's o_0
         self.last = np.arange(n_envs)  # index of each env's latest frame
         self.steps: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (anchor, before, after)
@@ -149,9 +199,8 @@ class RolloutFrames:
         start = len(self.frames)
         self.frames.extend(frames)
         done = len(self.embedded) * self.chunk
-        if self.executor is not None and len(self.frames) - done >= self.chunk:
-            batch = np.stack(self.frames[done : done + self.chunk])
-            self.embedded.append(self.executor.submit(self.reward.embed_frames, batch))
+        if self.worker is not None and len(self.frames) - done >= self.chunk:
+            self.embedded.append(self.worker.submit(np.stack(self.frames[done : done + self.chunk])))
         return np.arange(start, start + len(frames))
 
     def step(self, step_frames: np.ndarray, dones: np.ndarray, reset_frames: np.ndarray | None,
@@ -173,7 +222,8 @@ class RolloutFrames:
             n_envs = len(self.anchor)
             return np.zeros((0, n_envs), np.float32), np.zeros((0, n_envs), bool)
         done = len(self.embedded) * self.chunk
-        embeddings = torch.cat([future.result() for future in self.embedded] + [
+        device = self.reward.device
+        embeddings = torch.cat([torch.as_tensor(future.result(), device=device) for future in self.embedded] + [
             self.reward.embed_frames(np.stack(self.frames[i : i + self.chunk]))
             for i in range(done, len(self.frames), self.chunk)])
         anchor, before, after = (torch.as_tensor(np.stack(column), device=embeddings.device) for column in zip(*self.steps))
@@ -197,10 +247,13 @@ class LearnedRewardVecEnv(VecEnvWrapper):
     rewards (PPO, before its advantages: :class:`lfo.rl.ppo.LearnedRewardRolloutBuffer`) calls
     :meth:`rollout_rewards`. The sub-envs must be wrapped in :class:`RenderFrame` (so each step's
     frame, the terminal one included, is at hand after the step). With ``embed_ahead`` (deferred
-    only) the frames are embedded in a worker thread during the rollout (:class:`RolloutFrames`)."""
+    only) the frames are embedded during the rollout by an :class:`EmbeddingWorker` of kind
+    ``embed_worker`` with ``embed_threads`` torch threads (a process's own; a thread shares this
+    process's count)."""
 
     def __init__(self, venv: VecEnv, reward: LearnedReward, defer: bool = False, joint_speed_cost: float = 0.0,
-                 embed_ahead: bool = False, embed_chunk: int = 1024):
+                 embed_ahead: bool = False, embed_chunk: int = 1024, embed_worker: str = "thread",
+                 embed_threads: int = 1):
         super().__init__(venv)
         for render_mode in venv.get_attr("render_mode"):
             _check_renders(render_mode)
@@ -210,7 +263,7 @@ class LearnedRewardVecEnv(VecEnvWrapper):
             raise ValueError("embed_ahead embeds a rollout's frames while it runs: it needs defer=True")
         self.reward = reward
         self.defer = bool(defer)
-        self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lfo-reward") if embed_ahead else None
+        self.worker = EmbeddingWorker(reward, embed_worker, embed_threads) if embed_ahead else None
         self.embed_chunk = int(embed_chunk)
         self.joint_speed_cost = float(joint_speed_cost)
         self.tracker = None if self.defer else ProgressTracker(reward, venv.num_envs)
@@ -227,7 +280,7 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         obs = self.venv.reset()
         frames = self._frames("reset_frame")
         if self.defer:
-            self.recorded = RolloutFrames(frames, self.reward, self.embed_chunk, self.executor)
+            self.recorded = RolloutFrames(frames, self.reward, self.embed_chunk, self.worker)
         else:
             self.tracker.start(frames)
         self.true_returns[:] = 0.0
@@ -271,6 +324,6 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         return self.recorded.rewards()
 
     def close(self) -> None:
-        if self.executor is not None:
-            self.executor.shutdown(wait=True)
+        if self.worker is not None:
+            self.worker.close()
         super().close()
