@@ -170,7 +170,8 @@ class EmbeddingWorker:
         return self.executor.submit(_embed_in_process, frames)
 
     def close(self) -> None:
-        self.executor.shutdown(wait=True)
+        # a process takes seconds to tear torch down: let it, without holding up the caller
+        self.executor.shutdown(wait=self.kind == "thread", cancel_futures=True)
 
 
 class RolloutFrames:
