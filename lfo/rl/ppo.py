@@ -107,8 +107,8 @@ class PPOSettings:
     # with reward_batching=rollout: embed the rollout's frames in a worker while it runs, so g can
     # use a second CPU core beside the env and the policy (off: all at the rollout's end)
     embed_ahead: bool = False
-    # embed_ahead's worker: thread (shares this process's GIL; its gain was within the noise on the
-    # 2-core CPU) | process (CPU only: a spawned process with its own GIL), docs/benchmarks.md
+    # embed_ahead's worker: thread (shares this process's GIL; no reliable gain on the 2-core CPU) |
+    # process (CPU only: a spawned process with its own GIL; 1.20x on a long run), docs/benchmarks.md
     embed_worker: str = "thread"
     # frames per call of g when embedding ahead: the rollout's end waits for the last chunk, so
     # smaller chunks leave less of g unhidden (256 frames cost no more per frame than 1 024)
