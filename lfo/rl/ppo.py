@@ -108,7 +108,8 @@ class PPOSettings:
     # use a second CPU core beside the env and the policy (off: all at the rollout's end)
     embed_ahead: bool = False
     # embed_ahead's worker: thread (shares this process's GIL; no reliable gain on the 2-core CPU) |
-    # process (CPU only: a spawned process with its own GIL; 1.20x on a long run), docs/benchmarks.md
+    # process (CPU only: a spawned process with its own GIL; 1.20x on one long run, 0.98x on the
+    # next), docs/benchmarks.md
     embed_worker: str = "thread"
     # frames per call of g when embedding ahead: the rollout's end waits for the last chunk, so
     # smaller chunks leave less of g unhidden (256 frames cost no more per frame than 1 024)
