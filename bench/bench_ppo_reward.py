@@ -91,7 +91,7 @@ def main() -> None:
 
     reward = learned_reward(args.reward_ckpt)
     results = {"machine": platform.processor() or platform.machine(), "torch_threads": 1, "steps": args.steps,
-               "rows": []}
+               "embed_chunk": args.embed_chunk, "rows": []}
     torch.set_num_threads(1)
     for n_envs in args.n_envs:
         gt_settings = PPOSettings(total_timesteps=args.steps, n_envs=n_envs, n_steps=2048, eval_episodes=0, seed=0)

@@ -15,9 +15,10 @@ import time
 import torch
 
 
-def _job(matmuls: int, results) -> None:
+def _job(matmuls: int, barrier, results) -> None:
     torch.set_num_threads(1)
     a = torch.rand(256, 256)
+    barrier.wait()  # after the start-up (spawn, torch import), so the timed loops overlap
     start = time.perf_counter()
     for _ in range(matmuls):
         a @ a
@@ -32,12 +33,14 @@ def main() -> None:
     results = context.Queue()
 
     def run(n_jobs: int) -> list[float]:
-        jobs = [context.Process(target=_job, args=(args.matmuls, results)) for _ in range(n_jobs)]
+        barrier = context.Barrier(n_jobs)
+        jobs = [context.Process(target=_job, args=(args.matmuls, barrier, results)) for _ in range(n_jobs)]
         for job in jobs:
             job.start()
+        times = [results.get() for _ in jobs]
         for job in jobs:
             job.join()
-        return [results.get() for _ in jobs]
+        return times
 
     alone, together = run(1)[0], run(2)
     print(f"one job alone: {alone:.2f} s; two at once: {together[0]:.2f} / {together[1]:.2f} s; "

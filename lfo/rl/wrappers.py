@@ -7,7 +7,8 @@ Two wrappers share one bookkeeping class (:class:`ProgressTracker`):
 - :class:`LearnedRewardVecEnv` (SB3 ``VecEnvWrapper``): every sub-env's frame goes through g in
   ONE batch per step, or (``defer=True``, what PPO uses) the frames of a whole rollout go through
   g in a few batches of 1 024 at its end (``embed_ahead``: in a worker thread or process as each
-  batch fills, :class:`EmbeddingWorker`): on a CPU, g on one small frame is mostly per-call overhead.
+  chunk of ``embed_chunk`` frames fills, :class:`EmbeddingWorker`): on a CPU, g on one small frame
+  is mostly per-call overhead.
 
 Per step: R_t from the embeddings of o_0 (the episode's first frame), o_t and o_{t+1}
 (:meth:`LearnedReward.step_rewards`); o_t's is remembered from the previous step, so each step
@@ -30,6 +31,7 @@ records. The true return is logged beside it as ``rollout/ep_true_rew_mean``.
 
 from __future__ import annotations
 
+import copy
 import multiprocessing
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 
@@ -143,8 +145,9 @@ class EmbeddingWorker:
 
     - ``thread``: a worker thread of this process. g's convs release the GIL, but the worker's
       Python between them waits for it while the env and the policy step;
-    - ``process`` (CPU only): a spawned process with its own copy of the reward and its own GIL;
-      each chunk travels there and its embeddings come back pickled (12 MB per 1 024 frames of 64×64).
+    - ``process``: a spawned process with its own GIL and a CPU copy of the reward (made here, so
+      a reward on a GPU works too; its embeddings are moved back to the reward's device). Each
+      chunk's frames travel there pickled (12 MB per 1 024 frames of 64×64); its embeddings come back.
 
     :meth:`submit` returns a future of the chunk's embeddings (a tensor or an array)."""
 
@@ -155,18 +158,21 @@ class EmbeddingWorker:
         if kind == "thread":
             self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lfo-reward")
             return
-        if reward.device.type != "cpu":
-            raise ValueError(f"an embedding worker process runs g on the CPU; this reward is on {reward.device} "
-                             "(use the thread worker, or no worker: on a GPU g is not the bottleneck)")
         # spawn, not fork: a forked child of a process with torch's threads (or CUDA) can deadlock
         self.executor = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-                                            initializer=_start_embedding_process, initargs=(reward, threads))
+                                            initializer=_start_embedding_process,
+                                            initargs=(copy.deepcopy(reward).cpu(), threads))
         # start it now (seconds: it imports torch), while PPO is set up, not at the first chunk
-        self.executor.submit(int)
+        self._started: Future | None = self.executor.submit(int)
 
     def submit(self, frames: np.ndarray) -> Future:
         if self.kind == "thread":
             return self.executor.submit(self.reward.embed_frames, frames)
+        if self._started is not None and self._started.done():  # never waits for the start-up
+            error, self._started = self._started.exception(), None
+            if error is not None:
+                raise RuntimeError("the embedding worker process did not start (ppo.embed_worker=process); "
+                                   "its own error is above, on its stderr") from error
         return self.executor.submit(_embed_in_process, frames)
 
     def close(self) -> None:
@@ -223,10 +229,11 @@ class RolloutFrames:
             n_envs = len(self.anchor)
             return np.zeros((0, n_envs), np.float32), np.zeros((0, n_envs), bool)
         done = len(self.embedded) * self.chunk
+        # the frames not sent ahead first, so they overlap the worker's last chunk
+        rest = [self.reward.embed_frames(np.stack(self.frames[i : i + self.chunk]))
+                for i in range(done, len(self.frames), self.chunk)]
         device = self.reward.device
-        embeddings = torch.cat([torch.as_tensor(future.result(), device=device) for future in self.embedded] + [
-            self.reward.embed_frames(np.stack(self.frames[i : i + self.chunk]))
-            for i in range(done, len(self.frames), self.chunk)])
+        embeddings = torch.cat([torch.as_tensor(future.result(), device=device) for future in self.embedded] + rest)
         anchor, before, after = (torch.as_tensor(np.stack(column), device=embeddings.device) for column in zip(*self.steps))
         rewards = self.reward.step_rewards(embeddings[anchor], embeddings[before], embeddings[after]).cpu().numpy()
         rewards = (rewards - np.stack(self.costs)).astype(np.float32)
