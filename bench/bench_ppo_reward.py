@@ -103,7 +103,7 @@ def main() -> None:
             (f"learned_{variant_name(*variant)}", reward,
              PPOSettings(**{**vars(gt_settings), "vec_env": args.vec_env, "reward_batching": variant[0],
                             "reward_threads": variant[1], "embed_ahead": variant[2] is not None,
-                            "embed_worker": variant[2] or "thread", "embed_chunk": args.embed_chunk}))
+                            "embed_worker": variant[2] or PPOSettings.embed_worker, "embed_chunk": args.embed_chunk}))
             for variant in variants
         ]
         speeds = {name: [] for name, _, _ in conditions}

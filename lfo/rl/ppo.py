@@ -43,7 +43,7 @@ from lfo import runs
 from lfo.envs.colors import color_rgb
 from lfo.envs.reacher import MultiReacherEnv
 from lfo.models.components.reward_net import LearnedReward
-from lfo.rl.wrappers import EMBED_WORKERS, LearnedRewardVecEnv, RenderFrame
+from lfo.rl.wrappers import EMBED_WORKERS, ROLLOUT_CHUNK, LearnedRewardVecEnv, RenderFrame
 
 
 VEC_ENVS = {"dummy": DummyVecEnv, "subproc": SubprocVecEnv}
@@ -248,7 +248,7 @@ def make_vec_env(make_env: Callable[[], gym.Env], n_envs: int, reward: LearnedRe
                  seed: int, normalize_obs: bool = True, normalize_reward: bool = False,
                  gamma: float = 0.99, vec_env: str = "dummy", defer_reward: bool = False,
                  joint_speed_cost: float = 0.0, embed_ahead: bool = False, embed_worker: str = "thread",
-                 embed_threads: int = 1, embed_chunk: int = 1024) -> VecEnv:
+                 embed_threads: int = 1, embed_chunk: int = ROLLOUT_CHUNK) -> VecEnv:
     """The training stack (see :mod:`lfo.rl.wrappers` for why the monitor sits where it does).
 
     ``defer_reward``: the learned reward is computed per rollout by :class:`LearnedRewardRolloutBuffer`,
@@ -612,8 +612,8 @@ class _PPOTraining:
                                  joint_speed_cost=settings.joint_speed_cost, embed_ahead=settings.embed_ahead,
                                  embed_worker=settings.embed_worker,
                                  embed_threads=settings.reward_threads or settings.torch_threads,
-                                 # without embed_ahead the rollout's end embeds all in batches of 1 024
-                                 embed_chunk=settings.embed_chunk if settings.embed_ahead else 1024)
+                                 # embed_chunk is for embedding ahead; the rollout's end alone keeps its batches
+                                 embed_chunk=settings.embed_chunk if settings.embed_ahead else ROLLOUT_CHUNK)
         self.model = PPO(
             "MlpPolicy",
             self.venv,

@@ -127,6 +127,7 @@ class LearnedRewardWrapper(gym.Wrapper):
 
 
 EMBED_WORKERS = ("thread", "process")
+ROLLOUT_CHUNK = 1024  # frames per call of g on a rollout's frames at its end (and, by default, ahead)
 _PROCESS_REWARD: LearnedReward | None = None  # in an EmbeddingWorker's process: its copy of the reward
 
 
@@ -189,7 +190,7 @@ class RolloutFrames:
     recorded, while the rollout goes on: g then runs on a second CPU core beside the env and the
     policy, and only the last, partial chunk is left for the end."""
 
-    def __init__(self, first_frames: np.ndarray, reward: LearnedReward, chunk: int = 1024,
+    def __init__(self, first_frames: np.ndarray, reward: LearnedReward, chunk: int = ROLLOUT_CHUNK,
                  worker: EmbeddingWorker | None = None):
         n_envs = len(first_frames)
         self.reward, self.chunk, self.worker = reward, chunk, worker
@@ -260,7 +261,7 @@ class LearnedRewardVecEnv(VecEnvWrapper):
     process's count)."""
 
     def __init__(self, venv: VecEnv, reward: LearnedReward, defer: bool = False, joint_speed_cost: float = 0.0,
-                 embed_ahead: bool = False, embed_chunk: int = 1024, embed_worker: str = "thread",
+                 embed_ahead: bool = False, embed_chunk: int = ROLLOUT_CHUNK, embed_worker: str = "thread",
                  embed_threads: int = 1):
         super().__init__(venv)
         for render_mode in venv.get_attr("render_mode"):
