@@ -1,14 +1,16 @@
 """PPO env steps per second with the learned reward vs the ground-truth reward, in ONE run.
 
     .venv/bin/python bench/bench_ppo_reward.py [--steps 8192] [--n-envs 1 2] [--vec-env dummy|subproc]
-        [--batching rollout step] [--reward-threads 0 2] [--embed-ahead [thread] [process]] [--reward-ckpt R.ckpt]
+        [--batching rollout step] [--reward-threads 0 2] [--embed-ahead [thread] [process] [process_renders]]
+        [--reward-ckpt R.ckpt]
         [--json out.json]
 
 For each ``--n-envs`` value: the same PPO (REFERENCE §4 settings, ``n_steps`` 2048 per env) on
 subtask 0 of a two-target task, once with the env's reward and once per ``--batching`` mode of the
 learned reward (every step rendered; g on all envs' frames once per step, or on a whole rollout's
 frames at its end, on one thread or on each of ``--reward-threads``, or with ``--embed-ahead`` in a
-worker thread or process while the rollout runs), alternating, so all see the same machine load. The learned reward is the given reward checkpoint's subtask 0, or an untrained g
+worker thread or process while the rollout runs; ``process_renders``: that process renders the frames
+too, ``ppo.worker_renders``), alternating, so all see the same machine load. The learned reward is the given reward checkpoint's subtask 0, or an untrained g
 (the cost does not depend on the weights). Also times the parts of one step in isolation: env
 step, render, g on a batch of ``n_envs`` frames. Target: learned/ground-truth >= 0.6.
 """
@@ -38,8 +40,9 @@ def learned_reward(ckpt: str | None) -> LearnedReward:
     return RewardPairwiseModule.load_from_checkpoint(ckpt, map_location="cpu", weights_only=True).reward(0)
 
 
-def time_parts(reward: LearnedReward, n_envs: int, repeats: int = 300) -> dict[str, float]:
-    """Milliseconds per call of each part of a learned-reward step, measured alone."""
+def time_parts(reward: LearnedReward, n_envs: int, chunk: int, repeats: int = 300) -> dict[str, float]:
+    """Milliseconds per call of each part of a learned-reward step, measured alone, and of g per
+    frame on a chunk of ``chunk`` frames (what a rollout's reward costs per step, batched)."""
     env = subtask_env_factory(TASK, 0)()
     env.reset(seed=0)
     actions = np.random.default_rng(0).uniform(-1, 1, size=(repeats, 2)).astype(np.float32)
@@ -60,13 +63,25 @@ def time_parts(reward: LearnedReward, n_envs: int, repeats: int = 300) -> dict[s
     for _ in range(repeats):
         reward.step_rewards(anchors, anchors, reward.embed_frames(frames))
     g_ms = (time.perf_counter() - start) / repeats * 1e3
-    return {"env_step_ms": step_ms, "render_ms": render_ms, f"g_batch{n_envs}_ms": g_ms}
+    chunks = np.repeat(frame[None], chunk, axis=0)
+    reward.embed_frames(chunks)
+    start = time.perf_counter()
+    for _ in range(max(1, repeats // 100)):
+        reward.embed_frames(chunks)
+    g_chunk_ms = (time.perf_counter() - start) / max(1, repeats // 100) / chunk * 1e3
+    return {"env_step_ms": step_ms, "render_ms": render_ms, f"g_batch{n_envs}_ms": g_ms,
+            f"g_per_frame_in_chunks_of_{chunk}_ms": g_chunk_ms}
+
+
+WORKERS = {"thread": {"embed_worker": "thread"}, "process": {"embed_worker": "process"},
+           "process_renders": {"embed_worker": "process", "worker_renders": True}}  # --embed-ahead kinds
 
 
 def variant_name(batching: str, reward_threads: int, embed_worker: str | None) -> str:
-    """``embed_worker``: ppo.embed_worker with ppo.embed_ahead on, None for off."""
+    """``embed_worker``: a ``WORKERS`` kind with ppo.embed_ahead on, None for off."""
     name = batching + (f"_threads{reward_threads}" if reward_threads else "")
-    return name + {None: "", "thread": "_ahead", "process": "_ahead_process"}[embed_worker]
+    return name + {None: "", "thread": "_ahead", "process": "_ahead_process",
+                   "process_renders": "_ahead_process_renders"}[embed_worker]
 
 
 def main() -> None:
@@ -80,9 +95,10 @@ def main() -> None:
                         help="ppo.reward_batching modes of the learned reward to time")
     parser.add_argument("--reward-threads", type=int, nargs="+", default=[0],
                         help="ppo.reward_threads of the rollout-batched learned reward (0: one thread, as PPO)")
-    parser.add_argument("--embed-ahead", nargs="*", default=None, choices=["thread", "process"],
+    parser.add_argument("--embed-ahead", nargs="*", default=None, choices=list(WORKERS),
                         help="also time the rollout-batched reward with ppo.embed_ahead, g in a worker of each "
-                             "kind given (ppo.embed_worker; no kind: thread)")
+                             "kind given (ppo.embed_worker; process_renders: a process with ppo.worker_renders; "
+                             "no kind: thread)")
     parser.add_argument("--embed-chunk", type=int, default=PPOSettings.embed_chunk,
                         help="ppo.embed_chunk: frames per call of g when embedding ahead")
     parser.add_argument("--reward-ckpt", default=None)
@@ -103,7 +119,7 @@ def main() -> None:
             (f"learned_{variant_name(*variant)}", reward,
              PPOSettings(**{**vars(gt_settings), "vec_env": args.vec_env, "reward_batching": variant[0],
                             "reward_threads": variant[1], "embed_ahead": variant[2] is not None,
-                            "embed_worker": variant[2] or PPOSettings.embed_worker, "embed_chunk": args.embed_chunk}))
+                            **WORKERS.get(variant[2], {}), "embed_chunk": args.embed_chunk}))
             for variant in variants
         ]
         speeds = {name: [] for name, _, _ in conditions}
@@ -113,20 +129,21 @@ def main() -> None:
                 speeds[name].append(run.steps_per_s)
         row = {"n_envs": n_envs, "learned_vec_env": args.vec_env,
                **{f"{name}_steps_per_s": float(np.median(v)) for name, v in speeds.items()},
-               **time_parts(reward, n_envs)}
+               **time_parts(reward, n_envs, args.embed_chunk)}
         modes = [variant_name(*variant) for variant in variants]
         for mode in modes:
             row[f"ratio_{mode}"] = row[f"learned_{mode}_steps_per_s"] / row["ground_truth_steps_per_s"]
         results["rows"].append(row)
         print(json.dumps(row), flush=True)
     print("| n_envs | ground truth steps/s | " + " | ".join(f"learned ({m}) steps/s | ratio ({m})" for m in modes)
-          + " | env step ms | render ms | g ms (per step call) |")
-    print("|---|---|" + "---|---|" * len(modes) + "---|---|---|")
+          + f" | env step ms | render ms | g ms (per step call) | g ms per frame (chunks of {args.embed_chunk}) |")
+    print("|---|---|" + "---|---|" * len(modes) + "---|---|---|---|")
     for row in results["rows"]:
         g_key = next(k for k in row if k.startswith("g_batch"))
         cells = " | ".join(f"{row[f'learned_{m}_steps_per_s']:.0f} | {row[f'ratio_{m}']:.2f}" for m in modes)
         print(f"| {row['n_envs']} | {row['ground_truth_steps_per_s']:.0f} | {cells} | "
-              f"{row['env_step_ms']:.3f} | {row['render_ms']:.3f} | {row[g_key]:.3f} |")
+              f"{row['env_step_ms']:.3f} | {row['render_ms']:.3f} | {row[g_key]:.3f} | "
+              f"{row[f'g_per_frame_in_chunks_of_{args.embed_chunk}_ms']:.3f} |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

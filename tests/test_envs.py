@@ -237,3 +237,24 @@ def test_set_arm_pose_moves_the_fingertip_and_the_goal_distance(make_env):
     goal = env.get_state()[6 + 2 * env.current_target: 8 + 2 * env.current_target]
     assert env.goal_distance == pytest.approx(float(np.linalg.norm(env.fingertip - goal)), abs=1e-6)
     assert not np.array_equal(env.render(), before)
+
+
+@pytest.mark.parametrize("n_joints", [2, 3])
+def test_another_env_renders_a_scene_to_the_same_pixels(make_env, n_joints):
+    env = make_env(n_targets=3, n_joints=n_joints, goal_sequence=(0,))
+    renderer = make_env(**env.scene_renderer().keywords)  # a picklable partial: what a worker process gets
+    assert env.scene_renderer().func is MultiReacherEnv
+    rng = np.random.default_rng(0)
+    env.reset(seed=0)
+    differing = 0
+    for step in range(60):
+        if step == 30:  # another episode, other targets' colours: the renderer repaints them
+            env.reset(seed=1, options={"colors": [color_rgb(c) for c in (3, 4, 5)]})
+        frame = env.render()
+        np.testing.assert_array_equal(renderer.render_scene(env.scene()), frame)
+        env.step(rng.uniform(-1, 1, n_joints))
+        differing += not np.array_equal(env.render(), frame)
+    assert differing > 50  # the scenes moved
+    assert env.scene().nbytes < 200 < env.render().nbytes
+    with pytest.raises(ValueError, match=r"render_scene: expected a scene .* shape \(%d,\)" % (n_joints + 15)):
+        renderer.render_scene(env.scene()[:-1])

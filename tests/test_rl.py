@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import os
 import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import gymnasium as gym
 import lightning as L
 import numpy as np
 import pytest
@@ -27,7 +29,7 @@ from lfo.models.reward_module import RewardPairwiseModule
 from lfo.rl.chain import SubtaskPolicy, run_chained
 from lfo.rl.ppo import (PPORun, PPOSettings, load_policy, observations_from_states, read_curve, save_policy,
                         subtask_env_factory, subtask_target, train_ppo)
-from lfo.rl.wrappers import LearnedRewardVecEnv, LearnedRewardWrapper, RenderFrame
+from lfo.rl.wrappers import EmbeddingWorker, LearnedRewardVecEnv, LearnedRewardWrapper, RenderFrame
 
 COLORS = (10, 11)
 TASK = {"task_colors": list(COLORS), "subtask_colors": [11, 10], "n_joints": 2}
@@ -133,17 +135,21 @@ def _potential_reward() -> LearnedReward:
 
 @pytest.mark.parametrize("make_reward,speed_cost,embed_ahead",
                          [(_random_reward, 0.0, None), (_potential_reward, 0.0, None), (_random_reward, 0.01, None),
-                          (_random_reward, 0.0, "thread"), (_potential_reward, 0.01, "process")],
+                          (_random_reward, 0.0, "thread"), (_potential_reward, 0.01, "process"),
+                          (_random_reward, 0.0, "process_renders")],
                          ids=["progress", "potential", "progress-with-joint-speed-cost", "progress-embedded-ahead",
-                              "potential-embedded-ahead-in-a-process"])
+                              "potential-embedded-ahead-in-a-process", "progress-rendered-and-embedded-in-a-process"])
 def test_deferred_rollout_rewards_equal_the_per_step_ones(make_reward, speed_cost, embed_ahead):
     reward = make_reward()
     n_envs = 2
-    # embedded ahead: in a worker thread or process, chunks of 4 frames, while the steps go on
-    stacks = {defer: LearnedRewardVecEnv(DummyVecEnv([lambda: RenderFrame(_subtask_env(max_steps=7 + i))
+    # embedded ahead: in a worker thread or process, chunks of 4 frames, while the steps go on;
+    # process_renders: the process gets the steps' scenes and renders them itself
+    renders = embed_ahead == "process_renders"
+    stacks = {defer: LearnedRewardVecEnv(DummyVecEnv([lambda: RenderFrame(_subtask_env(max_steps=7 + i), scenes=renders and defer)
                                                       for i in range(n_envs)]), reward, defer=defer,
                                          joint_speed_cost=speed_cost, embed_ahead=bool(embed_ahead) and defer,
-                                         embed_chunk=4, embed_worker=embed_ahead or "thread")
+                                         embed_chunk=4, embed_worker="process" if renders else embed_ahead or "thread",
+                                         worker_renders=renders and defer)
               for defer in (False, True)}
     for venv in stacks.values():
         venv.seed(3)
@@ -197,20 +203,24 @@ def test_joint_speed_cost_charges_the_squared_joint_speeds_after_each_step():
 
 def test_rollout_batched_reward_trains_ppo_exactly_as_the_per_step_one(tmp_path):
     # same seed, same rewards (normalised), same truncation bootstraps: the same policy
+    # and so does the rollout's reward rendered and embedded in a worker process, chunks of 32
+    variants = {"step": {"reward_batching": "step"}, "rollout": {},
+                "rendered_in_a_process": {"embed_ahead": True, "embed_worker": "process", "worker_renders": True,
+                                          "embed_chunk": 32}}
     runs = {}
-    for batching in ("step", "rollout"):
+    for name, variant in variants.items():
         settings = PPOSettings(total_timesteps=192, n_steps=48, n_minibatches=4, n_epochs=2, n_envs=2,
                                eval_episodes=0, max_episode_steps=20, normalize_reward=True,
-                               reward_batching=batching, progress_bar=False)
-        runs[batching] = train_ppo(settings, subtask_env_factory(TASK, 0, 20), _random_reward(),
-                                   output_dir=tmp_path / batching)
-    for a, b in zip(runs["step"].model.policy.parameters(), runs["rollout"].model.policy.parameters()):
-        assert torch.allclose(a, b, atol=1e-4)
+                               progress_bar=False, **variant)
+        runs[name] = train_ppo(settings, subtask_env_factory(TASK, 0, 20), _random_reward(), output_dir=tmp_path / name)
     logs = {k: (tmp_path / k / "progress.csv").read_text().splitlines() for k in runs}
     column = logs["step"][0].split(",").index("rollout/ep_rew_mean")
     learned_returns = {k: [float(row.split(",")[column]) for row in rows[1:]] for k, rows in logs.items()}
-    assert np.allclose(learned_returns["step"], learned_returns["rollout"], atol=1e-4)
     assert any(abs(v) > 0 for v in learned_returns["rollout"])
+    for name in ("rollout", "rendered_in_a_process"):
+        for a, b in zip(runs["step"].model.policy.parameters(), runs[name].model.policy.parameters()):
+            assert torch.allclose(a, b, atol=1e-4)
+        assert np.allclose(learned_returns["step"], learned_returns[name], atol=1e-4)
 
 
 def test_reward_batching_setting_is_checked():
@@ -224,6 +234,32 @@ def test_reward_batching_setting_is_checked():
         PPOSettings(embed_ahead=True, embed_worker="fork")
     with pytest.raises(ValueError, match="ppo.embed_chunk"):
         PPOSettings(embed_ahead=True, embed_chunk=0)
+    with pytest.raises(ValueError, match="ppo.worker_renders .* embed_worker='thread'"):
+        PPOSettings(embed_ahead=True, worker_renders=True)
+
+
+def test_a_worker_that_renders_must_be_a_process_and_needs_scenes():
+    with pytest.raises(ValueError, match="must be a process"):
+        EmbeddingWorker(_random_reward(), "thread", make_renderer=_subtask_env)
+    with pytest.raises(ValueError, match="no scene"):
+        RenderFrame(TimeLimit(gym.make("CartPole-v1"), 10), scenes=True)
+    frames_only = LearnedRewardVecEnv(DummyVecEnv([lambda: RenderFrame(_subtask_env())]), _random_reward(), defer=True,
+                                      embed_ahead=True, embed_worker="process", worker_renders=True)
+    with pytest.raises(RuntimeError, match=r"RenderFrame\(scenes=True\)"):
+        frames_only.reset()
+    frames_only.close()
+
+
+def test_a_worker_process_that_fails_to_start_is_a_clear_error():
+    # the process builds its renderer at start-up: one of a 2-pixel image cannot be built there
+    worker = EmbeddingWorker(_random_reward(), "process", make_renderer=functools.partial(MultiReacherEnv, image_size=2))
+    scenes = np.zeros((4, 12))
+    try:
+        assert worker.submit(scenes).exception(timeout=120) is not None  # the pool broke
+        with pytest.raises(RuntimeError, match="embedding worker process did not start"):
+            worker.submit(scenes)
+    finally:
+        worker.close()
 
 
 def test_reward_threads_apply_to_g_on_the_rollout_only(tmp_path, monkeypatch):

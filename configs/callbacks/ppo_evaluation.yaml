@@ -65,6 +65,8 @@ ppo_evaluation:
     embed_worker: thread
     # frames per call of g when embedding ahead (the rollout's end waits for the last chunk)
     embed_chunk: 256
+    # with embed_worker=process: that process renders the frames too, from each step's scene
+    worker_renders: false
     # SB3's rich progress bar over the PPO steps
     progress_bar: true
     seed: ${seed}

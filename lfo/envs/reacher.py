@@ -37,12 +37,18 @@ the first goal; default 0 = the original start distribution) and ``start_near_ta
 index: the arm starts at rest with the fingertip at a uniform point within ``completion_radius``
 of that target, the elbow on a random side; how a later subtask starts when the previous one has
 just been completed).
+
+``scene()`` is what a frame shows (joint angles, targets' positions and colours) in a few hundred
+bytes; ``render_scene`` of another env (``scene_renderer()``) turns it into the same pixels, so
+frames can be rendered in another process (``ppo.worker_renders``).
 """
 
+import functools
 import math
 import os
 import tempfile
 from collections import deque
+from collections.abc import Callable
 
 import gymnasium as gym
 import numpy as np
@@ -406,9 +412,7 @@ class MultiReacherEnv(gym.Env):
         if unknown:
             raise ValueError(f"unknown reset options {sorted(unknown)} (expected some of {sorted(known)})")
         if "colors" in options:
-            self._colors = self._check_colors(options["colors"])
-            for body, rgb in zip(self._target_bodies, self._colors):
-                self._client.changeVisualShape(body, -1, rgbaColor=list(rgb) + [1.0])
+            self._paint_targets(self._check_colors(options["colors"]))
         if "goal_sequence" in options:
             self._goal_sequence = self._check_goal_sequence(options["goal_sequence"])
         min_start_distance = float(options.get("min_start_distance", 0.0))
@@ -430,14 +434,23 @@ class MultiReacherEnv(gym.Env):
             else:
                 raise RuntimeError(f"no start pose with the fingertip {min_start_distance} from the first goal")
         self.set_arm_pose(angles)
-        for body, (x, y) in zip(self._target_bodies, self._target_positions):
-            self._client.resetBasePositionAndOrientation(body, [x, y, ARM_HEIGHT], [0, 0, 0, 1])
+        self._place_targets(self._target_positions)
 
         self._subtask = 0
         self._inside_history.clear()
         self._done = False
         self._last_distance = self._distance()
         return self._observation(), self._info(subtask_completed=False)
+
+    def _paint_targets(self, colors: np.ndarray) -> None:
+        self._colors = colors
+        for body, rgb in zip(self._target_bodies, colors):
+            self._client.changeVisualShape(body, -1, rgbaColor=list(rgb) + [1.0])
+
+    def _place_targets(self, positions: np.ndarray) -> None:
+        self._target_positions = positions
+        for body, (x, y) in zip(self._target_bodies, positions):
+            self._client.resetBasePositionAndOrientation(body, [x, y, ARM_HEIGHT], [0, 0, 0, 1])
 
     def step(self, action):
         if self._done:
@@ -543,6 +556,34 @@ class MultiReacherEnv(gym.Env):
         frame = np.array(np.asarray(rgba, dtype=np.uint8).reshape(*shape, 4)[:, :, :3])
         frame[np.asarray(depth).reshape(shape) >= 1.0] = GROUND_RGB
         return frame
+
+    # ----------------------------------------------------------------- rendering elsewhere
+    def scene(self) -> np.ndarray:
+        """What :meth:`render` shows, as one float64 vector: joint angles (n_joints), target x, y
+        (2 · n_targets), target colours RGB (3 · n_targets). A few hundred bytes where a frame is
+        12 KB: another process can render it with :meth:`render_scene` of :meth:`scene_renderer`'s env."""
+        return np.concatenate([self._angles, self._target_positions.ravel(), self._colors.ravel()])
+
+    def scene_renderer(self) -> Callable[[], "MultiReacherEnv"]:
+        """A picklable constructor of an env that renders this env's :meth:`scene` s."""
+        return functools.partial(type(self), n_targets=self.n_targets, n_joints=self.n_joints,
+                                 image_size=self.image_size, render_mode="rgb_array")
+
+    def render_scene(self, scene) -> np.ndarray:
+        """The frame :meth:`render` gave when :meth:`scene` was ``scene`` (the same pixels). It
+        puts this env's arm and targets there: for an env that only renders, not for one in an episode."""
+        scene = np.asarray(scene, dtype=np.float64)
+        joints, targets = self.n_joints, self.n_targets
+        if scene.shape != (joints + 5 * targets,):
+            raise ValueError(f"render_scene: expected a scene of {joints} joint angles and {targets} targets' "
+                             f"x, y and RGB, shape ({joints + 5 * targets},), got shape {scene.shape}")
+        angles, positions, colors = np.split(scene, [joints, joints + 2 * targets])
+        colors = colors.reshape(targets, 3)
+        if not np.array_equal(colors, self._colors):
+            self._paint_targets(colors)
+        self.set_arm_pose(angles)
+        self._place_targets(positions.reshape(targets, 2))
+        return self.render()
 
     def close(self):
         if self._client is not None:

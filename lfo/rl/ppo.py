@@ -114,6 +114,9 @@ class PPOSettings:
     # frames per call of g when embedding ahead: the rollout's end waits for the last chunk, so
     # smaller chunks leave less of g unhidden (256 frames cost no more per frame than 1 024)
     embed_chunk: int = 256
+    # with embed_worker=process: the worker renders the frames too, from each step's scene (the arm's
+    # joint angles, the targets), so the main process neither renders nor sends images
+    worker_renders: bool = False
     # SB3's rich progress bar over the PPO steps
     progress_bar: bool = True
     seed: int = 0
@@ -149,6 +152,10 @@ class PPOSettings:
             raise ValueError(f"ppo.embed_chunk: expected >= 1 frames, got {self.embed_chunk}")
         if self.embed_ahead and self.reward_batching != "rollout":
             raise ValueError("ppo.embed_ahead embeds a rollout's frames while it runs: it needs ppo.reward_batching=rollout")
+        if self.worker_renders and not (self.embed_ahead and self.embed_worker == "process"):
+            raise ValueError("ppo.worker_renders renders in the embedding worker process: it needs ppo.embed_ahead=true "
+                             f"and ppo.embed_worker=process, got embed_ahead={self.embed_ahead}, "
+                             f"embed_worker={self.embed_worker!r}")
         if self.restarts < 1:
             raise ValueError(f"ppo.restarts: expected at least 1, got {self.restarts}")
         if not 0 <= self.restart_select_at <= self.total_timesteps:
@@ -248,19 +255,20 @@ def make_vec_env(make_env: Callable[[], gym.Env], n_envs: int, reward: LearnedRe
                  seed: int, normalize_obs: bool = True, normalize_reward: bool = False,
                  gamma: float = 0.99, vec_env: str = "dummy", defer_reward: bool = False,
                  joint_speed_cost: float = 0.0, embed_ahead: bool = False, embed_worker: str = "thread",
-                 embed_threads: int = 1, embed_chunk: int = ROLLOUT_CHUNK) -> VecEnv:
+                 embed_threads: int = 1, embed_chunk: int = ROLLOUT_CHUNK, worker_renders: bool = False) -> VecEnv:
     """The training stack (see :mod:`lfo.rl.wrappers` for why the monitor sits where it does).
 
     ``defer_reward``: the learned reward is computed per rollout by :class:`LearnedRewardRolloutBuffer`,
     which then also normalises it, so VecNormalize here normalises observations only; with
     ``embed_ahead`` its frames are embedded while the rollout runs, ``embed_chunk`` at a time, in a
-    worker thread or process (``embed_worker``) with ``embed_threads`` torch threads."""
+    worker thread or process (``embed_worker``) with ``embed_threads`` torch threads; with
+    ``worker_renders`` that process renders them too, and the sub-envs keep only their scenes."""
     vec_class = VEC_ENVS[vec_env]
     if reward is not None:
-        venv = vec_class([lambda: RenderFrame(make_env()) for _ in range(n_envs)])
+        venv = vec_class([lambda: RenderFrame(make_env(), scenes=worker_renders) for _ in range(n_envs)])
         venv = LearnedRewardVecEnv(venv, reward, defer=defer_reward, joint_speed_cost=joint_speed_cost,
                                    embed_ahead=embed_ahead, embed_chunk=embed_chunk, embed_worker=embed_worker,
-                                   embed_threads=embed_threads)
+                                   embed_threads=embed_threads, worker_renders=worker_renders)
     else:
         venv = vec_class([make_env for _ in range(n_envs)])
     venv.seed(seed)
@@ -565,24 +573,27 @@ def torch_threads(threads: int):
 def _best_of_restarts(settings, make_env, reward, output_dir, bc_pairs, evaluate) -> PPORun:
     select_at = settings.restart_select_at or settings.total_timesteps
     trainings = []
-    for i in range(settings.restarts):
-        restart = replace(settings, seed=settings.seed + i, restarts=1)
-        folder = Path(output_dir) / f"restart_{i}" if output_dir is not None else None
-        training = _PPOTraining(restart, make_env, reward, folder, bc_pairs)
-        training.learn_to(select_at)
-        trainings.append(training)
-    returns = [training.training_return for training in trainings]
-    kept = max(range(len(trainings)), key=lambda i: returns[i])
 
     def finish(training: _PPOTraining) -> PPORun:
         return _evaluate_and_save(training.finish(), training.settings, make_env, training.output_dir, evaluate=False)
 
-    # the others are saved and their envs closed before the kept one trains on
-    for i, training in enumerate(trainings):
-        if i != kept:
-            finish(training)
-    trainings[kept].learn_to(settings.total_timesteps)
-    best = finish(trainings[kept])
+    try:
+        for i in range(settings.restarts):
+            restart = replace(settings, seed=settings.seed + i, restarts=1)
+            folder = Path(output_dir) / f"restart_{i}" if output_dir is not None else None
+            trainings.append(_PPOTraining(restart, make_env, reward, folder, bc_pairs))
+            trainings[-1].learn_to(select_at)
+        returns = [training.training_return for training in trainings]
+        kept = max(range(len(trainings)), key=lambda i: returns[i])
+        # the others are saved and their envs closed before the kept one trains on
+        for i, training in enumerate(trainings):
+            if i != kept:
+                finish(training)
+        trainings[kept].learn_to(settings.total_timesteps)
+        best = finish(trainings[kept])
+    finally:  # on an error too: no env (or embedding worker) is left open
+        for training in trainings:
+            training.close()
     best.restarts = [{"seed": settings.seed + i, "training_return": returns[i],
                       "steps": int(training.model.num_timesteps), "kept": i == kept}
                      for i, training in enumerate(trainings)]
@@ -593,8 +604,12 @@ def _best_of_restarts(settings, make_env, reward, output_dir, bc_pairs, evaluate
 
 def _train_ppo(settings, make_env, reward, output_dir, bc_pairs, evaluate) -> PPORun:
     training = _PPOTraining(settings, make_env, reward, output_dir, bc_pairs)
-    training.learn_to(settings.total_timesteps)
-    return _evaluate_and_save(training.finish(), settings, make_env, output_dir, evaluate)
+    try:
+        training.learn_to(settings.total_timesteps)
+        run = training.finish()
+    finally:  # on an error too: no env (or embedding worker) is left open
+        training.close()
+    return _evaluate_and_save(run, settings, make_env, output_dir, evaluate)
 
 
 class _PPOTraining:
@@ -612,11 +627,24 @@ class _PPOTraining:
                                  joint_speed_cost=settings.joint_speed_cost, embed_ahead=settings.embed_ahead,
                                  embed_worker=settings.embed_worker,
                                  embed_threads=settings.reward_threads or settings.torch_threads,
-                                 # embed_chunk is for embedding ahead; the rollout's end alone keeps its batches
-                                 embed_chunk=settings.embed_chunk if settings.embed_ahead else ROLLOUT_CHUNK)
-        self.model = PPO(
+                                 embed_chunk=settings.embed_chunk, worker_renders=settings.worker_renders)
+        self._closed = False
+        try:
+            self.model = self._model(settings, self.venv, defer, output_dir, bc_pairs)
+        except BaseException:  # a failed start leaves no env (or embedding worker) open
+            self.close()
+            raise
+        self.progress = TrainingProgress(make_env, settings.curve_every, settings.curve_episodes, settings.seed)
+        self.callbacks = [self.progress] + ([EntropySchedule(settings)] if settings.ent_coef_final is not None else [])
+        self.wall_s = 0.0
+        self._random_state = None
+
+    @staticmethod
+    def _model(settings: PPOSettings, venv: VecEnv, defer: bool, output_dir, bc_pairs) -> PPO:
+        """SB3's PPO on ``venv``, its logger set and, with ``bc_pairs``, warm-started on them."""
+        model = PPO(
             "MlpPolicy",
-            self.venv,
+            venv,
             rollout_buffer_class=LearnedRewardRolloutBuffer if defer else None,
             n_steps=settings.n_steps,
             batch_size=settings.batch_size,
@@ -634,20 +662,17 @@ class _PPOTraining:
         )
         if defer:
             normalizer = ReturnNormalizer(settings.n_envs, settings.gamma) if settings.normalize_reward else None
-            self.model.rollout_buffer.attach(unwrap_vec_wrapper(self.venv, LearnedRewardVecEnv), normalizer,
-                                             settings.reward_threads)
-        self.model.set_logger(sb3_logger(output_dir))
+            model.rollout_buffer.attach(unwrap_vec_wrapper(venv, LearnedRewardVecEnv), normalizer,
+                                        settings.reward_threads)
+        model.set_logger(sb3_logger(output_dir))
         if bc_pairs is not None and settings.bc_epochs > 0:
             observations, actions = bc_pairs
-            if isinstance(self.venv, VecNormalize) and self.venv.norm_obs:
-                self.venv.obs_rms.update(observations)  # start the statistics from the demo
-                observations = normalize(observations, self.venv.obs_rms)
-            behavior_clone(self.model, observations, actions, settings.bc_epochs, settings.bc_lr,
+            if isinstance(venv, VecNormalize) and venv.norm_obs:
+                venv.obs_rms.update(observations)  # start the statistics from the demo
+                observations = normalize(observations, venv.obs_rms)
+            behavior_clone(model, observations, actions, settings.bc_epochs, settings.bc_lr,
                            settings.bc_batch_size, settings.seed)
-        self.progress = TrainingProgress(make_env, settings.curve_every, settings.curve_episodes, settings.seed)
-        self.callbacks = [self.progress] + ([EntropySchedule(settings)] if settings.ent_coef_final is not None else [])
-        self.wall_s = 0.0
-        self._random_state = None
+        return model
 
     def learn_to(self, steps: int) -> None:
         """Train on until ``steps`` env steps in all (whole rollouts: it may pass them by one)."""
@@ -675,8 +700,14 @@ class _PPOTraining:
     def finish(self) -> PPORun:
         run = PPORun(self.model, observation_normalizer(self.venv), self.progress.curve, self.wall_s,
                      self.model.num_timesteps / max(self.wall_s, 1e-9))
-        self.venv.close()
+        self.close()
         return run
+
+    def close(self) -> None:
+        """Closes the envs (and any embedding worker); again: nothing."""
+        if not self._closed:
+            self._closed = True
+            self.venv.close()
 
 
 def final_evaluation(policy, make_env: Callable[[], gym.Env], obs_rms: RunningMeanStd | None,

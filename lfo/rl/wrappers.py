@@ -8,7 +8,9 @@ Two wrappers share one bookkeeping class (:class:`ProgressTracker`):
   ONE batch per step, or (``defer=True``, what PPO uses) the frames of a whole rollout go through
   g in a few batches of 1 024 at its end (``embed_ahead``: in a worker thread or process as each
   chunk of ``embed_chunk`` frames fills, :class:`EmbeddingWorker`): on a CPU, g on one small frame
-  is mostly per-call overhead.
+  is mostly per-call overhead. With ``worker_renders`` the worker process renders the frames too,
+  from each step's scene (:meth:`lfo.envs.reacher.MultiReacherEnv.scene`), so the main process
+  neither renders nor sends images.
 
 Per step: R_t from the embeddings of o_0 (the episode's first frame), o_t and o_{t+1}
 (:meth:`LearnedReward.step_rewards`); o_t's is remembered from the previous step, so each step
@@ -33,6 +35,7 @@ from __future__ import annotations
 
 import copy
 import multiprocessing
+from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 
 import gymnasium as gym
@@ -76,7 +79,9 @@ class ProgressTracker:
 
 
 class RenderFrame(gym.Wrapper):
-    """Renders after every reset and step and keeps the images as ``reset_frame`` / ``step_frame``.
+    """Renders after every reset and step and keeps the images as ``reset_frame`` / ``step_frame``;
+    with ``scenes=True`` it keeps the env's ``scene()`` as ``reset_scene`` / ``step_scene`` instead,
+    for a worker to render (``LearnedRewardVecEnv(worker_renders=True)``).
 
     Inside a vector env, ``step_frame`` keeps the *terminal* frame of an episode, which the
     auto-reset would otherwise replace by the next episode's first frame (``reset_frame``) before
@@ -84,15 +89,29 @@ class RenderFrame(gym.Wrapper):
 
     reset_frame: np.ndarray | None = None
     step_frame: np.ndarray | None = None
+    reset_scene: np.ndarray | None = None
+    step_scene: np.ndarray | None = None
+
+    def __init__(self, env: gym.Env, scenes: bool = False):
+        super().__init__(env)
+        if scenes and not callable(getattr(env.unwrapped, "scene", None)):
+            raise ValueError(f"RenderFrame(scenes=True): {type(env.unwrapped).__name__} has no scene() to render from")
+        self.scenes = bool(scenes)
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
-        self.reset_frame = self.env.render()
+        if self.scenes:
+            self.reset_scene = self.env.unwrapped.scene()
+        else:
+            self.reset_frame = self.env.render()
         return obs, info
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        self.step_frame = self.env.render()
+        if self.scenes:
+            self.step_scene = self.env.unwrapped.scene()
+        else:
+            self.step_frame = self.env.render()
         return obs, reward, terminated, truncated, info
 
 
@@ -128,17 +147,23 @@ class LearnedRewardWrapper(gym.Wrapper):
 
 EMBED_WORKERS = ("thread", "process")
 ROLLOUT_CHUNK = 1024  # frames per call of g on a rollout's frames at its end (and, by default, ahead)
-_PROCESS_REWARD: LearnedReward | None = None  # in an EmbeddingWorker's process: its copy of the reward
+# in an EmbeddingWorker's process: its copy of the reward, and the env that renders scenes (or None)
+_PROCESS_REWARD: LearnedReward | None = None
+_PROCESS_RENDERER: gym.Env | None = None
 
 
-def _start_embedding_process(reward: LearnedReward, threads: int) -> None:
-    global _PROCESS_REWARD
+def _start_embedding_process(reward: LearnedReward, threads: int, make_renderer: Callable[[], gym.Env] | None) -> None:
+    global _PROCESS_REWARD, _PROCESS_RENDERER
     torch.set_num_threads(max(1, threads))
     _PROCESS_REWARD = reward
+    _PROCESS_RENDERER = make_renderer() if make_renderer is not None else None
 
 
-def _embed_in_process(frames: np.ndarray) -> np.ndarray:
-    return _PROCESS_REWARD.embed_frames(frames).numpy()
+def _embed_in_process(batch: np.ndarray) -> np.ndarray:
+    """Embeddings of a chunk of frames, or of scenes rendered here first."""
+    if _PROCESS_RENDERER is not None:
+        batch = np.stack([_PROCESS_RENDERER.render_scene(scene) for scene in batch])
+    return _PROCESS_REWARD.embed_frames(batch).numpy()
 
 
 class EmbeddingWorker:
@@ -149,20 +174,28 @@ class EmbeddingWorker:
     - ``process``: a spawned process with its own GIL and a CPU copy of the reward (made here, so
       a reward on a GPU works too; its embeddings are moved back to the reward's device). Each
       chunk's frames travel there pickled (12 MB per 1 024 frames of 64×64); its embeddings come back.
+      With ``make_renderer`` (a picklable constructor of an env with ``render_scene``, such as
+      :meth:`lfo.envs.reacher.MultiReacherEnv.scene_renderer`'s), chunks are scenes, which the
+      process renders before embedding: the render, too, leaves the main process.
 
     :meth:`submit` returns a future of the chunk's embeddings (a tensor or an array)."""
 
-    def __init__(self, reward: LearnedReward, kind: str = "thread", threads: int = 1):
+    def __init__(self, reward: LearnedReward, kind: str = "thread", threads: int = 1,
+                 make_renderer: Callable[[], gym.Env] | None = None):
         if kind not in EMBED_WORKERS:
             raise ValueError(f"embedding worker: expected one of {EMBED_WORKERS}, got {kind!r}")
+        if make_renderer is not None and kind != "process":
+            # a pybullet render holds the GIL: in a thread it would not run beside the env
+            raise ValueError(f"a worker that renders (ppo.worker_renders) must be a process, got {kind!r}")
         self.reward, self.kind = reward, kind
+        self.renders = make_renderer is not None
         if kind == "thread":
             self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lfo-reward")
             return
         # spawn, not fork: a forked child of a process with torch's threads (or CUDA) can deadlock
         self.executor = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
                                             initializer=_start_embedding_process,
-                                            initargs=(copy.deepcopy(reward).cpu(), threads))
+                                            initargs=(copy.deepcopy(reward).cpu(), threads, make_renderer))
         # start it now (seconds: it imports torch), while PPO is set up, not at the first chunk
         self._started: Future | None = self.executor.submit(int)
 
@@ -188,7 +221,8 @@ class RolloutFrames:
 
     With a ``worker`` (:class:`EmbeddingWorker`), each full chunk is embedded there as soon as it is
     recorded, while the rollout goes on: g then runs on a second CPU core beside the env and the
-    policy, and only the last, partial chunk is left for the end."""
+    policy, and only the last, partial chunk is left for the end. A worker that renders gets
+    scenes, not frames (what ``frames`` then holds), and the last chunk too."""
 
     def __init__(self, first_frames: np.ndarray, reward: LearnedReward, chunk: int = ROLLOUT_CHUNK,
                  worker: EmbeddingWorker | None = None):
@@ -230,9 +264,12 @@ class RolloutFrames:
             n_envs = len(self.anchor)
             return np.zeros((0, n_envs), np.float32), np.zeros((0, n_envs), bool)
         done = len(self.embedded) * self.chunk
-        # the frames not sent ahead first, so they overlap the worker's last chunk
-        rest = [self.reward.embed_frames(np.stack(self.frames[i : i + self.chunk]))
-                for i in range(done, len(self.frames), self.chunk)]
+        rest = [np.stack(self.frames[i : i + self.chunk]) for i in range(done, len(self.frames), self.chunk)]
+        if self.worker is not None and self.worker.renders:  # scenes: only the worker can render them
+            self.embedded += [self.worker.submit(scenes) for scenes in rest]
+            rest = []
+        # the frames not sent ahead are embedded here first, so they overlap the worker's last chunk
+        rest = [self.reward.embed_frames(frames) for frames in rest]
         device = self.reward.device
         embeddings = torch.cat([torch.as_tensor(future.result(), device=device) for future in self.embedded] + rest)
         anchor, before, after = (torch.as_tensor(np.stack(column), device=embeddings.device) for column in zip(*self.steps))
@@ -248,6 +285,14 @@ class RolloutFrames:
         return rewards, dones
 
 
+def _scene_renderer(venv: VecEnv) -> Callable[[], gym.Env]:
+    try:
+        return venv.env_method("scene_renderer", indices=[0])[0]
+    except AttributeError as error:
+        raise ValueError("worker_renders: the sub-envs need scene_renderer() and scene(), as "
+                         f"lfo.envs.reacher.MultiReacherEnv has ({error})") from error
+
+
 class LearnedRewardVecEnv(VecEnvWrapper):
     """Vector env: the learned reward of all sub-envs computed in one batch per step, or, with
     ``defer=True``, for a whole rollout at once.
@@ -256,13 +301,15 @@ class LearnedRewardVecEnv(VecEnvWrapper):
     rewards (PPO, before its advantages: :class:`lfo.rl.ppo.LearnedRewardRolloutBuffer`) calls
     :meth:`rollout_rewards`. The sub-envs must be wrapped in :class:`RenderFrame` (so each step's
     frame, the terminal one included, is at hand after the step). With ``embed_ahead`` (deferred
-    only) the frames are embedded during the rollout by an :class:`EmbeddingWorker` of kind
+    only) the frames are embedded during the rollout, ``embed_chunk`` at a time (without it: the
+    rollout's end alone, :data:`ROLLOUT_CHUNK` at a time), by an :class:`EmbeddingWorker` of kind
     ``embed_worker`` with ``embed_threads`` torch threads (a process's own; a thread shares this
-    process's count)."""
+    process's count). With ``worker_renders`` (a worker process only) that process renders them too,
+    from the sub-envs' scenes: wrap them in ``RenderFrame(scenes=True)``."""
 
     def __init__(self, venv: VecEnv, reward: LearnedReward, defer: bool = False, joint_speed_cost: float = 0.0,
                  embed_ahead: bool = False, embed_chunk: int = ROLLOUT_CHUNK, embed_worker: str = "thread",
-                 embed_threads: int = 1):
+                 embed_threads: int = 1, worker_renders: bool = False):
         super().__init__(venv)
         for render_mode in venv.get_attr("render_mode"):
             _check_renders(render_mode)
@@ -270,24 +317,30 @@ class LearnedRewardVecEnv(VecEnvWrapper):
             raise ValueError(f"joint_speed_cost: expected >= 0, got {joint_speed_cost}")
         if embed_ahead and not defer:
             raise ValueError("embed_ahead embeds a rollout's frames while it runs: it needs defer=True")
+        if worker_renders and not embed_ahead:
+            raise ValueError("worker_renders renders in the embedding worker: it needs embed_ahead=True")
         self.reward = reward
         self.defer = bool(defer)
-        self.worker = EmbeddingWorker(reward, embed_worker, embed_threads) if embed_ahead else None
-        self.embed_chunk = int(embed_chunk)
+        self.view = "scene" if worker_renders else "frame"  # what the sub-envs' RenderFrame keeps
+        make_renderer = _scene_renderer(venv) if worker_renders else None
+        self.worker = EmbeddingWorker(reward, embed_worker, embed_threads, make_renderer) if embed_ahead else None
+        self.embed_chunk = int(embed_chunk) if embed_ahead else ROLLOUT_CHUNK
         self.joint_speed_cost = float(joint_speed_cost)
         self.tracker = None if self.defer else ProgressTracker(reward, venv.num_envs)
         self.recorded: RolloutFrames | None = None
         self.true_returns = np.zeros(venv.num_envs)
 
-    def _frames(self, name: str, indices: np.ndarray | None = None) -> np.ndarray:
-        frames = self.venv.get_attr(name, indices=indices)
+    def _frames(self, moment: str, indices: np.ndarray | None = None) -> np.ndarray:
+        """The sub-envs' frames (or scenes) after the last ``moment``: "reset" or "step"."""
+        frames = self.venv.get_attr(f"{moment}_{self.view}", indices=indices)
         if any(f is None for f in frames):
-            raise RuntimeError("LearnedRewardVecEnv: wrap each sub-env in lfo.rl.wrappers.RenderFrame")
+            wrapper = "RenderFrame(scenes=True)" if self.view == "scene" else "RenderFrame"
+            raise RuntimeError(f"LearnedRewardVecEnv: wrap each sub-env in lfo.rl.wrappers.{wrapper}")
         return np.stack(frames)
 
     def reset(self):
         obs = self.venv.reset()
-        frames = self._frames("reset_frame")
+        frames = self._frames("reset")
         if self.defer:
             self.recorded = RolloutFrames(frames, self.reward, self.embed_chunk, self.worker)
         else:
@@ -297,10 +350,10 @@ class LearnedRewardVecEnv(VecEnvWrapper):
 
     def step_wait(self):
         obs, true_rewards, dones, infos = self.venv.step_wait()
-        step_frames = self._frames("step_frame")
+        step_frames = self._frames("step")
         finished = np.flatnonzero(dones)
         # the sub-envs already auto-reset: their reset_frame is the new episode's first frame
-        reset_frames = self._frames("reset_frame", finished) if finished.size else None
+        reset_frames = self._frames("reset", finished) if finished.size else None
         costs = self._speed_costs(obs, dones, infos) if self.joint_speed_cost else None
         if self.defer:
             if self.recorded is None:
