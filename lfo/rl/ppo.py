@@ -108,14 +108,15 @@ class PPOSettings:
     # use a second CPU core beside the env and the policy (off: all at the rollout's end)
     embed_ahead: bool = False
     # embed_ahead's worker: thread (shares this process's GIL; no reliable gain on the 2-core CPU) |
-    # process (CPU only: a spawned process with its own GIL; 1.20x on one long run, 0.98x on the
-    # next), docs/benchmarks.md
+    # process (CPU only: a spawned process with its own GIL; alone, no reliable gain either: the
+    # frames' pickling), docs/benchmarks.md
     embed_worker: str = "thread"
     # frames per call of g when embedding ahead: the rollout's end waits for the last chunk, so
     # smaller chunks leave less of g unhidden (256 frames cost no more per frame than 1 024)
     embed_chunk: int = 256
     # with embed_worker=process: the worker renders the frames too, from each step's scene (the arm's
-    # joint angles, the targets), so the main process neither renders nor sends images
+    # joint angles, the targets), so the main process neither renders nor sends images: 1.17-1.28x
+    # the learned-reward PPO without a worker, given a free second core (docs/benchmarks.md)
     worker_renders: bool = False
     # SB3's rich progress bar over the PPO steps
     progress_bar: bool = True
