@@ -19,6 +19,7 @@ test-slow: setup
 bench: setup
 	$(PY) bench/bench_generation.py
 	$(PY) bench/bench_meta.py
+	OMP_NUM_THREADS=1 $(PY) bench/bench_ppo_reward.py --steps 36864 --n-envs 1 --repeats 1 --batching rollout --embed-ahead process_renders
 
 clean:
 	rm -rf logs outputs .pytest_cache

@@ -80,8 +80,9 @@ WORKERS = {"thread": {"embed_worker": "thread"}, "process": {"embed_worker": "pr
 def variant_name(batching: str, reward_threads: int, embed_worker: str | None) -> str:
     """``embed_worker``: a ``WORKERS`` kind with ppo.embed_ahead on, None for off."""
     name = batching + (f"_threads{reward_threads}" if reward_threads else "")
-    return name + {None: "", "thread": "_ahead", "process": "_ahead_process",
-                   "process_renders": "_ahead_process_renders"}[embed_worker]
+    if embed_worker is None:
+        return name
+    return name + "_ahead" + ("" if embed_worker == "thread" else f"_{embed_worker}")
 
 
 def main() -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import functools
 import json
+import multiprocessing
 import os
 import tempfile
 from dataclasses import dataclass, replace
@@ -243,11 +244,18 @@ def test_a_worker_that_renders_must_be_a_process_and_needs_scenes():
         EmbeddingWorker(_random_reward(), "thread", make_renderer=_subtask_env)
     with pytest.raises(ValueError, match="no scene"):
         RenderFrame(TimeLimit(gym.make("CartPole-v1"), 10), scenes=True)
-    frames_only = LearnedRewardVecEnv(DummyVecEnv([lambda: RenderFrame(_subtask_env())]), _random_reward(), defer=True,
-                                      embed_ahead=True, embed_worker="process", worker_renders=True)
-    with pytest.raises(RuntimeError, match=r"RenderFrame\(scenes=True\)"):
-        frames_only.reset()
-    frames_only.close()
+    # refused before any worker process is started
+    children = set(multiprocessing.active_children())
+    for scenes, renders in ((False, True), (True, False)):
+        with pytest.raises(ValueError, match=rf"worker_renders={renders}\) needs .* RenderFrame\(scenes={renders}\)"):
+            LearnedRewardVecEnv(DummyVecEnv([lambda: RenderFrame(_subtask_env(), scenes=scenes)]), _random_reward(),
+                                defer=True, embed_ahead=True, embed_worker="process", worker_renders=renders)
+    with pytest.raises(ValueError, match="wrap each sub-env in lfo.rl.wrappers.RenderFrame"):
+        LearnedRewardVecEnv(DummyVecEnv([_subtask_env]), _random_reward())
+    with pytest.raises(ValueError, match="embed_chunk: expected >= 1"):
+        LearnedRewardVecEnv(DummyVecEnv([lambda: RenderFrame(_subtask_env())]), _random_reward(), defer=True,
+                            embed_ahead=True, embed_chunk=0)
+    assert set(multiprocessing.active_children()) == children
 
 
 def test_a_worker_process_that_fails_to_start_is_a_clear_error():
@@ -255,9 +263,9 @@ def test_a_worker_process_that_fails_to_start_is_a_clear_error():
     worker = EmbeddingWorker(_random_reward(), "process", make_renderer=functools.partial(MultiReacherEnv, image_size=2))
     scenes = np.zeros((4, 12))
     try:
-        assert worker.submit(scenes).exception(timeout=120) is not None  # the pool broke
         with pytest.raises(RuntimeError, match="embedding worker process did not start"):
-            worker.submit(scenes)
+            for _ in range(2):  # a submit before the start-up failed gets a future that fails with the pool
+                assert worker.submit(scenes).exception(timeout=120) is not None
     finally:
         worker.close()
 

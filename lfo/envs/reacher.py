@@ -564,6 +564,10 @@ class MultiReacherEnv(gym.Env):
         12 KB: another process can render it with :meth:`render_scene` of :meth:`scene_renderer`'s env."""
         return np.concatenate([self._angles, self._target_positions.ravel(), self._colors.ravel()])
 
+    @property
+    def scene_size(self) -> int:
+        return self.n_joints + 5 * self.n_targets
+
     def scene_renderer(self) -> Callable[[], "MultiReacherEnv"]:
         """A picklable constructor of an env that renders this env's :meth:`scene` s."""
         return functools.partial(type(self), n_targets=self.n_targets, n_joints=self.n_joints,
@@ -572,11 +576,11 @@ class MultiReacherEnv(gym.Env):
     def render_scene(self, scene) -> np.ndarray:
         """The frame :meth:`render` gave when :meth:`scene` was ``scene`` (the same pixels). It
         puts this env's arm and targets there: for an env that only renders, not for one in an episode."""
-        scene = np.asarray(scene, dtype=np.float64)
+        scene = np.array(scene, dtype=np.float64)  # a copy: this env keeps parts of it
         joints, targets = self.n_joints, self.n_targets
-        if scene.shape != (joints + 5 * targets,):
+        if scene.shape != (self.scene_size,):
             raise ValueError(f"render_scene: expected a scene of {joints} joint angles and {targets} targets' "
-                             f"x, y and RGB, shape ({joints + 5 * targets},), got shape {scene.shape}")
+                             f"x, y and RGB, shape ({self.scene_size},), got shape {scene.shape}")
         angles, positions, colors = np.split(scene, [joints, joints + 2 * targets])
         colors = colors.reshape(targets, 3)
         if not np.array_equal(colors, self._colors):

@@ -108,8 +108,8 @@ class PPOSettings:
     # use a second CPU core beside the env and the policy (off: all at the rollout's end)
     embed_ahead: bool = False
     # embed_ahead's worker: thread (shares this process's GIL; no reliable gain on the 2-core CPU) |
-    # process (CPU only: a spawned process with its own GIL; alone, no reliable gain either: the
-    # frames' pickling), docs/benchmarks.md
+    # process (CPU only: a spawned process with its own GIL; alone, no reliable gain either, the
+    # frames' pickling being the likely cost, not timed), docs/benchmarks.md
     embed_worker: str = "thread"
     # frames per call of g when embedding ahead: the rollout's end waits for the last chunk, so
     # smaller chunks leave less of g unhidden (256 frames cost no more per frame than 1 024)
@@ -266,10 +266,14 @@ def make_vec_env(make_env: Callable[[], gym.Env], n_envs: int, reward: LearnedRe
     ``worker_renders`` that process renders them too, and the sub-envs keep only their scenes."""
     vec_class = VEC_ENVS[vec_env]
     if reward is not None:
-        venv = vec_class([lambda: RenderFrame(make_env(), scenes=worker_renders) for _ in range(n_envs)])
-        venv = LearnedRewardVecEnv(venv, reward, defer=defer_reward, joint_speed_cost=joint_speed_cost,
-                                   embed_ahead=embed_ahead, embed_chunk=embed_chunk, embed_worker=embed_worker,
-                                   embed_threads=embed_threads, worker_renders=worker_renders)
+        rendering = vec_class([lambda: RenderFrame(make_env(), scenes=worker_renders) for _ in range(n_envs)])
+        try:
+            venv = LearnedRewardVecEnv(rendering, reward, defer=defer_reward, joint_speed_cost=joint_speed_cost,
+                                       embed_ahead=embed_ahead, embed_chunk=embed_chunk, embed_worker=embed_worker,
+                                       embed_threads=embed_threads, worker_renders=worker_renders)
+        except BaseException:  # a refused setting leaves no env open
+            rendering.close()
+            raise
     else:
         venv = vec_class([make_env for _ in range(n_envs)])
     venv.seed(seed)

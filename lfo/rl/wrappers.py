@@ -285,6 +285,17 @@ class RolloutFrames:
         return rewards, dones
 
 
+def _check_render_frames(venv: VecEnv, worker_renders: bool) -> None:
+    """Every sub-env in a RenderFrame that keeps scenes exactly when the worker renders them."""
+    try:
+        scenes = venv.get_attr("scenes")
+    except AttributeError as error:
+        raise ValueError("LearnedRewardVecEnv: wrap each sub-env in lfo.rl.wrappers.RenderFrame") from error
+    if any(bool(kept) != worker_renders for kept in scenes):
+        raise ValueError(f"LearnedRewardVecEnv(worker_renders={worker_renders}) needs its sub-envs in "
+                         f"RenderFrame(scenes={worker_renders}), got scenes={list(scenes)}")
+
+
 def _scene_renderer(venv: VecEnv) -> Callable[[], gym.Env]:
     try:
         return venv.env_method("scene_renderer", indices=[0])[0]
@@ -319,23 +330,26 @@ class LearnedRewardVecEnv(VecEnvWrapper):
             raise ValueError("embed_ahead embeds a rollout's frames while it runs: it needs defer=True")
         if worker_renders and not embed_ahead:
             raise ValueError("worker_renders renders in the embedding worker: it needs embed_ahead=True")
+        if int(embed_chunk) < 1:
+            raise ValueError(f"embed_chunk: expected >= 1 frames, got {embed_chunk}")
+        _check_render_frames(venv, worker_renders)
         self.reward = reward
         self.defer = bool(defer)
         self.view = "scene" if worker_renders else "frame"  # what the sub-envs' RenderFrame keeps
-        make_renderer = _scene_renderer(venv) if worker_renders else None
-        self.worker = EmbeddingWorker(reward, embed_worker, embed_threads, make_renderer) if embed_ahead else None
         self.embed_chunk = int(embed_chunk) if embed_ahead else ROLLOUT_CHUNK
         self.joint_speed_cost = float(joint_speed_cost)
         self.tracker = None if self.defer else ProgressTracker(reward, venv.num_envs)
         self.recorded: RolloutFrames | None = None
         self.true_returns = np.zeros(venv.num_envs)
+        # last: after every check, so a refused setting leaves no process behind
+        make_renderer = _scene_renderer(venv) if worker_renders else None
+        self.worker = EmbeddingWorker(reward, embed_worker, embed_threads, make_renderer) if embed_ahead else None
 
     def _frames(self, moment: str, indices: np.ndarray | None = None) -> np.ndarray:
         """The sub-envs' frames (or scenes) after the last ``moment``: "reset" or "step"."""
         frames = self.venv.get_attr(f"{moment}_{self.view}", indices=indices)
         if any(f is None for f in frames):
-            wrapper = "RenderFrame(scenes=True)" if self.view == "scene" else "RenderFrame"
-            raise RuntimeError(f"LearnedRewardVecEnv: wrap each sub-env in lfo.rl.wrappers.{wrapper}")
+            raise RuntimeError(f"LearnedRewardVecEnv: a sub-env has no {moment}_{self.view} yet: reset() the vector env first")
         return np.stack(frames)
 
     def reset(self):
