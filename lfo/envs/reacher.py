@@ -582,11 +582,13 @@ class MultiReacherEnv(gym.Env):
             raise ValueError(f"render_scene: expected a scene of {joints} joint angles and {targets} targets' "
                              f"x, y and RGB, shape ({self.scene_size},), got shape {scene.shape}")
         angles, positions, colors = np.split(scene, [joints, joints + 2 * targets])
-        colors = colors.reshape(targets, 3)
+        colors, positions = colors.reshape(targets, 3), positions.reshape(targets, 2)
+        # the targets change once an episode: move or repaint them only then
         if not np.array_equal(colors, self._colors):
             self._paint_targets(colors)
+        if not np.array_equal(positions, self._target_positions):
+            self._place_targets(positions)
         self.set_arm_pose(angles)
-        self._place_targets(positions.reshape(targets, 2))
         return self.render()
 
     def close(self):

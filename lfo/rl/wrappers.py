@@ -264,12 +264,12 @@ class RolloutFrames:
             n_envs = len(self.anchor)
             return np.zeros((0, n_envs), np.float32), np.zeros((0, n_envs), bool)
         done = len(self.embedded) * self.chunk
-        rest = [np.stack(self.frames[i : i + self.chunk]) for i in range(done, len(self.frames), self.chunk)]
+        unsent = [np.stack(self.frames[i : i + self.chunk]) for i in range(done, len(self.frames), self.chunk)]
+        rest = []
         if self.worker is not None and self.worker.renders:  # scenes: only the worker can render them
-            self.embedded += [self.worker.submit(scenes) for scenes in rest]
-            rest = []
-        # the frames not sent ahead are embedded here first, so they overlap the worker's last chunk
-        rest = [self.reward.embed_frames(frames) for frames in rest]
+            self.embedded += [self.worker.submit(scenes) for scenes in unsent]
+        else:  # embedded here first, so they overlap the worker's last chunk
+            rest = [self.reward.embed_frames(frames) for frames in unsent]
         device = self.reward.device
         embeddings = torch.cat([torch.as_tensor(future.result(), device=device) for future in self.embedded] + rest)
         anchor, before, after = (torch.as_tensor(np.stack(column), device=embeddings.device) for column in zip(*self.steps))
