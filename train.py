@@ -9,12 +9,15 @@ import hydra
 from omegaconf import DictConfig
 
 from lfo.errors import LfoInputError
-from lfo.suites import run_suite
-from lfo.training import train
 
 
 @hydra.main(version_base="1.3", config_path="configs", config_name="train")
 def main(cfg: DictConfig) -> float | None:
+    # imported here, not above: a spawned process (an embedding worker) re-imports this module, and
+    # would load Lightning for nothing
+    from lfo.suites import run_suite
+    from lfo.training import train
+
     try:
         if cfg.get("suite"):
             # an experiment of several runs (the paper's tables, the demo): see lfo/suites.py

@@ -7,6 +7,8 @@ import functools
 import json
 import multiprocessing
 import os
+import subprocess
+import sys
 import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -18,8 +20,9 @@ import pytest
 import torch
 from gymnasium.wrappers import TimeLimit
 from stable_baselines3.common.env_checker import check_env
-from stable_baselines3.common.vec_env import DummyVecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
+from cli import ROOT
 from lfo.callbacks.ppo_evaluation import PPOEvaluation
 from lfo.data.reward_datamodule import RewardClipDataModule
 from lfo.envs.colors import color_rgb
@@ -252,10 +255,19 @@ def test_a_worker_that_renders_must_be_a_process_and_needs_scenes():
                                 defer=True, embed_ahead=True, embed_worker="process", worker_renders=renders)
     with pytest.raises(ValueError, match="wrap each sub-env in lfo.rl.wrappers.RenderFrame"):
         LearnedRewardVecEnv(DummyVecEnv([_subtask_env]), _random_reward())
+    # in a sub-process too, where asking a sub-env for an attribute it lacks would end that process
+    venv = SubprocVecEnv([subtask_env_factory(TASK, 0, 20)])
+    try:
+        with pytest.raises(ValueError, match="wrap each sub-env in lfo.rl.wrappers.RenderFrame"):
+            LearnedRewardVecEnv(venv, _random_reward())
+        assert venv.get_attr("render_mode") == ["rgb_array"]  # the sub-process is still there
+    finally:
+        venv.close()
     with pytest.raises(ValueError, match="embed_chunk: expected >= 1"):
         LearnedRewardVecEnv(DummyVecEnv([lambda: RenderFrame(_subtask_env())]), _random_reward(), defer=True,
                             embed_ahead=True, embed_chunk=0)
-    assert set(multiprocessing.active_children()) == children
+    # no new process (an earlier test's worker may end meanwhile: it is closed without waiting)
+    assert set(multiprocessing.active_children()) <= children
 
 
 def test_a_worker_process_that_fails_to_start_is_a_clear_error():
@@ -268,6 +280,29 @@ def test_a_worker_process_that_fails_to_start_is_a_clear_error():
                 assert worker.submit(scenes).exception(timeout=120) is not None
     finally:
         worker.close()
+
+
+HEAVY_PACKAGES = {"stable_baselines3", "lightning", "gymnasium", "pybullet"}
+LOADED_HEAVY = f"sorted({{m.split('.')[0] for m in __import__('sys').modules}} & {HEAVY_PACKAGES})"
+
+
+def test_a_worker_process_loads_neither_sb3_nor_lightning():
+    # a spawned process imports the module of each function it runs: its start-up stays short only
+    # while lfo.rl.embedding_process stays light (eval is a builtin: asking costs no import)
+    reward = _random_reward()
+    worker = EmbeddingWorker(reward, "process")
+    try:
+        assert worker.executor.submit(eval, LOADED_HEAVY).result(timeout=120) == []
+        frames = np.zeros((2, 64, 64, 3), np.uint8)
+        np.testing.assert_allclose(worker.submit(frames).result(timeout=120), reward.embed_frames(frames).numpy(), atol=1e-6)
+    finally:
+        worker.close()
+
+
+def test_train_py_loads_lightning_only_when_it_runs():
+    # a spawned process also re-imports the run's main module, train.py
+    script = f"import sys; sys.path.insert(0, {str(ROOT)!r}); import train, lfo.rl; print({LOADED_HEAVY})"
+    assert subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout.strip() == "[]"
 
 
 def test_reward_threads_apply_to_g_on_the_rollout_only(tmp_path, monkeypatch):

@@ -45,6 +45,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 from lfo.envs.reacher import observation_joint_velocities
 from lfo.models.components.reward_net import LearnedReward
+from lfo.rl import embedding_process
 
 
 class ProgressTracker:
@@ -94,9 +95,15 @@ class RenderFrame(gym.Wrapper):
 
     def __init__(self, env: gym.Env, scenes: bool = False):
         super().__init__(env)
-        if scenes and not callable(getattr(env.unwrapped, "scene", None)):
-            raise ValueError(f"RenderFrame(scenes=True): {type(env.unwrapped).__name__} has no scene() to render from")
+        missing = [name for name in ("scene", "scene_renderer") if not callable(getattr(env.unwrapped, name, None))]
+        if scenes and missing:
+            raise ValueError(f"RenderFrame(scenes=True): {type(env.unwrapped).__name__} has no {' or '.join(missing)}() "
+                             "(a worker renders its scenes: lfo.envs.reacher.MultiReacherEnv has both)")
         self.scenes = bool(scenes)
+
+    def scene_renderer(self) -> Callable[[], gym.Env]:
+        """The env's picklable constructor of a renderer of its scenes (``scenes=True`` only)."""
+        return self.env.unwrapped.scene_renderer()
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
@@ -147,23 +154,6 @@ class LearnedRewardWrapper(gym.Wrapper):
 
 EMBED_WORKERS = ("thread", "process")
 ROLLOUT_CHUNK = 1024  # frames per call of g on a rollout's frames at its end (and, by default, ahead)
-# in an EmbeddingWorker's process: its copy of the reward, and the env that renders scenes (or None)
-_PROCESS_REWARD: LearnedReward | None = None
-_PROCESS_RENDERER: gym.Env | None = None
-
-
-def _start_embedding_process(reward: LearnedReward, threads: int, make_renderer: Callable[[], gym.Env] | None) -> None:
-    global _PROCESS_REWARD, _PROCESS_RENDERER
-    torch.set_num_threads(max(1, threads))
-    _PROCESS_REWARD = reward
-    _PROCESS_RENDERER = make_renderer() if make_renderer is not None else None
-
-
-def _embed_in_process(batch: np.ndarray) -> np.ndarray:
-    """Embeddings of a chunk of frames, or of scenes rendered here first."""
-    if _PROCESS_RENDERER is not None:
-        batch = np.stack([_PROCESS_RENDERER.render_scene(scene) for scene in batch])
-    return _PROCESS_REWARD.embed_frames(batch).numpy()
 
 
 class EmbeddingWorker:
@@ -176,7 +166,8 @@ class EmbeddingWorker:
       chunk's frames travel there pickled (12 MB per 1 024 frames of 64×64); its embeddings come back.
       With ``make_renderer`` (a picklable constructor of an env with ``render_scene``, such as
       :meth:`lfo.envs.reacher.MultiReacherEnv.scene_renderer`'s), chunks are scenes, which the
-      process renders before embedding: the render, too, leaves the main process.
+      process renders before embedding: the render, too, leaves the main process. What runs there
+      is :mod:`lfo.rl.embedding_process`.
 
     :meth:`submit` returns a future of the chunk's embeddings (a tensor or an array)."""
 
@@ -194,7 +185,7 @@ class EmbeddingWorker:
             return
         # spawn, not fork: a forked child of a process with torch's threads (or CUDA) can deadlock
         self.executor = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-                                            initializer=_start_embedding_process,
+                                            initializer=embedding_process.start,
                                             initargs=(copy.deepcopy(reward).cpu(), threads, make_renderer))
         # start it now (seconds: it imports torch), while PPO is set up, not at the first chunk
         self._started: Future | None = self.executor.submit(int)
@@ -207,7 +198,7 @@ class EmbeddingWorker:
             if error is not None:
                 raise RuntimeError("the embedding worker process did not start (ppo.embed_worker=process); "
                                    "its own error is above, on its stderr") from error
-        return self.executor.submit(_embed_in_process, frames)
+        return self.executor.submit(embedding_process.embed, frames)
 
     def close(self) -> None:
         # a process takes seconds to tear torch down: let it, without holding up the caller
@@ -286,22 +277,16 @@ class RolloutFrames:
 
 
 def _check_render_frames(venv: VecEnv, worker_renders: bool) -> None:
-    """Every sub-env in a RenderFrame that keeps scenes exactly when the worker renders them."""
-    try:
-        scenes = venv.get_attr("scenes")
-    except AttributeError as error:
-        raise ValueError("LearnedRewardVecEnv: wrap each sub-env in lfo.rl.wrappers.RenderFrame") from error
+    """Every sub-env in a RenderFrame that keeps scenes exactly when the worker renders them.
+
+    Asked with ``env_is_wrapped`` first: in a ``SubprocVecEnv`` an attribute a sub-env lacks would end
+    its process, not raise here."""
+    if not all(venv.env_is_wrapped(RenderFrame)):
+        raise ValueError("LearnedRewardVecEnv: wrap each sub-env in lfo.rl.wrappers.RenderFrame")
+    scenes = venv.get_attr("scenes")
     if any(bool(kept) != worker_renders for kept in scenes):
         raise ValueError(f"LearnedRewardVecEnv(worker_renders={worker_renders}) needs its sub-envs in "
                          f"RenderFrame(scenes={worker_renders}), got scenes={list(scenes)}")
-
-
-def _scene_renderer(venv: VecEnv) -> Callable[[], gym.Env]:
-    try:
-        return venv.env_method("scene_renderer", indices=[0])[0]
-    except AttributeError as error:
-        raise ValueError("worker_renders: the sub-envs need scene_renderer() and scene(), as "
-                         f"lfo.envs.reacher.MultiReacherEnv has ({error})") from error
 
 
 class LearnedRewardVecEnv(VecEnvWrapper):
@@ -341,8 +326,9 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         self.tracker = None if self.defer else ProgressTracker(reward, venv.num_envs)
         self.recorded: RolloutFrames | None = None
         self.true_returns = np.zeros(venv.num_envs)
-        # last: after every check, so a refused setting leaves no process behind
-        make_renderer = _scene_renderer(venv) if worker_renders else None
+        # last: after every check, so a refused setting leaves no process behind (RenderFrame(scenes=True)
+        # checked that its env has a scene_renderer)
+        make_renderer = venv.env_method("scene_renderer", indices=[0])[0] if worker_renders else None
         self.worker = EmbeddingWorker(reward, embed_worker, embed_threads, make_renderer) if embed_ahead else None
 
     def _frames(self, moment: str, indices: np.ndarray | None = None) -> np.ndarray:
