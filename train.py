@@ -13,8 +13,6 @@ from lfo.errors import LfoInputError
 
 @hydra.main(version_base="1.3", config_path="configs", config_name="train")
 def main(cfg: DictConfig) -> float | None:
-    # imported here, not above: a spawned process (an embedding worker) re-imports this module, and
-    # would load Lightning for nothing
     from lfo.suites import run_suite
     from lfo.training import train
 
@@ -31,4 +29,8 @@ def main(cfg: DictConfig) -> float | None:
 
 
 if __name__ == "__main__":
+    # imported here and in main(), not above: a spawned process (an embedding worker) re-imports this
+    # module as __mp_main__, and would load Lightning for nothing. Before main(): Lightning sets up its
+    # loggers on import, and after Hydra's set-up it would print each line twice
+    import lfo.suites  # noqa: F401
     main()

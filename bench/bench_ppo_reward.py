@@ -26,7 +26,6 @@ import numpy as np
 import torch
 
 from lfo.models.components.reward_net import LearnedReward, TimeOrderNet
-from lfo.rl.ppo import PPOSettings, subtask_env_factory, train_ppo
 
 TASK = {"task_colors": [0, 1], "subtask_colors": [0, 1], "n_joints": 2}
 
@@ -43,6 +42,8 @@ def learned_reward(ckpt: str | None) -> LearnedReward:
 def time_parts(reward: LearnedReward, n_envs: int, chunk: int, repeats: int = 300) -> dict[str, float]:
     """Milliseconds per call of each part of a learned-reward step, measured alone, and of g per
     frame on a chunk of ``chunk`` frames (what a rollout's reward costs per step, batched)."""
+    from lfo.rl.ppo import subtask_env_factory
+
     env = subtask_env_factory(TASK, 0)()
     env.reset(seed=0)
     actions = np.random.default_rng(0).uniform(-1, 1, size=(repeats, 2)).astype(np.float32)
@@ -86,6 +87,9 @@ def variant_name(batching: str, reward_threads: int, embed_worker: str | None) -
 
 
 def main() -> None:
+    # here, not at the top: a worker process re-imports this module, and should not load SB3 and pybullet
+    from lfo.rl.ppo import PPOSettings, subtask_env_factory, train_ppo
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=8192, help="PPO env steps per measurement")
     parser.add_argument("--n-envs", type=int, nargs="+", default=[1, 2])

@@ -32,14 +32,18 @@ def main() -> None:
     from lfo.rl.wrappers import EmbeddingWorker
 
     reward = LearnedReward(TimeOrderNet())
-    make_renderer = MultiReacherEnv(render_mode="rgb_array").scene_renderer() if args.renders else None
+    make_renderer = None
+    if args.renders:
+        env = MultiReacherEnv(render_mode="rgb_array")
+        make_renderer = env.scene_renderer()
+        env.close()
     seconds = []
     for _ in range(args.repeats):
         start = time.perf_counter()
         worker = EmbeddingWorker(reward, kind="process", make_renderer=make_renderer)
-        worker.executor.submit(int).result()  # after the initializer: the process is ready
+        worker._started.result()  # the no-op it submits at construction: done after the initializer
         seconds.append(time.perf_counter() - start)
-        worker.close()
+        worker.executor.shutdown(wait=True)  # the next one must not overlap this one's teardown
         print(f"worker process ready after {seconds[-1]:.2f} s", flush=True)
     result = {"renders": args.renders, "seconds": seconds, "median_s": sorted(seconds)[len(seconds) // 2]}
     print(json.dumps(result))

@@ -121,6 +121,8 @@ def test_finetune_loads_weights_only_without_the_head(resumed_runs):
     )
     tuned = _load(tmp / "finetuned/checkpoints/last.ckpt")
     log = proc.stdout + proc.stderr
+    # Lightning's lines once each: train.py imports it before Hydra sets up logging
+    assert log.count("GPU available") == 1, log[-3000:]
     assert "missing (left fresh): ['head.bias', 'head.weight']" in log
     assert "unexpected (ignored): none" in log
     backbone = [k for k in tuned["state_dict"] if ".backbone." in k or k.startswith("net.backbone.")]

@@ -299,10 +299,12 @@ def test_a_worker_process_loads_neither_sb3_nor_lightning():
         worker.close()
 
 
-def test_train_py_loads_lightning_only_when_it_runs():
+def test_importing_train_py_and_lfo_rl_loads_neither_sb3_nor_lightning():
     # a spawned process also re-imports the run's main module, train.py
     script = f"import sys; sys.path.insert(0, {str(ROOT)!r}); import train, lfo.rl; print({LOADED_HEAVY})"
-    assert subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout.strip() == "[]"
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.strip() == "[]"
 
 
 def test_reward_threads_apply_to_g_on_the_rollout_only(tmp_path, monkeypatch):

@@ -13,6 +13,13 @@ does, for :mod:`lfo.rl.embedding_process`) loads neither stable-baselines3 nor p
 """
 
 import importlib
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # for type checkers and editors; at run time the names load in __getattr__
+    from lfo.rl.chain import SubtaskPolicy, run_chained
+    from lfo.rl.ppo import PPORun, PPOSettings, evaluate_success, subtask_env_factory, train_ppo
+    from lfo.rl.rollouts import Rollout, record_chained, record_episodes, write_rollouts
+    from lfo.rl.wrappers import LearnedRewardVecEnv, LearnedRewardWrapper, RenderFrame
 
 _EXPORTS = {
     "LearnedRewardVecEnv": "lfo.rl.wrappers", "LearnedRewardWrapper": "lfo.rl.wrappers", "RenderFrame": "lfo.rl.wrappers",
@@ -28,7 +35,9 @@ __all__ = sorted(_EXPORTS)
 def __getattr__(name: str):
     if name not in _EXPORTS:
         raise AttributeError(f"module 'lfo.rl' has no attribute {name!r}")
-    return getattr(importlib.import_module(_EXPORTS[name]), name)
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value  # the next look-up is a plain attribute
+    return value
 
 
 def __dir__() -> list[str]:

@@ -95,15 +95,12 @@ class RenderFrame(gym.Wrapper):
 
     def __init__(self, env: gym.Env, scenes: bool = False):
         super().__init__(env)
-        missing = [name for name in ("scene", "scene_renderer") if not callable(getattr(env.unwrapped, name, None))]
-        if scenes and missing:
-            raise ValueError(f"RenderFrame(scenes=True): {type(env.unwrapped).__name__} has no {' or '.join(missing)}() "
-                             "(a worker renders its scenes: lfo.envs.reacher.MultiReacherEnv has both)")
+        if scenes:  # checked here: in a SubprocVecEnv, asking a sub-env for what it lacks ends its process
+            missing = [f"{name}()" for name in ("scene", "scene_renderer") if not callable(getattr(env.unwrapped, name, None))]
+            if missing:
+                raise ValueError(f"RenderFrame(scenes=True): {type(env.unwrapped).__name__} has no {' or '.join(missing)} "
+                                 "(a worker renders its scenes: lfo.envs.reacher.MultiReacherEnv has both)")
         self.scenes = bool(scenes)
-
-    def scene_renderer(self) -> Callable[[], gym.Env]:
-        """The env's picklable constructor of a renderer of its scenes (``scenes=True`` only)."""
-        return self.env.unwrapped.scene_renderer()
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
