@@ -115,8 +115,9 @@ class PPOSettings:
     # smaller chunks leave less of g unhidden (256 frames cost no more per frame than 1 024)
     embed_chunk: int = 256
     # with embed_worker=process: the worker renders the frames too, from each step's scene (the arm's
-    # joint angles, the targets), so the main process neither renders nor sends images: 1.17-1.28x
-    # the learned-reward PPO without a worker, given a free second core (docs/benchmarks.md)
+    # joint angles, the targets), so the main process neither renders nor sends images: 1.17-1.66x
+    # the learned-reward PPO without a worker on long runs, given a free second core; no reliable gain
+    # beside other jobs (docs/benchmarks.md)
     worker_renders: bool = False
     # SB3's rich progress bar over the PPO steps
     progress_bar: bool = True
