@@ -48,6 +48,12 @@ channel_permute: false
 # value but green's .67; mixing shows the features colours off that plane. Small s (0.2) keeps
 # the classifier's colour labels apart; at 0.5 yellow can come near the unseen 80° (docs/results.md)
 color_mix: 0.0
+# meta-training only (beyond the paper): this fraction of the episodes (0: none) has each target
+# colour repainted with a hue of its own, demo and target alike, and both videos rendered again
+# from their stored states. Hues lie 20° or more apart and more than 10° from every colour of the
+# test splits and of unseen_val_colors, so those stay unseen. Unlike the transforms above, it shows
+# training pairs of close hues (lfo/data/target_recoloring.py)
+recolor_targets: 0.0
 # "none of the above" test set (last test set, none_of_the_above): each held-out demo paired with a
 # video of another task that reaches one colour the demo shows but never reaches (its distractor);
 # those target snippets are labelled -1. null: on for preset b only. At most this many pairs per

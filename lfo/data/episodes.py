@@ -12,7 +12,8 @@ class of local label ``k``); a global label outside the task becomes ``-1`` ("no
 Randomness: training episode ``i`` is drawn from ``np.random.default_rng((seed, 0, i))`` and
 evaluation repeat ``r`` from ``(seed, 1, r)``; classifier snippets come in epoch ``e``'s order
 from ``(seed, 4, e)`` (:class:`ShuffledEpochSampler`), and stream position ``i`` is augmented
-from ``(seed, 5, i)``. Nothing depends on process state, so results are identical with any
+from ``(seed, 5, i)``; a training episode's target colours (``recolor``) come from ``(seed, 6, i)``.
+Nothing depends on process state, so results are identical with any
 number of DataLoader workers (nothing to reseed per worker), across runs and across a resume.
 """
 
@@ -21,7 +22,7 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass
-from typing import Iterator, Mapping, Protocol, Sequence
+from typing import Callable, Iterator, Mapping, Protocol, Sequence
 
 import numpy as np
 import torch
@@ -33,6 +34,7 @@ NONE_LABEL = -1
 _TRAIN_STREAM, _EVAL_STREAM = 0, 1
 # 2 and 3 are taken by the reacher DataModule's held-out split and none-of-the-above episodes
 _SHUFFLE_STREAM, _AUGMENT_STREAM = 4, 5
+_RECOLOR_STREAM = 6
 
 
 # ----------------------------------------------------------------------------------------------
@@ -261,6 +263,7 @@ class EpisodeDataset(Dataset):
         hue_shift: bool = False,
         channel_permute: bool = False,
         color_mix: float = 0.0,
+        recolor: Callable[[np.random.Generator, list, list[int]], list] | None = None,
     ):
         if episodes_per_epoch < 1:
             raise ValueError(f"episodes_per_epoch must be >= 1, got {episodes_per_epoch}")
@@ -283,6 +286,9 @@ class EpisodeDataset(Dataset):
         # RGB image sequences only: one random_color_mixing matrix per episode (0: none), demo and
         # target alike
         self.color_mix = float(color_mix)
+        # stored RGB videos only: (rng, [demo, target], their indices) -> the two videos to use,
+        # e.g. lfo.data.target_recoloring.TargetRecoloring; its draws come from a stream of their own
+        self.recolor = recolor
 
     def __len__(self) -> int:
         return self.episodes_per_epoch
@@ -292,7 +298,11 @@ class EpisodeDataset(Dataset):
         task = self.tasks[rng.integers(len(self.tasks))]
         demo, target = rng.choice(self.videos_of_task[task], size=2, replace=False)
         class_order = rng.permutation(np.asarray(self.task_classes[task]))
-        episode = make_episode(self.sequences[demo], self.sequences[target], class_order.tolist(), 0, demo, target)
+        demo_video, target_video = self.sequences[demo], self.sequences[target]
+        if self.recolor is not None:
+            recolor_rng = np.random.default_rng((self.seed, _RECOLOR_STREAM, int(index)))
+            demo_video, target_video = self.recolor(recolor_rng, [demo_video, target_video], [int(demo), int(target)])
+        episode = make_episode(demo_video, target_video, class_order.tolist(), 0, demo, target)
         if self.augment:
             for side in ("support_x", "query_x"):
                 episode[side] = dihedral(episode[side], int(rng.integers(N_SYMMETRIES)))

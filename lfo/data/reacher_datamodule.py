@@ -70,6 +70,7 @@ from lfo.data.episodes import (
     evaluation_pairs,
     sample_pairs,
 )
+from lfo.data.target_recoloring import TargetRecoloring, VideoScene
 
 log = logging.getLogger(__name__)
 
@@ -199,6 +200,7 @@ class ReacherDataModule(L.LightningDataModule):
         hue_augment: bool = False,
         channel_permute: bool = False,
         color_mix: float = 0.0,
+        recolor_targets: float = 0.0,
         none_test: bool | None = None,
         none_max_pairs_per_task: int = 25,
         unseen_val_colors: Sequence[int] | None = None,
@@ -225,6 +227,7 @@ class ReacherDataModule(L.LightningDataModule):
         self.heldout_videos: list[SnippetVideo] = []
         self.val_videos: list[SnippetVideo] = []
         self._shown_colors: dict[str, list[tuple[int, ...]]] = {}  # per split, per video
+        self._scenes: dict[int, VideoScene] = {}  # id(video) -> its scene, for recolor_targets
         # a None default switches the none_of_the_above test set on for preset B (its distractor)
         self.none_test = bool(none_test) if none_test is not None else str(preset).upper() == "B"
         # known from the config alone: the module may ask before setup
@@ -268,6 +271,14 @@ class ReacherDataModule(L.LightningDataModule):
                              f"{hp.train_sampling!r}")
         if not isinstance(hp.color_mix, (int, float)) or isinstance(hp.color_mix, bool) or not 0.0 <= hp.color_mix < 1.0:
             raise ValueError(f"data.color_mix: expected a number in [0, 1) (0: off), got {hp.color_mix!r}")
+        if (not isinstance(hp.recolor_targets, (int, float)) or isinstance(hp.recolor_targets, bool)
+                or not 0.0 <= hp.recolor_targets <= 1.0):
+            raise ValueError(f"data.recolor_targets: expected the fraction of episodes recoloured, a number in [0, 1] "
+                             f"(0: off), got {hp.recolor_targets!r}")
+        if hp.recolor_targets > 0 and hp.train_sampling != "episodes":
+            raise ValueError("data.recolor_targets: repaints the targets of whole episodes, which keeps the demo's step "
+                             "labels but not a classifier's colour labels; it needs data.train_sampling=episodes, got "
+                             f"{hp.train_sampling!r}")
         if not 0.0 <= hp.heldout_fraction < 1.0:
             raise ValueError(f"data.heldout_fraction: expected a number in [0, 1), got {hp.heldout_fraction!r}")
 
@@ -385,6 +396,9 @@ class ReacherDataModule(L.LightningDataModule):
                     )
                 videos.append(seq)
                 shown.append(tuple(int(c) for c in video.colors))
+                if hp.recolor_targets > 0 and name == TRAIN_SPLIT:
+                    n_joints = reacher_videos.resolve_config(self.preset_cfg)["n_joints"]
+                    self._scenes[id(seq)] = VideoScene.from_states(video.states, video.colors, n_joints)
             self._videos[name] = videos
             self._shown_colors[name] = shown
             self._tasks[name] = {int(t): tuple(sorted(c)) for t, c in store.tasks(split).items()}
@@ -516,9 +530,27 @@ class ReacherDataModule(L.LightningDataModule):
         dataset = EpisodeDataset(
             self.train_videos, hp.episodes_per_epoch, hp.seed, self.train_task_classes, augment=hp.augment,
             hue_shift=hp.hue_augment, channel_permute=hp.channel_permute, color_mix=hp.color_mix,
+            recolor=self.target_recoloring(),
         )
         sampler = EpochSampler(len(dataset), start=self._episodes_done_this_epoch())
         return self._loader(dataset, batch_size=hp.meta_batch_size, sampler=sampler, collate_fn=partial(collate_episodes, as_float=False))
+
+    def target_recoloring(self) -> TargetRecoloring | None:
+        """``recolor_targets``' recolouring of the training episodes (None when off): no hue within
+        10° of a colour of the test splits or of ``unseen_val_colors`` is drawn."""
+        hp = self.hparams
+        if hp.recolor_targets <= 0:
+            return None
+        config = reacher_videos.resolve_config(self.preset_cfg)
+        held_out = list(config["unseen_colors"]) + list(config.get("extra_test_colors") or []) + list(
+            hp.unseen_val_colors or [])
+        recoloring = TargetRecoloring(
+            [self._scenes[id(v)] for v in self.train_videos], held_out, hp.recolor_targets,
+            {"n_targets": config["n_shown"], "n_joints": config["n_joints"], "image_size": config["image_size"]},
+        )
+        log.info("data.recolor_targets=%g: %.0f%% of the hue circle may be drawn (held-out colours %s)",
+                 hp.recolor_targets, 100 * recoloring.allowed_fraction, sorted(set(held_out)))
+        return recoloring
 
     def _episodes_done_this_epoch(self) -> int:
         """Episodes the run already consumed in its current epoch, over all processes: non-zero only

@@ -1,0 +1,176 @@
+"""Target recolouring (beyond the paper): meta-training episodes whose targets wear new colours.
+
+Panel A trains on four colours, at hues 40°, 60°, 200° and 240°: red is always 1 - blue, and its one
+close pair (40° / 60°) differs in green alone. Its unseen tasks between two greens (80°, 100°,
+140°: red or blue at a middle value, green at 1) stay at chance. A transform of the whole frame
+(hue rotation, channel order, colour mixing) moves every target together and keeps the four
+colours' relations, so training never shows such a pair (docs/results.md, Table I panel A,
+thirteenth session). Here each target colour of an episode gets a hue of its own, drawn at
+random, and both videos are rendered again from their stored states.
+
+- No hue within ``margin`` degrees (10°, half the palette's step) of a held-out colour is drawn:
+  the colours of the test splits and of ``data.unseen_val_colors``. Those splits still show
+  colours that training never showed.
+- The drawn hues lie at least ``min_separation`` degrees (20°, the palette's step) apart, so that
+  no two targets look alike.
+- Each colour keeps its saturation and value; only the hue changes.
+- The same new colours serve both videos of the episode (demo and target), so that the demo's
+  steps still name the target's.
+
+``render_scene`` gives the pixels ``render`` gave (tested). The stored angles are float32, which
+moves a pixel now and then.
+"""
+
+from __future__ import annotations
+
+import colorsys
+from dataclasses import dataclass, replace
+from typing import Any, Sequence
+
+import numpy as np
+
+from lfo.data.episodes import SnippetVideo
+from lfo.envs.colors import color_rgb
+
+# tries of a draw of well-separated hues before giving up (the constructor checks that one can exist)
+_MAX_DRAWS = 1000
+
+
+@dataclass(frozen=True)
+class VideoScene:
+    """What is needed to render one stored video again: the arm's joint angles at each frame, the
+    targets' positions (fixed during a video) and their colour ids."""
+
+    angles: np.ndarray  # (T, n_joints)
+    target_positions: np.ndarray  # (n_targets, 2)
+    color_ids: tuple[int, ...]  # (n_targets,)
+
+    @classmethod
+    def from_states(cls, states: np.ndarray, color_ids: Sequence[int], n_joints: int) -> "VideoScene":
+        """From a stored video's ``states`` (``MultiReacherEnv.get_state`` at each frame: angles,
+        velocities, fingertip x, y, then each target's x, y) and its targets' colour ids."""
+        states = np.asarray(states)
+        n_targets = len(color_ids)
+        expected = 2 * n_joints + 2 + 2 * n_targets
+        if states.ndim != 2 or states.shape[1] != expected:
+            raise ValueError(f"video states: expected (T, {expected}) for {n_joints} joints and {n_targets} targets, "
+                             f"got {states.shape}")
+        positions = states[0, 2 * n_joints + 2:].reshape(n_targets, 2)
+        return cls(states[:, :n_joints].astype(np.float64), positions.astype(np.float64),
+                   tuple(int(c) for c in color_ids))
+
+
+def _hue_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Circular distance between hues in degrees."""
+    d = np.abs(np.asarray(a, dtype=float) - np.asarray(b, dtype=float)) % 360.0
+    return np.minimum(d, 360.0 - d)
+
+
+def color_hue(color_id: int) -> float:
+    """A palette colour's hue in degrees."""
+    return 360.0 * colorsys.rgb_to_hsv(*color_rgb(color_id))[0]
+
+
+class TargetRecoloring:
+    """Draws new target colours for an episode and renders its videos with them.
+
+    Args:
+        scenes: one :class:`VideoScene` per sequence of the episode dataset, in its order.
+        held_out_color_ids: colours of the test and validation splits; no hue within ``margin`` of
+            theirs is drawn.
+        probability: the fraction of episodes recoloured (the others keep the stored frames).
+        env_kwargs: ``MultiReacherEnv`` arguments of the stored videos (``n_targets``, ``n_joints``,
+            ``image_size``); the renderer is made on first use, in the process that uses it.
+    """
+
+    def __init__(self, scenes: Sequence[VideoScene], held_out_color_ids: Sequence[int], probability: float,
+                 env_kwargs: dict[str, Any], margin: float = 10.0, min_separation: float = 20.0):
+        if not 0.0 < probability <= 1.0:
+            raise ValueError(f"target recolouring: expected a probability in (0, 1], got {probability!r}")
+        self.scenes = list(scenes)
+        self.held_out_hues = np.array(sorted({color_hue(c) for c in held_out_color_ids}), dtype=float)
+        self.probability = float(probability)
+        self.env_kwargs = dict(env_kwargs)
+        self.margin, self.min_separation = float(margin), float(min_separation)
+        self.allowed_hues = self._allowed_grid()
+        self._env = None
+        # an episode shows at most twice one video's colours: fail now if such a draw is (nearly) impossible
+        most_colors = 2 * max((len(set(s.color_ids)) for s in self.scenes), default=0)
+        try:
+            self.draw_hues(np.random.default_rng(0), most_colors)
+        except RuntimeError:
+            raise ValueError(
+                f"target recolouring: {most_colors} hues {self.min_separation:g}° apart are (nearly) never drawn away "
+                f"from the held-out hues {self.held_out_hues.round(0).tolist()} (margin {self.margin:g}°)") from None
+
+    def _allowed_grid(self) -> np.ndarray:
+        """Hues at 0.1° steps farther than ``margin`` from every held-out hue."""
+        grid = np.round(np.arange(3600) * 0.1, 1)
+        if len(self.held_out_hues) == 0:
+            return grid
+        nearest = _hue_distance(grid[:, None], self.held_out_hues[None, :]).min(axis=1)
+        return grid[nearest > self.margin + 1e-6]
+
+    @property
+    def allowed_fraction(self) -> float:
+        return len(self.allowed_hues) / 3600.0
+
+    def draw_hues(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` allowed hues (degrees, on a 0.1° grid), each pair at least ``min_separation`` apart:
+        one at a time among the allowed hues still far enough from those drawn, again from the start
+        when none is left."""
+        for _ in range(_MAX_DRAWS):
+            hues, candidates = [], self.allowed_hues
+            while len(hues) < n and len(candidates):
+                hue = float(rng.choice(candidates))
+                hues.append(hue)
+                candidates = candidates[_hue_distance(candidates, hue) >= self.min_separation]
+            if len(hues) == n:
+                return np.array(hues)
+        raise RuntimeError(f"target recolouring: no {n} hues {self.min_separation:g}° apart in {_MAX_DRAWS} draws")
+
+    def new_colors(self, rng: np.random.Generator, color_ids: Sequence[int]) -> dict[int, tuple[float, float, float]]:
+        """A new RGB colour for each distinct colour id: a drawn hue at the colour's own saturation
+        and value."""
+        ids = sorted(set(int(c) for c in color_ids))
+        hues = self.draw_hues(rng, len(ids))
+        colors = {}
+        for color_id, hue in zip(ids, hues):
+            _, saturation, value = colorsys.rgb_to_hsv(*color_rgb(color_id))
+            colors[color_id] = colorsys.hsv_to_rgb(hue / 360.0, saturation, value)
+        return colors
+
+    def render(self, scene: VideoScene, colors: dict[int, tuple[float, float, float]]) -> np.ndarray:
+        """The video of ``scene`` with its targets in ``colors`` (colour id -> RGB), (T, H, W, 3) uint8."""
+        if self._env is None:
+            from lfo.envs.reacher import MultiReacherEnv
+
+            self._env = MultiReacherEnv(**self.env_kwargs, render_mode="rgb_array")
+            self._env.reset(seed=0)
+        rgb = np.array([colors[c] for c in scene.color_ids], dtype=np.float64).ravel()
+        fixed = np.concatenate([scene.target_positions.ravel(), rgb])
+        return np.stack([self._env.render_scene(np.concatenate([angles, fixed])) for angles in scene.angles])
+
+    def __call__(self, rng: np.random.Generator, videos: Sequence[SnippetVideo],
+                 indices: Sequence[int]) -> list[SnippetVideo]:
+        """The episode's ``videos`` (the dataset's sequences at ``indices``), recoloured together
+        with probability ``probability``; otherwise as they are."""
+        if rng.random() >= self.probability:
+            return list(videos)
+        for video, index in zip(videos, indices):
+            if not isinstance(video, SnippetVideo) or len(video.frames) != len(self.scenes[index].angles):
+                raise ValueError(f"target recolouring: sequence {index} is not the stored video its scene was read from")
+        ids = [c for index in indices for c in self.scenes[index].color_ids]
+        colors = self.new_colors(rng, ids)
+        return [replace(video, frames=self.render(self.scenes[index], colors)) for video, index in zip(videos, indices)]
+
+    def __getstate__(self) -> dict:
+        # DataLoader workers make their own renderer (a pybullet client does not pickle)
+        state = dict(self.__dict__)
+        state["_env"] = None
+        return state
+
+    def close(self) -> None:
+        if self._env is not None:
+            self._env.close()
+            self._env = None

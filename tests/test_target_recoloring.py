@@ -1,0 +1,108 @@
+"""Target recolouring of meta-training episodes (data.recolor_targets) on a tiny generated preset A:
+real pybullet videos, rendered again from their stored states."""
+
+import colorsys
+
+import numpy as np
+import pytest
+import torch
+
+from lfo.data.reacher_datamodule import ReacherDataModule
+from lfo.data.target_recoloring import TargetRecoloring, VideoScene, color_hue
+from lfo.envs.colors import color_rgb
+from lfo.envs.reacher import GROUND_RGB
+from test_reacher_datamodule import data_dir, tiny  # noqa: F401  (its tiny dataset and fixture)
+
+HELD_OUT = [4, 5, 6, 7, 8, 9, 10, 11]  # preset A's unseen colours and the validation set's
+
+
+def _hue_gap(a, b):
+    d = abs(a - b) % 360.0
+    return min(d, 360.0 - d)
+
+
+def _target_hues(frames: np.ndarray) -> list[float]:
+    """The hues of a frame stack's lit, saturated pixels, clustered (gaps over 5°), without the
+    fingertip's 165°, which no recolouring touches: the targets' hues. The ground, the border and
+    the arm are too grey or too dark."""
+    pixels = np.unique(frames.reshape(-1, 3), axis=0).astype(float) / 255.0
+    lit = (pixels.max(1) >= 0.8) & (pixels.max(1) - pixels.min(1) >= 0.6)
+    hues = np.sort([360.0 * colorsys.rgb_to_hsv(*p)[0] for p in pixels[lit]])
+    clusters = np.split(hues, np.flatnonzero(np.diff(hues) > 5.0) + 1)
+    centres = [float(np.median(c)) for c in clusters if len(c)]
+    return [h for h in centres if _hue_gap(h, 165.0) > 3.0]
+
+
+def test_stored_videos_render_again_from_their_states(data_dir):
+    dm = tiny(data_dir, recolor_targets=1.0)
+    store = dm._open_store()
+    video = store.load("train")[0]
+    scene = VideoScene.from_states(video.states, video.colors, n_joints=2)
+    recoloring = dm.target_recoloring()
+    same = recoloring.render(scene, {int(c): color_rgb(c) for c in video.colors})
+    assert same.shape == video.frames.shape and same.dtype == np.uint8
+    # float32 angles move a pixel now and then, no more
+    differing = (same != video.frames).any(-1).sum(axis=(1, 2))
+    assert differing.max() <= 4 and differing.mean() < 0.5
+    new = recoloring.new_colors(np.random.default_rng(0), video.colors)
+    repainted = recoloring.render(scene, new)
+    moved = (repainted != video.frames).any(-1)
+    assert moved.any() and (repainted[~moved] == video.frames[~moved]).all()
+    # only target pixels change: never the ground
+    assert not (video.frames[moved] == np.array(GROUND_RGB, np.uint8)).all(-1).any()
+    with pytest.raises(ValueError, match=r"expected \(T, 14\)"):
+        VideoScene.from_states(video.states[:, :10], video.colors, n_joints=2)
+
+
+def test_drawn_hues_avoid_the_held_out_colours_and_each_other():
+    scenes = [VideoScene(np.zeros((3, 2)), np.zeros((4, 2)), (0, 1, 2, 3))]
+    recoloring = TargetRecoloring(scenes, HELD_OUT, 1.0, {"n_targets": 4, "n_joints": 2, "image_size": 64})
+    held = [color_hue(c) for c in HELD_OUT]
+    assert sorted(round(h) for h in held) == [0, 80, 100, 140, 220, 260, 280, 320]
+    assert recoloring.allowed_fraction == pytest.approx(200 / 360, abs=0.01)
+    rng = np.random.default_rng(0)
+    drawn = []
+    for _ in range(300):
+        hues = recoloring.draw_hues(rng, 4)
+        assert all(_hue_gap(a, b) >= 20.0 for i, a in enumerate(hues) for b in hues[i + 1:])
+        drawn.extend(hues)
+    assert min(_hue_gap(h, g) for h in drawn for g in held) > 10.0
+    # close pairs are drawn, which the four training colours never are in their green-free form
+    assert np.histogram(drawn, bins=36, range=(0, 360))[0].astype(bool).sum() >= 18
+    # saturation and value stay; pastel colours stay pastel
+    pastel = recoloring.new_colors(rng, [40])[40]
+    assert colorsys.rgb_to_hsv(*pastel)[1:] == pytest.approx(colorsys.rgb_to_hsv(*color_rgb(40))[1:])
+    # held-out colours that leave too little room fail at once, naming them
+    with pytest.raises(ValueError, match="held-out hues"):
+        TargetRecoloring(scenes, list(range(18)), 1.0, {"n_targets": 4, "n_joints": 2, "image_size": 64})
+    with pytest.raises(ValueError, match="probability"):
+        TargetRecoloring(scenes, HELD_OUT, 0.0, {})
+
+
+def test_recoloured_episodes_share_new_colours_and_keep_their_labels(data_dir):
+    dm = tiny(data_dir, recolor_targets=1.0, augment=False)
+    plain = tiny(data_dir, augment=False)
+    dataset, plain_dataset = dm.train_dataloader().dataset, plain.train_dataloader().dataset
+    training = sorted(color_hue(c) for c in range(4))
+    for index in range(3):
+        episode, original = dataset[index], plain_dataset[index]
+        # the same task, videos, class order and labels: the recolouring draws from a stream of its own
+        for key in ("support_y", "query_y", "task_id", "support_video", "query_video"):
+            assert torch.equal(torch.as_tensor(episode[key]), torch.as_tensor(original[key])), key
+        assert not torch.equal(episode["support_x"], original["support_x"])
+        demo = _target_hues(episode["support_x"].permute(0, 2, 3, 4, 1).numpy())
+        target = _target_hues(episode["query_x"].permute(0, 2, 3, 4, 1).numpy())
+        # demo and target wear the same 4 new colours; the stored videos the training ones
+        assert len(demo) == len(target) == 4 and np.allclose(demo, target, atol=2.0)
+        assert not np.allclose(demo, training, atol=2.0)
+        assert np.allclose(_target_hues(original["support_x"].permute(0, 2, 3, 4, 1).numpy()), training, atol=2.0)
+    # off by default, and then the episodes are exactly the stored ones
+    assert plain_dataset.recolor is None and dm.train_dataloader().dataset.recolor is not None
+
+
+def test_recolouring_is_refused_where_it_cannot_keep_the_labels(data_dir):
+    with pytest.raises(ValueError, match="data.recolor_targets.*train_sampling=episodes"):
+        ReacherDataModule(data_dir="unused", preset="a", train_sampling="snippets", recolor_targets=0.5)
+    for bad in (-0.1, 1.5, True, "half"):
+        with pytest.raises(ValueError, match="data.recolor_targets"):
+            ReacherDataModule(data_dir="unused", preset="a", recolor_targets=bad)
