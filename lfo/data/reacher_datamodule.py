@@ -544,9 +544,15 @@ class ReacherDataModule(L.LightningDataModule):
         config = reacher_videos.resolve_config(self.preset_cfg)
         held_out = list(config["unseen_colors"]) + list(config.get("extra_test_colors") or []) + list(
             hp.unseen_val_colors or [])
+        scenes = [self._scenes[id(v)] for v in self.train_videos]
+        # an episode pairs two videos of one task: at most the colours its videos show together
+        colors_of_task: dict[int, set[int]] = {}
+        for video, scene in zip(self.train_videos, scenes):
+            colors_of_task.setdefault(video.task_id, set()).update(scene.color_ids)
         recoloring = TargetRecoloring(
-            [self._scenes[id(v)] for v in self.train_videos], held_out, hp.recolor_targets,
+            scenes, held_out, hp.recolor_targets,
             {"n_targets": config["n_shown"], "n_joints": config["n_joints"], "image_size": config["image_size"]},
+            max_colors=max(len(c) for c in colors_of_task.values()),
         )
         log.info("data.recolor_targets=%g: %.0f%% of the hue circle may be drawn (held-out colours %s)",
                  hp.recolor_targets, 100 * recoloring.allowed_fraction, sorted(set(held_out)))

@@ -79,12 +79,15 @@ class TargetRecoloring:
         held_out_color_ids: colours of the test and validation splits; no hue within ``margin`` of
             theirs is drawn.
         probability: the fraction of episodes recoloured (the others keep the stored frames).
+        max_colors: the most distinct colours an episode's two videos show (checked at once to be
+            drawable); default twice the most one video shows.
         env_kwargs: ``MultiReacherEnv`` arguments of the stored videos (``n_targets``, ``n_joints``,
             ``image_size``); the renderer is made on first use, in the process that uses it.
     """
 
     def __init__(self, scenes: Sequence[VideoScene], held_out_color_ids: Sequence[int], probability: float,
-                 env_kwargs: dict[str, Any], margin: float = 10.0, min_separation: float = 20.0):
+                 env_kwargs: dict[str, Any], margin: float = 10.0, min_separation: float = 20.0,
+                 max_colors: int | None = None):
         if not 0.0 < probability <= 1.0:
             raise ValueError(f"target recolouring: expected a probability in (0, 1], got {probability!r}")
         self.scenes = list(scenes)
@@ -94,8 +97,9 @@ class TargetRecoloring:
         self.margin, self.min_separation = float(margin), float(min_separation)
         self.allowed_hues = self._allowed_grid()
         self._env = None
-        # an episode shows at most twice one video's colours: fail now if such a draw is (nearly) impossible
-        most_colors = 2 * max((len(set(s.color_ids)) for s in self.scenes), default=0)
+        # fail now if an episode's draw is (nearly) impossible; its two videos show at most twice one's colours
+        most_colors = max_colors if max_colors is not None else 2 * max((len(set(s.color_ids)) for s in self.scenes),
+                                                                         default=0)
         try:
             self.draw_hues(np.random.default_rng(0), most_colors)
         except RuntimeError:
