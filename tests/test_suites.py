@@ -8,6 +8,7 @@ import json
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 
 from cli import ROOT, TINY_REACHER, run_script
 from lfo import paper
@@ -316,6 +317,18 @@ def test_table1_experiments_compose_both_columns(experiment, tmp_path):
     if experiment != "demo":  # the panels' recipe: head-only second order, decoding chosen on validation
         assert meta.model.inner_params == "head" and meta.model.first_order is False
         assert meta.model.decoding == "auto"
+
+
+def test_table1_a_recolored_recolours_only_the_meta_learning_column(tmp_path):
+    _, plain = _columns(["experiment=table1_a"], tmp_path)
+    cfg, recolored = _columns(["experiment=table1_a_recolored"], tmp_path)
+    assert cfg.suite.name == "table1_a_recolored" and cfg.suite.panel == "a"
+    assert recolored["meta_learning"][1].data.recolor_targets == 0.5
+    assert plain["meta_learning"][1].data.recolor_targets == 0.0
+    # the classifier's labels are colours: its column stays table1_a's
+    assert recolored["classifier"][1].data == plain["classifier"][1].data
+    same = OmegaConf.to_container(recolored["meta_learning"][1].data)
+    assert {**same, "recolor_targets": 0.0} == OmegaConf.to_container(plain["meta_learning"][1].data)
 
 
 def test_head_only_maml_is_maml_cnn3d_with_the_head_recipe():
