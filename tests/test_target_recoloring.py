@@ -46,10 +46,23 @@ def test_stored_videos_render_again_from_their_states(data_dir):
     assert differing.max() <= 4 and differing.mean() < 0.5
     new = recoloring.new_colors(np.random.default_rng(0), video.colors)
     repainted = recoloring.render(scene, new)
-    moved = (repainted != video.frames).any(-1)
-    assert moved.any() and (repainted[~moved] == video.frames[~moved]).all()
-    # only target pixels change: never the ground
-    assert not (video.frames[moved] == np.array(GROUND_RGB, np.uint8)).all(-1).any()
+    moved = (repainted != same).any(-1)
+    # only the targets' pixels change, to their new colours: never the ground or the arm
+    assert moved.any()
+    def hues(pixels):  # of the clearly coloured pixels (edges blend with the ground)
+        pixels = pixels.astype(float) / 255.0
+        coloured = pixels[(pixels.max(1) >= 0.5) & (pixels.max(1) - pixels.min(1) >= 0.4)]
+        return np.array([360.0 * colorsys.rgb_to_hsv(*p)[0] for p in coloured])
+
+    def near(found, wanted):
+        return all(min(_hue_gap(h, w) for w in wanted) < 3.0 for h in found)
+
+    before, after = hues(same[moved]), hues(repainted[moved])
+    assert len(before) and len(after)
+    assert near(before, [color_hue(c) for c in video.colors])  # the targets in their stored colours ...
+    assert near(after, [360.0 * colorsys.rgb_to_hsv(*rgb)[0] for rgb in new.values()])  # ... then in the new ones
+    assert not (same[moved] == np.array(GROUND_RGB, np.uint8)).all(-1).any()
+    assert not (repainted[moved] == np.array(GROUND_RGB, np.uint8)).all(-1).any()
     with pytest.raises(ValueError, match=r"expected \(T, 14\)"):
         VideoScene.from_states(video.states[:, :10], video.colors, n_joints=2)
 
@@ -67,8 +80,10 @@ def test_drawn_hues_avoid_the_held_out_colours_and_each_other():
         assert all(_hue_gap(a, b) >= 20.0 for i, a in enumerate(hues) for b in hues[i + 1:])
         drawn.extend(hues)
     assert min(_hue_gap(h, g) for h in drawn for g in held) > 10.0
-    # close pairs are drawn, which the four training colours never are in their green-free form
+    # the allowed windows are covered, and close pairs (under 30° apart) are drawn
     assert np.histogram(drawn, bins=36, range=(0, 360))[0].astype(bool).sum() >= 18
+    draws = np.reshape(drawn, (300, 4))
+    assert any(_hue_gap(a, b) < 30.0 for hues in draws for i, a in enumerate(hues) for b in hues[i + 1:])
     # saturation and value stay; pastel colours stay pastel
     pastel = recoloring.new_colors(rng, [40])[40]
     assert colorsys.rgb_to_hsv(*pastel)[1:] == pytest.approx(colorsys.rgb_to_hsv(*color_rgb(40))[1:])
@@ -100,9 +115,12 @@ def test_recoloured_episodes_share_new_colours_and_keep_their_labels(data_dir):
     assert plain_dataset.recolor is None and dm.train_dataloader().dataset.recolor is not None
 
 
-def test_recolouring_is_refused_where_it_cannot_keep_the_labels(data_dir):
+def test_recolouring_is_refused_where_it_cannot_keep_the_labels_or_draw_hues(data_dir):
     with pytest.raises(ValueError, match="data.recolor_targets.*train_sampling=episodes"):
         ReacherDataModule(data_dir="unused", preset="a", train_sampling="snippets", recolor_targets=0.5)
     for bad in (-0.1, 1.5, True, "half"):
         with pytest.raises(ValueError, match="data.recolor_targets"):
             ReacherDataModule(data_dir="unused", preset="a", recolor_targets=bad)
+    # preset c's unseen colours share every hue with its training ones: refused before any video loads
+    with pytest.raises(ValueError, match=r"data.recolor_targets=0.5 with preset 'c'.*held-out hues"):
+        ReacherDataModule(data_dir="unused", preset="c", recolor_targets=0.5)

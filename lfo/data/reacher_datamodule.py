@@ -216,6 +216,11 @@ class ReacherDataModule(L.LightningDataModule):
         self._check_arguments()
         self.preset_cfg = self._preset_cfg()
         self.unseen_val_cfg = self._unseen_val_cfg()
+        if self.hparams.recolor_targets > 0:  # before any video is loaded: an episode shows at least n_shown colours
+            self._recoloring([], reacher_videos.resolve_config(self.preset_cfg)["n_shown"])
+            if self.hparams.hue_augment or self.hparams.channel_permute or self.hparams.color_mix > 0:
+                log.warning("data.recolor_targets with a colour transform of the whole frame (hue_augment, "
+                            "channel_permute or color_mix): the transform can move the drawn hues onto held-out ones")
         # loaded name -> (generating config, split of its store)
         self._sources = {split: (self.preset_cfg, split) for split in self._split_names}
         if self.unseen_val_cfg is not None:
@@ -379,6 +384,7 @@ class ReacherDataModule(L.LightningDataModule):
             store = self._open_store(name)
             split = self._sources[name][1]
             hp = self.hparams
+            n_joints = reacher_videos.resolve_config(self.preset_cfg)["n_joints"]
             videos, shown = [], []
             for i, video in enumerate(store.load(split)):
                 if len(video.labels) < hp.snippet_length:
@@ -397,7 +403,6 @@ class ReacherDataModule(L.LightningDataModule):
                 videos.append(seq)
                 shown.append(tuple(int(c) for c in video.colors))
                 if hp.recolor_targets > 0 and name == TRAIN_SPLIT:
-                    n_joints = reacher_videos.resolve_config(self.preset_cfg)["n_joints"]
                     self._scenes[id(seq)] = VideoScene.from_states(video.states, video.colors, n_joints)
             self._videos[name] = videos
             self._shown_colors[name] = shown
@@ -535,25 +540,37 @@ class ReacherDataModule(L.LightningDataModule):
         sampler = EpochSampler(len(dataset), start=self._episodes_done_this_epoch())
         return self._loader(dataset, batch_size=hp.meta_batch_size, sampler=sampler, collate_fn=partial(collate_episodes, as_float=False))
 
+    def _recoloring(self, scenes: list[VideoScene], max_colors: int) -> TargetRecoloring:
+        hp = self.hparams
+        config = reacher_videos.resolve_config(self.preset_cfg)
+        try:
+            return TargetRecoloring(
+                scenes, self._recoloring_held_out(), hp.recolor_targets,
+                {"n_targets": config["n_shown"], "n_joints": config["n_joints"], "image_size": config["image_size"]},
+                max_colors=max_colors,
+            )
+        except ValueError as error:
+            raise ValueError(f"data.recolor_targets={hp.recolor_targets} with preset {hp.preset!r}: {error}") from error
+
+    def _recoloring_held_out(self) -> list[int]:
+        """The colours no recoloured hue may come near: the test splits' and ``unseen_val_colors``."""
+        config = reacher_videos.resolve_config(self.preset_cfg)
+        return list(config["unseen_colors"]) + list(config.get("extra_test_colors") or []) + list(
+            self.hparams.unseen_val_colors or [])
+
     def target_recoloring(self) -> TargetRecoloring | None:
         """``recolor_targets``' recolouring of the training episodes (None when off): no hue within
         10° of a colour of the test splits or of ``unseen_val_colors`` is drawn."""
         hp = self.hparams
         if hp.recolor_targets <= 0:
             return None
-        config = reacher_videos.resolve_config(self.preset_cfg)
-        held_out = list(config["unseen_colors"]) + list(config.get("extra_test_colors") or []) + list(
-            hp.unseen_val_colors or [])
+        held_out = self._recoloring_held_out()
         scenes = [self._scenes[id(v)] for v in self.train_videos]
         # an episode pairs two videos of one task: at most the colours its videos show together
         colors_of_task: dict[int, set[int]] = {}
         for video, scene in zip(self.train_videos, scenes):
             colors_of_task.setdefault(video.task_id, set()).update(scene.color_ids)
-        recoloring = TargetRecoloring(
-            scenes, held_out, hp.recolor_targets,
-            {"n_targets": config["n_shown"], "n_joints": config["n_joints"], "image_size": config["image_size"]},
-            max_colors=max(len(c) for c in colors_of_task.values()),
-        )
+        recoloring = self._recoloring(scenes, max(len(c) for c in colors_of_task.values()))
         log.info("data.recolor_targets=%g: %.0f%% of the hue circle may be drawn (held-out colours %s)",
                  hp.recolor_targets, 100 * recoloring.allowed_fraction, sorted(set(held_out)))
         return recoloring

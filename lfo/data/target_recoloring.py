@@ -89,22 +89,23 @@ class TargetRecoloring:
                  env_kwargs: dict[str, Any], margin: float = 10.0, min_separation: float = 20.0,
                  max_colors: int | None = None):
         if not 0.0 < probability <= 1.0:
-            raise ValueError(f"target recolouring: expected a probability in (0, 1], got {probability!r}")
+            raise ValueError(f"target recolouring (data.recolor_targets): expected a probability in (0, 1], got {probability!r}")
         self.scenes = list(scenes)
-        self.held_out_hues = np.array(sorted({color_hue(c) for c in held_out_color_ids}), dtype=float)
+        self.held_out_hues = np.array(sorted({round(color_hue(c), 6) for c in held_out_color_ids}), dtype=float)
         self.probability = float(probability)
         self.env_kwargs = dict(env_kwargs)
         self.margin, self.min_separation = float(margin), float(min_separation)
         self.allowed_hues = self._allowed_grid()
         self._env = None
-        # fail now if an episode's draw is (nearly) impossible; its two videos show at most twice one's colours
+        # fail now, not in a DataLoader worker, if one try of an episode's draw fails (seeded, so the
+        # same every run); its two videos show at most twice one's colours
         most_colors = max_colors if max_colors is not None else 2 * max((len(set(s.color_ids)) for s in self.scenes),
                                                                          default=0)
         try:
             self.draw_hues(np.random.default_rng(0), most_colors)
         except RuntimeError:
             raise ValueError(
-                f"target recolouring: {most_colors} hues {self.min_separation:g}° apart are (nearly) never drawn away "
+                f"target recolouring (data.recolor_targets): {most_colors} hues {self.min_separation:g}° apart are (nearly) never drawn away "
                 f"from the held-out hues {self.held_out_hues.round(0).tolist()} (margin {self.margin:g}°)") from None
 
     def _allowed_grid(self) -> np.ndarray:
@@ -131,7 +132,7 @@ class TargetRecoloring:
                 candidates = candidates[_hue_distance(candidates, hue) >= self.min_separation]
             if len(hues) == n:
                 return np.array(hues)
-        raise RuntimeError(f"target recolouring: no {n} hues {self.min_separation:g}° apart in {_MAX_DRAWS} draws")
+        raise RuntimeError(f"target recolouring (data.recolor_targets): no {n} hues {self.min_separation:g}° apart in {_MAX_DRAWS} draws")
 
     def new_colors(self, rng: np.random.Generator, color_ids: Sequence[int]) -> dict[int, tuple[float, float, float]]:
         """A new RGB colour for each distinct colour id: a drawn hue at the colour's own saturation
