@@ -15,7 +15,6 @@ validation set, task (with the hues of its colours) and layer, one repeat of at 
 from __future__ import annotations
 
 import argparse
-import colorsys
 import json
 
 import numpy as np
@@ -23,15 +22,11 @@ import torch
 
 from lfo.data.episodes import evaluation_pairs, to_unit_float
 from lfo.data.reacher_datamodule import UNSEEN_VAL_SET, ReacherDataModule
-from lfo.envs.colors import PALETTE
+from lfo.envs.colors import color_hue
 from lfo.models.classifier_module import ClassifierLocalizer, nearest_snippet_pair_metrics
 
 # the backbone's ReLUs in order: after each conv block, then after the FC layer
 LAYERS = ("block1", "block2", "block3", "fc")
-
-
-def hue_degrees(color_id: int) -> int:
-    return round(colorsys.rgb_to_hsv(*PALETTE[int(color_id)])[0] * 360)
 
 
 @torch.no_grad()
@@ -87,7 +82,7 @@ def main() -> None:
             for task, miou in per_task_miou(videos, task_classes, features, layer, args.max_pairs,
                                             datamodule.hparams.seed).items():
                 rows.append({"set": name, "layer": layer, "task": task,
-                             "hues": [hue_degrees(c) for c in task_classes[task]], "miou": miou})
+                             "hues": [round(color_hue(c)) for c in task_classes[task]], "miou": miou})
     print(f"| set | task | hues | {' | '.join(args.layers)} |\n|---|---|---|{'---|' * len(args.layers)}")
     for name in sets:
         for task in sorted({r["task"] for r in rows if r["set"] == name}):

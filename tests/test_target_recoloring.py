@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from lfo.data.reacher_datamodule import ReacherDataModule
-from lfo.data.target_recoloring import TargetRecoloring, VideoScene, color_hue
-from lfo.envs.colors import color_rgb
+from lfo.data.target_recoloring import TargetRecoloring, VideoScene
+from lfo.envs.colors import color_hue, color_rgb
 from lfo.envs.reacher import GROUND_RGB
 from test_reacher_datamodule import data_dir, tiny  # noqa: F401  (its tiny dataset and fixture)
 
@@ -69,7 +69,7 @@ def test_stored_videos_render_again_from_their_states(data_dir):
 
 def test_drawn_hues_avoid_the_held_out_colours_and_each_other():
     scenes = [VideoScene(np.zeros((3, 2)), np.zeros((4, 2)), (0, 1, 2, 3))]
-    recoloring = TargetRecoloring(scenes, HELD_OUT, 1.0, {"n_targets": 4, "n_joints": 2, "image_size": 64})
+    recoloring = TargetRecoloring(scenes, HELD_OUT, 1.0, {"n_targets": 4, "n_joints": 2, "image_size": 64}, max_colors=8)
     held = [color_hue(c) for c in HELD_OUT]
     assert sorted(round(h) for h in held) == [0, 80, 100, 140, 220, 260, 280, 320]
     assert recoloring.allowed_fraction == pytest.approx(200 / 360, abs=0.01)
@@ -89,9 +89,9 @@ def test_drawn_hues_avoid_the_held_out_colours_and_each_other():
     assert colorsys.rgb_to_hsv(*pastel)[1:] == pytest.approx(colorsys.rgb_to_hsv(*color_rgb(40))[1:])
     # held-out colours that leave too little room fail at once, naming them
     with pytest.raises(ValueError, match="held-out hues"):
-        TargetRecoloring(scenes, list(range(18)), 1.0, {"n_targets": 4, "n_joints": 2, "image_size": 64})
+        TargetRecoloring(scenes, list(range(18)), 1.0, {"n_targets": 4, "n_joints": 2, "image_size": 64}, max_colors=8)
     with pytest.raises(ValueError, match="probability"):
-        TargetRecoloring(scenes, HELD_OUT, 0.0, {})
+        TargetRecoloring(scenes, HELD_OUT, 0.0, {}, max_colors=4)
 
 
 def test_recoloured_episodes_share_new_colours_and_keep_their_labels(data_dir):

@@ -215,9 +215,11 @@ class ReacherDataModule(L.LightningDataModule):
         self.save_hyperparameters()
         self._check_arguments()
         self.preset_cfg = self._preset_cfg()
+        # the full generating config (preset defaults + preset_cfg)
+        self.dataset_cfg = reacher_videos.resolve_config(self.preset_cfg)
         self.unseen_val_cfg = self._unseen_val_cfg()
         if self.hparams.recolor_targets > 0:  # before any video is loaded: an episode shows at least n_shown colours
-            self._recoloring([], reacher_videos.resolve_config(self.preset_cfg)["n_shown"])
+            self._recoloring([], self.dataset_cfg["n_shown"])
             if self.hparams.hue_augment or self.hparams.channel_permute or self.hparams.color_mix > 0:
                 log.warning("data.recolor_targets with a colour transform of the whole frame (hue_augment, "
                             "channel_permute or color_mix): the transform can move the drawn hues onto held-out ones")
@@ -328,10 +330,8 @@ class ReacherDataModule(L.LightningDataModule):
         colors = list(hp.unseen_val_colors)
         if any(isinstance(c, bool) or not isinstance(c, int) for c in colors):
             raise ValueError(f"data.unseen_val_colors: expected a list of colour ids, got {colors!r}")
-        config = reacher_videos.resolve_config(self.preset_cfg)
-        used = {"colors": config["colors"], "unseen_colors": config["unseen_colors"]}
-        if config["extra_tests"] and config["extra_test_videos_per_task"] > 0:
-            used["extra_test_colors"] = config["extra_test_colors"]
+        config = self.dataset_cfg
+        used = {"colors": config["colors"], **self._test_colors()}
         for key, ids in used.items():
             overlap = sorted(set(colors) & set(ids))
             if overlap:
@@ -384,7 +384,7 @@ class ReacherDataModule(L.LightningDataModule):
             store = self._open_store(name)
             split = self._sources[name][1]
             hp = self.hparams
-            n_joints = reacher_videos.resolve_config(self.preset_cfg)["n_joints"]
+            n_joints = self.dataset_cfg["n_joints"]
             videos, shown = [], []
             for i, video in enumerate(store.load(split)):
                 if len(video.labels) < hp.snippet_length:
@@ -540,23 +540,28 @@ class ReacherDataModule(L.LightningDataModule):
         sampler = EpochSampler(len(dataset), start=self._episodes_done_this_epoch())
         return self._loader(dataset, batch_size=hp.meta_batch_size, sampler=sampler, collate_fn=partial(collate_episodes, as_float=False))
 
+    def _test_colors(self) -> dict[str, list[int]]:
+        """The test splits' colours by config key: ``unseen_colors``, and ``extra_test_colors`` when
+        the preset generates its extra test splits."""
+        config = self.dataset_cfg
+        colors = {"unseen_colors": list(config["unseen_colors"])}
+        if config["extra_tests"] and config["extra_test_videos_per_task"] > 0:
+            colors["extra_test_colors"] = list(config["extra_test_colors"])
+        return colors
+
     def _recoloring(self, scenes: list[VideoScene], max_colors: int) -> TargetRecoloring:
+        """``recolor_targets``' recolouring; no hue near a test colour or ``unseen_val_colors``."""
         hp = self.hparams
-        config = reacher_videos.resolve_config(self.preset_cfg)
+        config = self.dataset_cfg
+        held_out = [c for colors in self._test_colors().values() for c in colors] + list(hp.unseen_val_colors or [])
         try:
             return TargetRecoloring(
-                scenes, self._recoloring_held_out(), hp.recolor_targets,
+                scenes, held_out, hp.recolor_targets,
                 {"n_targets": config["n_shown"], "n_joints": config["n_joints"], "image_size": config["image_size"]},
                 max_colors=max_colors,
             )
         except ValueError as error:
             raise ValueError(f"data.recolor_targets={hp.recolor_targets} with preset {hp.preset!r}: {error}") from error
-
-    def _recoloring_held_out(self) -> list[int]:
-        """The colours no recoloured hue may come near: the test splits' and ``unseen_val_colors``."""
-        config = reacher_videos.resolve_config(self.preset_cfg)
-        return list(config["unseen_colors"]) + list(config.get("extra_test_colors") or []) + list(
-            self.hparams.unseen_val_colors or [])
 
     def target_recoloring(self) -> TargetRecoloring | None:
         """``recolor_targets``' recolouring of the training episodes (None when off): no hue within
@@ -564,15 +569,14 @@ class ReacherDataModule(L.LightningDataModule):
         hp = self.hparams
         if hp.recolor_targets <= 0:
             return None
-        held_out = self._recoloring_held_out()
         scenes = [self._scenes[id(v)] for v in self.train_videos]
         # an episode pairs two videos of one task: at most the colours its videos show together
         colors_of_task: dict[int, set[int]] = {}
         for video, scene in zip(self.train_videos, scenes):
             colors_of_task.setdefault(video.task_id, set()).update(scene.color_ids)
         recoloring = self._recoloring(scenes, max(len(c) for c in colors_of_task.values()))
-        log.info("data.recolor_targets=%g: %.0f%% of the hue circle may be drawn (held-out colours %s)",
-                 hp.recolor_targets, 100 * recoloring.allowed_fraction, sorted(set(held_out)))
+        log.info("data.recolor_targets=%g: %.0f%% of the hue circle may be drawn (held-out hues %s)",
+                 hp.recolor_targets, 100 * recoloring.allowed_fraction, recoloring.held_out_hues.round(0).tolist())
         return recoloring
 
     def _episodes_done_this_epoch(self) -> int:

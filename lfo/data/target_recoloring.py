@@ -30,7 +30,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from lfo.data.episodes import SnippetVideo
-from lfo.envs.colors import color_rgb
+from lfo.envs.colors import color_hue, color_rgb
 
 # tries of a draw of well-separated hues before giving up (the constructor checks that one can exist)
 _MAX_DRAWS = 1000
@@ -66,11 +66,6 @@ def _hue_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.minimum(d, 360.0 - d)
 
 
-def color_hue(color_id: int) -> float:
-    """A palette colour's hue in degrees."""
-    return 360.0 * colorsys.rgb_to_hsv(*color_rgb(color_id))[0]
-
-
 class TargetRecoloring:
     """Draws new target colours for an episode and renders its videos with them.
 
@@ -80,14 +75,13 @@ class TargetRecoloring:
             theirs is drawn.
         probability: the fraction of episodes recoloured (the others keep the stored frames).
         max_colors: the most distinct colours an episode's two videos show (checked at once to be
-            drawable); default twice the most one video shows.
+            drawable).
         env_kwargs: ``MultiReacherEnv`` arguments of the stored videos (``n_targets``, ``n_joints``,
             ``image_size``); the renderer is made on first use, in the process that uses it.
     """
 
     def __init__(self, scenes: Sequence[VideoScene], held_out_color_ids: Sequence[int], probability: float,
-                 env_kwargs: dict[str, Any], margin: float = 10.0, min_separation: float = 20.0,
-                 max_colors: int | None = None):
+                 env_kwargs: dict[str, Any], max_colors: int, margin: float = 10.0, min_separation: float = 20.0):
         if not 0.0 < probability <= 1.0:
             raise ValueError(f"target recolouring (data.recolor_targets): expected a probability in (0, 1], got {probability!r}")
         self.scenes = list(scenes)
@@ -98,14 +92,12 @@ class TargetRecoloring:
         self.allowed_hues = self._allowed_grid()
         self._env = None
         # fail now, not in a DataLoader worker, if one try of an episode's draw fails (seeded, so the
-        # same every run); its two videos show at most twice one's colours
-        most_colors = max_colors if max_colors is not None else 2 * max((len(set(s.color_ids)) for s in self.scenes),
-                                                                         default=0)
+        # same every run)
         try:
-            self.draw_hues(np.random.default_rng(0), most_colors)
+            self.draw_hues(np.random.default_rng(0), max_colors)
         except RuntimeError:
             raise ValueError(
-                f"target recolouring (data.recolor_targets): {most_colors} hues {self.min_separation:g}° apart are (nearly) never drawn away "
+                f"target recolouring (data.recolor_targets): {max_colors} hues {self.min_separation:g}° apart are (nearly) never drawn away "
                 f"from the held-out hues {self.held_out_hues.round(0).tolist()} (margin {self.margin:g}°)") from None
 
     def _allowed_grid(self) -> np.ndarray:

@@ -39,6 +39,11 @@ META_TRAIN_COLORS = tuple(range(0, 4))
 UNSEEN_COLORS = tuple(range(4, 8))
 
 
+def color_hue(color_id: int) -> float:
+    """A colour id's hue in degrees [0, 360)."""
+    return 360.0 * colorsys.rgb_to_hsv(*color_rgb(color_id))[0]
+
+
 def color_rgb(color_id: int) -> tuple[float, float, float]:
     """RGB triple in [0, 1] of a colour id."""
     if not 0 <= int(color_id) < N_COLORS:
