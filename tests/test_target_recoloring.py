@@ -124,3 +124,43 @@ def test_recolouring_is_refused_where_it_cannot_keep_the_labels_or_draw_hues(dat
     # preset c's unseen colours share every hue with its training ones: refused before any video loads
     with pytest.raises(ValueError, match=r"data.recolor_targets=0.5 with preset 'c'.*held-out hues"):
         ReacherDataModule(data_dir="unused", preset="c", recolor_targets=0.5)
+
+
+def test_close_goal_hues_put_the_two_goals_20_to_30_degrees_apart(data_dir):
+    scenes = [VideoScene(np.zeros((3, 2)), np.zeros((4, 2)), (0, 1, 2, 3))]
+    recoloring = TargetRecoloring(scenes, HELD_OUT, 1.0, {"n_targets": 4, "n_joints": 2, "image_size": 64},
+                                  max_colors=4, close_goals=1.0)
+    held = [color_hue(c) for c in HELD_OUT]
+    rng = np.random.default_rng(0)
+    gaps = []
+    for _ in range(200):
+        colors = recoloring.new_colors(rng, [0, 1, 2, 3], close_ids=[2, 1])
+        hues = {c: 360.0 * colorsys.rgb_to_hsv(*rgb)[0] for c, rgb in colors.items()}
+        assert sorted(hues) == [0, 1, 2, 3]
+        gaps.append(_hue_gap(hues[1], hues[2]))
+        assert all(_hue_gap(hues[a], hues[b]) >= 20.0 - 1e-6 for a in hues for b in hues if a < b)
+        assert min(_hue_gap(h, g) for h in hues.values() for g in held) > 10.0
+    assert 20.0 - 1e-6 <= min(gaps) and max(gaps) <= 30.0 + 1e-6 and np.std(gaps) > 1.0
+    with pytest.raises(ValueError, match="two colour ids"):
+        recoloring.new_colors(rng, [0, 1, 2], close_ids=[0])
+    with pytest.raises(ValueError, match="data.recolor_close_goals"):
+        TargetRecoloring(scenes, HELD_OUT, 1.0, {}, max_colors=4, close_goals=1.5)
+
+    # in the episodes, the close pair is the task's two goals (the demo's labels)
+    dm = tiny(data_dir, recolor_targets=1.0, recolor_close_goals=1.0, augment=False)
+    dataset = dm.train_dataloader().dataset
+    drawn = []
+    new_colors = dataset.recolor.new_colors
+    dataset.recolor.new_colors = lambda rng, ids, close_ids=(): drawn.append((close_ids, new_colors(rng, ids, close_ids))) or drawn[-1][1]
+    for index in range(3):
+        episode = dataset[index]
+        goals = sorted(dataset.task_classes[int(episode["task_id"])])
+        close_ids, colors = drawn[-1]
+        assert sorted(close_ids) == goals and len(goals) == 2
+        hue = {c: 360.0 * colorsys.rgb_to_hsv(*colors[c])[0] for c in goals}
+        assert 20.0 - 1e-6 <= _hue_gap(*hue.values()) <= 30.0 + 1e-6
+    for bad in (-0.1, 1.5, True):
+        with pytest.raises(ValueError, match="data.recolor_close_goals"):
+            ReacherDataModule(data_dir="unused", preset="a", recolor_targets=0.5, recolor_close_goals=bad)
+    with pytest.raises(ValueError, match="data.recolor_close_goals.*recolor_targets above 0"):
+        ReacherDataModule(data_dir="unused", preset="a", recolor_close_goals=0.5)

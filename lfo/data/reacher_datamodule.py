@@ -201,6 +201,7 @@ class ReacherDataModule(L.LightningDataModule):
         channel_permute: bool = False,
         color_mix: float = 0.0,
         recolor_targets: float = 0.0,
+        recolor_close_goals: float = 0.0,
         none_test: bool | None = None,
         none_max_pairs_per_task: int = 25,
         unseen_val_colors: Sequence[int] | None = None,
@@ -286,6 +287,13 @@ class ReacherDataModule(L.LightningDataModule):
             raise ValueError("data.recolor_targets: repaints the targets of whole episodes, which keeps the demo's step "
                              "labels but not a classifier's colour labels; it needs data.train_sampling=episodes, got "
                              f"{hp.train_sampling!r}")
+        if (not isinstance(hp.recolor_close_goals, (int, float)) or isinstance(hp.recolor_close_goals, bool)
+                or not 0.0 <= hp.recolor_close_goals <= 1.0):
+            raise ValueError(f"data.recolor_close_goals: expected the fraction of recoloured episodes given close goal "
+                             f"hues, a number in [0, 1] (0: off), got {hp.recolor_close_goals!r}")
+        if hp.recolor_close_goals > 0 and hp.recolor_targets <= 0:
+            raise ValueError(f"data.recolor_close_goals={hp.recolor_close_goals} acts on recoloured episodes only; "
+                             "set data.recolor_targets above 0 too")
         if not 0.0 <= hp.heldout_fraction < 1.0:
             raise ValueError(f"data.heldout_fraction: expected a number in [0, 1), got {hp.heldout_fraction!r}")
 
@@ -558,7 +566,7 @@ class ReacherDataModule(L.LightningDataModule):
             return TargetRecoloring(
                 scenes, held_out, hp.recolor_targets,
                 {"n_targets": config["n_shown"], "n_joints": config["n_joints"], "image_size": config["image_size"]},
-                max_colors=max_colors,
+                max_colors=max_colors, close_goals=hp.recolor_close_goals,
             )
         except ValueError as error:
             raise ValueError(f"data.recolor_targets={hp.recolor_targets} with preset {hp.preset!r}: {error}") from error
@@ -575,8 +583,9 @@ class ReacherDataModule(L.LightningDataModule):
         for video, scene in zip(self.train_videos, scenes):
             colors_of_task.setdefault(video.task_id, set()).update(scene.color_ids)
         recoloring = self._recoloring(scenes, max(len(c) for c in colors_of_task.values()))
-        log.info("data.recolor_targets=%g: %.0f%% of the hue circle may be drawn (held-out hues %s)",
-                 hp.recolor_targets, 100 * recoloring.allowed_fraction, recoloring.held_out_hues.round(0).tolist())
+        log.info("data.recolor_targets=%g (close goal hues in %g of them): %.0f%% of the hue circle may be drawn "
+                 "(held-out hues %s)", hp.recolor_targets, hp.recolor_close_goals, 100 * recoloring.allowed_fraction,
+                 recoloring.held_out_hues.round(0).tolist())
         return recoloring
 
     def _episodes_done_this_epoch(self) -> int:

@@ -13,6 +13,10 @@ random, and both videos are rendered again from their stored states.
   colours that training never showed.
 - The drawn hues lie at least ``min_separation`` degrees (20°, the palette's step) apart, so that
   no two targets look alike.
+- ``close_goals`` (0: never) is the fraction of recoloured episodes whose first two goal colours
+  lie ``min_separation`` to ``min_separation + close_width`` degrees apart (20° to 30°). Panel A's
+  hardest tasks on both test rows are its 20° goal pairs (40° / 60° seen, 80° / 100° unseen), and
+  a uniform draw gives a goal pair under 30° in 5 % of the episodes.
 - Each colour keeps its saturation and value; only the hue changes.
 - The same new colours serve both videos of the episode (demo and target), so that the demo's
   steps still name the target's.
@@ -76,25 +80,33 @@ class TargetRecoloring:
         probability: the fraction of episodes recoloured (the others keep the stored frames).
         max_colors: the most distinct colours an episode's two videos show (checked at once to be
             drawable).
+        close_goals: the fraction of recoloured episodes whose first two goal colours (the demo's
+            labels) are drawn ``min_separation`` to ``min_separation + close_width`` apart.
         env_kwargs: ``MultiReacherEnv`` arguments of the stored videos (``n_targets``, ``n_joints``,
             ``image_size``); the renderer is made on first use, in the process that uses it.
     """
 
     def __init__(self, scenes: Sequence[VideoScene], held_out_color_ids: Sequence[int], probability: float,
-                 env_kwargs: dict[str, Any], max_colors: int, margin: float = 10.0, min_separation: float = 20.0):
+                 env_kwargs: dict[str, Any], max_colors: int, margin: float = 10.0, min_separation: float = 20.0,
+                 close_goals: float = 0.0, close_width: float = 10.0):
         if not 0.0 < probability <= 1.0:
             raise ValueError(f"target recolouring (data.recolor_targets): expected a probability in (0, 1], got {probability!r}")
+        if not 0.0 <= close_goals <= 1.0:
+            raise ValueError(f"target recolouring (data.recolor_close_goals): expected a fraction in [0, 1], got {close_goals!r}")
         self.scenes = list(scenes)
         self.held_out_hues = np.array(sorted({round(color_hue(c), 6) for c in held_out_color_ids}), dtype=float)
         self.probability = float(probability)
         self.env_kwargs = dict(env_kwargs)
         self.margin, self.min_separation = float(margin), float(min_separation)
+        self.close_goals, self.close_width = float(close_goals), float(close_width)
         self.allowed_hues = self._allowed_grid()
         self._env = None
         # fail now, not in a DataLoader worker, if one try of an episode's draw fails (seeded, so the
         # same every run)
         try:
             self.draw_hues(np.random.default_rng(0), max_colors)
+            if self.close_goals > 0 and max_colors >= 2:
+                self.draw_hues(np.random.default_rng(0), max_colors, close_pair=True)
         except RuntimeError:
             raise ValueError(
                 f"target recolouring (data.recolor_targets): {max_colors} hues {self.min_separation:g}° apart are (nearly) never drawn away "
@@ -112,25 +124,35 @@ class TargetRecoloring:
     def allowed_fraction(self) -> float:
         return len(self.allowed_hues) / 3600.0
 
-    def draw_hues(self, rng: np.random.Generator, n: int) -> np.ndarray:
+    def draw_hues(self, rng: np.random.Generator, n: int, close_pair: bool = False) -> np.ndarray:
         """``n`` allowed hues (degrees, on a 0.1° grid), each pair at least ``min_separation`` apart:
         one at a time among the allowed hues still far enough from those drawn, again from the start
-        when none is left."""
+        when none is left. ``close_pair``: the second hue also lies within ``min_separation +
+        close_width`` of the first."""
         for _ in range(_MAX_DRAWS):
             hues, candidates = [], self.allowed_hues
             while len(hues) < n and len(candidates):
-                hue = float(rng.choice(candidates))
+                choices = candidates
+                if close_pair and len(hues) == 1:
+                    choices = candidates[_hue_distance(candidates, hues[0]) <= self.min_separation + self.close_width]
+                    if not len(choices):
+                        break
+                hue = float(rng.choice(choices))
                 hues.append(hue)
                 candidates = candidates[_hue_distance(candidates, hue) >= self.min_separation]
             if len(hues) == n:
                 return np.array(hues)
         raise RuntimeError(f"target recolouring (data.recolor_targets): no {n} hues {self.min_separation:g}° apart in {_MAX_DRAWS} draws")
 
-    def new_colors(self, rng: np.random.Generator, color_ids: Sequence[int]) -> dict[int, tuple[float, float, float]]:
+    def new_colors(self, rng: np.random.Generator, color_ids: Sequence[int],
+                   close_ids: Sequence[int] = ()) -> dict[int, tuple[float, float, float]]:
         """A new RGB colour for each distinct colour id: a drawn hue at the colour's own saturation
-        and value."""
-        ids = sorted(set(int(c) for c in color_ids))
-        hues = self.draw_hues(rng, len(ids))
+        and value. Two ``close_ids`` (colours among ``color_ids``) get a close pair of hues."""
+        close = sorted(set(int(c) for c in close_ids))
+        if close and len(close) != 2:
+            raise ValueError(f"target recolouring: a close pair is two colour ids, got {close}")
+        ids = close + sorted(set(int(c) for c in color_ids) - set(close))
+        hues = self.draw_hues(rng, len(ids), close_pair=bool(close))
         colors = {}
         for color_id, hue in zip(ids, hues):
             _, saturation, value = colorsys.rgb_to_hsv(*color_rgb(color_id))
@@ -158,7 +180,12 @@ class TargetRecoloring:
             if not isinstance(video, SnippetVideo) or len(video.frames) != len(self.scenes[index].angles):
                 raise ValueError(f"target recolouring: sequence {index} is not the stored video its scene was read from")
         ids = [c for index in indices for c in self.scenes[index].color_ids]
-        colors = self.new_colors(rng, ids)
+        close_ids: list[int] = []
+        # drawn only when asked for, so that runs without it keep their streams
+        if self.close_goals > 0 and rng.random() < self.close_goals:
+            goals = sorted(set(int(c) for c in np.unique(videos[0].labels)) & set(ids))
+            close_ids = goals[:2] if len(goals) >= 2 else []
+        colors = self.new_colors(rng, ids, close_ids)
         return [replace(video, frames=self.render(self.scenes[index], colors)) for video, index in zip(videos, indices)]
 
     def __getstate__(self) -> dict:
