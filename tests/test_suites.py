@@ -329,10 +329,8 @@ def test_table1_a_recolored_recolours_only_the_meta_learning_column(tmp_path):
     assert recolored["classifier"][1].data == plain["classifier"][1].data
     same = OmegaConf.to_container(recolored["meta_learning"][1].data)
     assert {**same, "recolor_targets": 0.0} == OmegaConf.to_container(plain["meta_learning"][1].data)
-    # and trains twice as long (validation rose from 600 to 1 200 iterations with recolouring)
-    assert recolored["meta_learning"][1].trainer.max_steps == 1200
-    assert plain["meta_learning"][1].trainer.max_steps == 600
-    assert recolored["classifier"][1].trainer == plain["classifier"][1].trainer
+    assert recolored["meta_learning"][1].trainer == plain["meta_learning"][1].trainer
+    assert plain["meta_learning"][1].trainer.max_steps == 1200
 
 
 def test_head_only_maml_is_maml_cnn3d_with_the_head_recipe():

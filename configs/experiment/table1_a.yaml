@@ -31,13 +31,14 @@ suite:
     # 0.725 at 10 000; docs/results.md, Table I panel A, eighth session)
     classifier: [model=classifier, trainer.max_steps=10000, trainer.val_check_interval=500]
     # beyond the original: only the head adapts (configs/model/maml_cnn3d_head.yaml), on the
-    # 10 000-step classifier's features. 600 iterations, validated every 100: the best validation
-    # rose on seeds 3 and 2 (0.865 against 0.796 at 300; 0.802 against 0.767) and stayed level on
-    # seed 0 (docs/results.md, Table I panel A, thirteenth session)
+    # 10 000-step classifier's features. 1 200 iterations, validated every 100: the best validation
+    # rose from 300 to 600 on seeds 3 and 2 (0.865 against 0.796; 0.802 against 0.767; thirteenth
+    # session) and from 600 to 1 200 on seeds 0 and 1 (0.808 -> 0.846, 0.896 -> 0.900; the same-task
+    # test 0.855 -> 0.888, 0.821 -> 0.885; docs/results.md, Table I panel A, twenty-third session)
     meta_learning:
       - model=maml_cnn3d_head
       - "model.init_from={classifier}/checkpoints/last.ckpt"
-      - trainer.max_steps=600
+      - trainer.max_steps=1200
       - trainer.val_check_interval=100
       # beyond the paper: one view, or the average over the 8 symmetries of the image plane,
       # whichever is better on validation (8 against 1: panel A seed 2 0.802 / 0.767, seed 0
