@@ -107,13 +107,14 @@ def test_table2_classifier_clips_localizes_with_the_classifier_and_counts_every_
     assert seeded["localizer_clips"][0] == tmp_path / "seed_2" / "localizer_clips"
 
 
-def test_table2_meta_clips_localizes_with_table1_a_meta_learning_at_its_best_checkpoint(tmp_path):
+def test_table2_meta_clips_localizes_with_head_only_maml_at_its_best_checkpoint(tmp_path):
     cfg, columns = _columns(["experiment=table2_meta_clips"], tmp_path)
     assert list(columns) == ["localizer_classifier", "localizer", "localizer_clips", "gt_segmentation_bc"]
     classifier, localizer = columns["localizer_classifier"][1], columns["localizer"][1]
     assert classifier.trainer.max_steps == 10000 and classifier.test is False
     assert localizer.model.init_from == str(tmp_path / "localizer_classifier/checkpoints/last.ckpt")
     assert localizer.model.inner_params == "head" and localizer.model.first_order is False
+    # 600 iterations, the localizer its Table II results were measured with (table1_a now runs 1 200)
     assert localizer.trainer.max_steps == 600 and localizer.data.preset == "a"
     # the localizer's best checkpoint by validation, which lfo.training keeps as best.ckpt
     assert columns["localizer_clips"][1].data.localizer_ckpt == str(tmp_path / "localizer/checkpoints/best.ckpt")

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from lfo.data.episodes import SnippetVideo
 from lfo.data.reacher_datamodule import ReacherDataModule
 from lfo.data.target_recoloring import TargetRecoloring, VideoScene
 from lfo.envs.colors import color_hue, color_rgb
@@ -164,3 +165,46 @@ def test_close_goal_hues_put_the_two_goals_20_to_30_degrees_apart(data_dir):
             ReacherDataModule(data_dir="unused", preset="a", recolor_targets=0.5, recolor_close_goals=bad)
     with pytest.raises(ValueError, match="data.recolor_close_goals.*recolor_targets above 0"):
         ReacherDataModule(data_dir="unused", preset="a", recolor_close_goals=0.5)
+
+
+def test_close_goals_take_the_demos_first_two_steps_in_their_fraction_and_leave_other_streams_alone():
+    scenes = [VideoScene(np.zeros((2, 2)), np.zeros((4, 2)), (0, 1, 2, 3))] * 2
+    # a three-goal demo that reaches 2, then 0, then 1 (-1: before its first step)
+    demo = SnippetVideo(frames=np.zeros((2, 8, 8, 3), np.uint8), starts=np.zeros(6, int),
+                        labels=np.array([-1, 2, 2, 0, 0, 1]), task_id=0)
+    env = {"n_targets": 4, "n_joints": 2, "image_size": 64}
+
+    def recorded(close_goals):
+        recoloring = TargetRecoloring(scenes, HELD_OUT, 1.0, env, max_colors=4, close_goals=close_goals)
+        recoloring.render = lambda scene, colors: demo.frames  # no pybullet needed for the draws
+        calls, new_colors = [], recoloring.new_colors
+
+        def recording(rng, ids, close_ids=()):
+            calls.append((list(close_ids), new_colors(rng, ids, close_ids)))
+            return calls[-1][1]
+
+        recoloring.new_colors = recording
+        return recoloring, calls
+
+    recoloring, calls = recorded(0.5)
+    for seed in range(400):
+        recoloring(np.random.default_rng(seed), [demo, demo], [0, 1])
+    close = [c for c, _ in calls if c]
+    assert 0.4 < len(close) / len(calls) < 0.6
+    assert all(c == [2, 0] for c in close)  # the first two steps, not the two lowest ids
+    with pytest.raises(ValueError, match="not among the colours"):
+        recoloring.new_colors(np.random.default_rng(0), [0, 1], close_ids=[1, 5])
+    # off: the episode's draws are the ones made before close goals existed (one random(), then the hues)
+    plain, calls = recorded(0.0)
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        rng.random()
+        expected = TargetRecoloring(scenes, HELD_OUT, 1.0, env, max_colors=4).new_colors(rng, [0, 1, 2, 3])
+        plain(np.random.default_rng(seed), [demo, demo], [0, 1])
+        assert calls[-1] == ([], expected)
+    # the hue draws themselves are pinned (the values of commit 5483be6, before close goals)
+    for close_goals in (0.0, 0.5):
+        recoloring, rng = TargetRecoloring(scenes, HELD_OUT, 1.0, env, max_colors=4, close_goals=close_goals), np.random.default_rng(0)
+        assert [recoloring.draw_hues(rng, 4).tolist() for _ in range(2)] == [[300.1, 184.6, 121.5, 42.3], [111.5, 17.4, 48.8, 150.8]]
+    with pytest.raises(ValueError, match="data.recolor_close_goals.*close_width"):
+        TargetRecoloring(scenes, HELD_OUT, 1.0, env, max_colors=4, close_goals=0.5, close_width=0.0)

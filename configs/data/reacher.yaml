@@ -54,9 +54,9 @@ color_mix: 0.0
 # test splits and of unseen_val_colors, so those stay unseen. Unlike the transforms above, it shows
 # training pairs of close hues (lfo/data/target_recoloring.py)
 recolor_targets: 0.0
-# of those recoloured episodes, this fraction (0: none) draws the first two goal colours 20-30°
+# of those recoloured episodes, this fraction (0: none) draws the demo's first two goal colours 20-30°
 # apart; panel A's hardest tasks are its 20° goal pairs (seen 40°/60°, unseen 80°/100°), which a
-# uniform draw gives in 5% of the episodes
+# uniform draw gives in 5-6% of the episodes
 recolor_close_goals: 0.0
 # "none of the above" test set (last test set, none_of_the_above): each held-out demo paired with a
 # video of another task that reaches one colour the demo shows but never reaches (its distractor);

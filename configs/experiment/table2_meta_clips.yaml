@@ -3,7 +3,8 @@
 # paper), four seeds:
 #   python train.py experiment=table2_meta_clips
 # On top of experiment=table2_classifier_clips: the clips are localized by head-only second-order
-# MAML (600 iterations from the 10 000-step classifier, trained as experiment=table1_a's column;
+# MAML (600 iterations from the 10 000-step classifier, as experiment=table1_a's column was until
+# the twenty-third session, which trains it to 1 200;
 # tested with one view, the one the clips are localized with), its best checkpoint by validation.
 # PPO as table2_classifier_clips': two restarts kept by learned return, with the entropy bonus,
 # the choice made at 2e5 of the 3e5 steps (5e5 steps per policy).

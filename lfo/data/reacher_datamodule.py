@@ -172,6 +172,12 @@ def unseen_goal_pairs(
     return sample_pairs(candidates, task_classes, repeats, max_pairs_per_task, seed, _NONE_STREAM)
 
 
+def _check_fraction(key: str, value: Any, meaning: str) -> None:
+    """``data.<key>`` is a number in [0, 1] (0: off)."""
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not 0.0 <= value <= 1.0:
+        raise ValueError(f"data.{key}: expected {meaning}, a number in [0, 1] (0: off), got {value!r}")
+
+
 class ReacherDataModule(L.LightningDataModule):
     def __init__(
         self,
@@ -279,18 +285,12 @@ class ReacherDataModule(L.LightningDataModule):
                              f"{hp.train_sampling!r}")
         if not isinstance(hp.color_mix, (int, float)) or isinstance(hp.color_mix, bool) or not 0.0 <= hp.color_mix < 1.0:
             raise ValueError(f"data.color_mix: expected a number in [0, 1) (0: off), got {hp.color_mix!r}")
-        if (not isinstance(hp.recolor_targets, (int, float)) or isinstance(hp.recolor_targets, bool)
-                or not 0.0 <= hp.recolor_targets <= 1.0):
-            raise ValueError(f"data.recolor_targets: expected the fraction of episodes recoloured, a number in [0, 1] "
-                             f"(0: off), got {hp.recolor_targets!r}")
+        _check_fraction("recolor_targets", hp.recolor_targets, "the fraction of episodes recoloured")
         if hp.recolor_targets > 0 and hp.train_sampling != "episodes":
             raise ValueError("data.recolor_targets: repaints the targets of whole episodes, which keeps the demo's step "
                              "labels but not a classifier's colour labels; it needs data.train_sampling=episodes, got "
                              f"{hp.train_sampling!r}")
-        if (not isinstance(hp.recolor_close_goals, (int, float)) or isinstance(hp.recolor_close_goals, bool)
-                or not 0.0 <= hp.recolor_close_goals <= 1.0):
-            raise ValueError(f"data.recolor_close_goals: expected the fraction of recoloured episodes given close goal "
-                             f"hues, a number in [0, 1] (0: off), got {hp.recolor_close_goals!r}")
+        _check_fraction("recolor_close_goals", hp.recolor_close_goals, "the fraction of recoloured episodes given close goal hues")
         if hp.recolor_close_goals > 0 and hp.recolor_targets <= 0:
             raise ValueError(f"data.recolor_close_goals={hp.recolor_close_goals} acts on recoloured episodes only; "
                              "set data.recolor_targets above 0 too")

@@ -14,9 +14,9 @@ random, and both videos are rendered again from their stored states.
 - The drawn hues lie at least ``min_separation`` degrees (20°, the palette's step) apart, so that
   no two targets look alike.
 - ``close_goals`` (0: never) is the fraction of recoloured episodes whose first two goal colours
-  lie ``min_separation`` to ``min_separation + close_width`` degrees apart (20° to 30°). Panel A's
-  hardest tasks on both test rows are its 20° goal pairs (40° / 60° seen, 80° / 100° unseen), and
-  a uniform draw gives a goal pair under 30° in 5 % of the episodes.
+  (the demo's first two steps) lie ``min_separation`` to ``min_separation + close_width`` degrees
+  apart (20° to 30°). Panel A's hardest tasks on both test rows are its 20° goal pairs (40° / 60°
+  seen, 80° / 100° unseen), and a uniform draw gives a goal pair under 30° in 5–6 % of the episodes.
 - Each colour keeps its saturation and value; only the hue changes.
 - The same new colours serve both videos of the episode (demo and target), so that the demo's
   steps still name the target's.
@@ -81,7 +81,7 @@ class TargetRecoloring:
         max_colors: the most distinct colours an episode's two videos show (checked at once to be
             drawable).
         close_goals: the fraction of recoloured episodes whose first two goal colours (the demo's
-            labels) are drawn ``min_separation`` to ``min_separation + close_width`` apart.
+            first two steps) are drawn ``min_separation`` to ``min_separation + close_width`` apart.
         env_kwargs: ``MultiReacherEnv`` arguments of the stored videos (``n_targets``, ``n_joints``,
             ``image_size``); the renderer is made on first use, in the process that uses it.
     """
@@ -103,14 +103,22 @@ class TargetRecoloring:
         self._env = None
         # fail now, not in a DataLoader worker, if one try of an episode's draw fails (seeded, so the
         # same every run)
+        held = f"the held-out hues {self.held_out_hues.round(0).tolist()} (margin {self.margin:g}°)"
         try:
             self.draw_hues(np.random.default_rng(0), max_colors)
-            if self.close_goals > 0 and max_colors >= 2:
-                self.draw_hues(np.random.default_rng(0), max_colors, close_pair=True)
         except RuntimeError:
             raise ValueError(
                 f"target recolouring (data.recolor_targets): {max_colors} hues {self.min_separation:g}° apart are (nearly) never drawn away "
-                f"from the held-out hues {self.held_out_hues.round(0).tolist()} (margin {self.margin:g}°)") from None
+                f"from {held}") from None
+        if self.close_goals > 0 and max_colors >= 2:
+            if not self.close_width > 0:
+                raise ValueError(f"target recolouring (data.recolor_close_goals): expected a close_width above 0°, got {close_width!r}")
+            try:
+                self.draw_hues(np.random.default_rng(0), max_colors, close_pair=True)
+            except RuntimeError:
+                raise ValueError(
+                    f"target recolouring (data.recolor_close_goals): {max_colors} hues {self.min_separation:g}° apart, two of them "
+                    f"within {self.min_separation + self.close_width:g}°, are (nearly) never drawn away from {held}") from None
 
     def _allowed_grid(self) -> np.ndarray:
         """Hues at 0.1° steps farther than ``margin`` from every held-out hue."""
@@ -151,6 +159,8 @@ class TargetRecoloring:
         close = sorted(set(int(c) for c in close_ids))
         if close and len(close) != 2:
             raise ValueError(f"target recolouring: a close pair is two colour ids, got {close}")
+        if set(close) - set(int(c) for c in color_ids):
+            raise ValueError(f"target recolouring: the close pair {close} is not among the colours {sorted(set(color_ids))}")
         ids = close + sorted(set(int(c) for c in color_ids) - set(close))
         hues = self.draw_hues(rng, len(ids), close_pair=bool(close))
         colors = {}
@@ -183,7 +193,10 @@ class TargetRecoloring:
         close_ids: list[int] = []
         # drawn only when asked for, so that runs without it keep their streams
         if self.close_goals > 0 and rng.random() < self.close_goals:
-            goals = sorted(set(int(c) for c in np.unique(videos[0].labels)) & set(ids))
+            # the demo's first two steps (tasks of three goals reach them in a random order per video)
+            labels = np.asarray(videos[0].labels)
+            reached = labels[np.sort(np.unique(labels, return_index=True)[1])]
+            goals = [int(c) for c in reached if int(c) in set(ids)]
             close_ids = goals[:2] if len(goals) >= 2 else []
         colors = self.new_colors(rng, ids, close_ids)
         return [replace(video, frames=self.render(self.scenes[index], colors)) for video, index in zip(videos, indices)]
