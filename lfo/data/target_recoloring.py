@@ -156,12 +156,13 @@ class TargetRecoloring:
                    close_ids: Sequence[int] = ()) -> dict[int, tuple[float, float, float]]:
         """A new RGB colour for each distinct colour id: a drawn hue at the colour's own saturation
         and value. Two ``close_ids`` (colours among ``color_ids``) get a close pair of hues."""
+        distinct = set(int(c) for c in color_ids)
         close = sorted(set(int(c) for c in close_ids))
         if close and len(close) != 2:
             raise ValueError(f"target recolouring: a close pair is two colour ids, got {close}")
-        if set(close) - set(int(c) for c in color_ids):
-            raise ValueError(f"target recolouring: the close pair {close} is not among the colours {sorted(set(color_ids))}")
-        ids = close + sorted(set(int(c) for c in color_ids) - set(close))
+        if set(close) - distinct:
+            raise ValueError(f"target recolouring: the close pair {close} is not among the colours {sorted(distinct)}")
+        ids = close + sorted(distinct - set(close))
         hues = self.draw_hues(rng, len(ids), close_pair=bool(close))
         colors = {}
         for color_id, hue in zip(ids, hues):
@@ -196,7 +197,8 @@ class TargetRecoloring:
             # the demo's first two steps (tasks of three goals reach them in a random order per video)
             labels = np.asarray(videos[0].labels)
             reached = labels[np.sort(np.unique(labels, return_index=True)[1])]
-            goals = [int(c) for c in reached if int(c) in set(ids)]
+            shown = set(ids)
+            goals = [int(c) for c in reached if int(c) in shown]
             close_ids = goals[:2] if len(goals) >= 2 else []
         colors = self.new_colors(rng, ids, close_ids)
         return [replace(video, frames=self.render(self.scenes[index], colors)) for video, index in zip(videos, indices)]
