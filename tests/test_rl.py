@@ -344,6 +344,17 @@ def test_subtask_not_in_task_and_bad_settings_are_clear_errors():
         _ = PPOSettings(n_steps=100, n_minibatches=32).batch_size
     with pytest.raises(ValueError, match="subtask 5"):
         PPOEvaluation(subtasks=[5]).on_fit_start(None, type("M", (), {"task_info": TASK})())
+    # per-subtask settings are checked as ppo is, naming the key
+    with pytest.raises(ValueError, match=r"subtask_ppo\.0: unknown PPO setting"):
+        PPOEvaluation(subtask_ppo={0: {"n_env": 4}})
+    with pytest.raises(ValueError, match=r"subtask_ppo\.1: .*not divisible"):
+        PPOEvaluation(ppo={"n_minibatches": 32}, subtask_ppo={1: {"n_steps": 100}})
+    with pytest.raises(ValueError, match=r"subtask_ppo\.first: expected a subtask id"):
+        PPOEvaluation(subtask_ppo={"first": {"n_envs": 4}})
+    with pytest.raises(ValueError, match=r"subtask_ppo\.0\.max_episode_steps: .*set it in"):
+        PPOEvaluation(subtask_ppo={0: {"max_episode_steps": 50}})
+    with pytest.raises(ValueError, match=r"subtask_ppo: subtask 3"):
+        PPOEvaluation(subtask_ppo={3: {"n_envs": 2}}).on_fit_start(None, type("M", (), {"task_info": TASK})())
 
 
 def test_previous_target_start_holds_for_auto_resets_and_leaves_subtask_0_random():
@@ -528,6 +539,7 @@ def test_tiny_ppo_runs_through_the_callback(expert_videos, tmp_path):
         ppo={"total_timesteps": 64, "n_steps": 32, "n_minibatches": 2, "n_epochs": 1, "eval_episodes": 2,
              "max_episode_steps": 16, "bc_epochs": 1},
         gt_reward=True, behavior_cloning=True, chain_trials=2,
+        subtask_ppo={0: {"n_envs": 2, "n_steps": 16}},  # subtask 0 on two envs, subtask 1 on ppo's one
     )
     _, trainer = _fit_reward(expert_videos[:6], tmp_path, max_steps=2, callbacks=[callback])
     metrics = trainer.callback_metrics
@@ -538,6 +550,10 @@ def test_tiny_ppo_runs_through_the_callback(expert_videos, tmp_path):
     assert (tmp_path / "ppo" / "final" / "ppo_subtask_0" / "progress.csv").is_file()
     results = json.loads((tmp_path / "ppo" / "final" / "results.json").read_text())
     assert results["success_curves"] == "success_curves.png"
+    assert results["subtasks"]["ppo_subtask_0"]["ppo_overrides"] == {"n_envs": 2, "n_steps": 16}
+    assert "ppo_overrides" not in results["subtasks"]["ppo_subtask_1"]
+    for prefix in ("ppo", "ppo_gt"):
+        assert [load_policy(tmp_path / "ppo" / "final" / f"{prefix}_subtask_{k}")[0].n_envs for k in (0, 1)] == [2, 1]
     assert (tmp_path / "ppo" / "final" / "success_curves.png").stat().st_size > 0
     # the curve each policy wrote reads back as the run recorded it
     curve = read_curve(tmp_path / "ppo" / "final" / "ppo_gt_subtask_1")

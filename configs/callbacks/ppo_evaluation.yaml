@@ -19,6 +19,9 @@ ppo_evaluation:
   # and to wandb when logger=wandb; with chain_trials also one whole-task trial; 0: none)
   rollout_videos: 2
   output_dir: ${paths.output_dir}
+  # beyond the paper: one subtask's PPO settings on top of ppo below, e.g. {0: {n_envs: 4, n_steps: 512}}
+  # (docs/results.md, Table II, twenty-fourth session); max_episode_steps stays in ppo (null: none)
+  subtask_ppo: null
   # REFERENCE §4 defaults (lfo.rl.ppo.PPOSettings)
   ppo:
     total_timesteps: 1000000

@@ -12,6 +12,11 @@ checkpoint of the run's ModelCheckpoint (by its monitored validation metric, ``v
 overfitting training happened to land; ``"last"`` takes the final weights. Every-N-epochs runs
 always use the current weights.
 
+Per-subtask PPO settings (``subtask_ppo``, beyond the paper): ``{0: {n_envs: 4, n_steps: 512}}``
+trains subtask 0's policies with those settings on top of ``ppo`` and every other subtask with
+``ppo`` alone; ``results.json`` records each policy's overrides. The whole task's step limit per
+subtask is shared, so ``max_episode_steps`` stays in ``ppo``.
+
 Metrics (into the loggers and ``trainer.callback_metrics``, hence ``metrics.json``):
 ``ppo/success_rate`` and ``ppo/true_return`` (means over subtasks), per subtask
 ``ppo/success_rate_subtask_<k>``, ``ppo/true_return_subtask_<k>``, ``ppo/steps_per_s``; with
@@ -64,10 +69,12 @@ class PPOEvaluation(L.Callback):
         rollout_videos: int = 2,
         reward_weights: str = "best",
         output_dir: str | None = None,
+        subtask_ppo: dict | None = None,
     ):
         super().__init__()
         # bad settings fail here, before any training
         self.settings = PPOSettings.from_dict(dict(ppo) if ppo is not None else None)
+        self.subtask_ppo = self._subtask_overrides(dict(ppo or {}), subtask_ppo)
         if every_n_epochs < 0 or chain_trials < 0 or rollout_videos < 0:
             raise ValueError(f"callbacks.ppo_evaluation: every_n_epochs, chain_trials and rollout_videos must be "
                              f">= 0, got {every_n_epochs}, {chain_trials}, {rollout_videos}")
@@ -96,6 +103,34 @@ class PPOEvaluation(L.Callback):
         if self.behavior_cloning:
             for k in self._subtasks(task):
                 demo_subtask_pairs(task, k)
+        for k in self.subtask_ppo:
+            try:
+                subtask_target(task, k)
+            except ValueError as error:
+                raise ValueError(f"callbacks.ppo_evaluation.subtask_ppo: {error}") from None
+
+    @staticmethod
+    def _subtask_overrides(ppo: dict, subtask_ppo: dict | None) -> dict[int, tuple[dict, PPOSettings]]:
+        """subtask id -> (its overrides, ``ppo`` with them), each checked as ``ppo`` is."""
+        overrides = {}
+        for key, values in dict(subtask_ppo or {}).items():
+            where = f"callbacks.ppo_evaluation.subtask_ppo.{key}"
+            try:
+                k = int(key)
+            except (TypeError, ValueError):
+                raise ValueError(f"{where}: expected a subtask id (an integer) as the key") from None
+            values = dict(values or {})
+            if "max_episode_steps" in values:
+                raise ValueError(f"{where}.max_episode_steps: the chained whole task shares one step limit per "
+                                 "subtask; set it in callbacks.ppo_evaluation.ppo")
+            try:
+                overrides[k] = (values, PPOSettings.from_dict({**ppo, **values}))
+            except (TypeError, ValueError) as error:
+                raise ValueError(f"{where}: {error}") from None
+        return overrides
+
+    def _settings(self, subtask: int) -> PPOSettings:
+        return self.subtask_ppo[subtask][1] if subtask in self.subtask_ppo else self.settings
 
     @staticmethod
     def _task(pl_module) -> dict:
@@ -153,11 +188,11 @@ class PPOEvaluation(L.Callback):
                 successes, returns, speeds = [], [], []
                 for k in self._subtasks(task):
                     name = f"{prefix}_subtask_{k}"
-                    make_env = subtask_env_factory(task, k, self.settings.max_episode_steps,
-                                                   start=self.settings.subtask_start)
+                    settings = self._settings(k)
+                    make_env = subtask_env_factory(task, k, settings.max_episode_steps, start=settings.subtask_start)
                     reward = pl_module.reward(k) if learned else None
                     bc_pairs = demo_subtask_pairs(task, k) if self.behavior_cloning else None
-                    run = train_ppo(self.settings, make_env, reward, root / name, bc_pairs)
+                    run = train_ppo(settings, make_env, reward, root / name, bc_pairs)
                     successes.append(run.evaluation["success_rate"])
                     returns.append(run.evaluation["true_return"])
                     speeds.append(run.steps_per_s)
@@ -167,12 +202,13 @@ class PPOEvaluation(L.Callback):
                         **run.evaluation, "wall_s": run.wall_s, "steps_per_s": run.steps_per_s,
                         "steps": int(run.model.num_timesteps),
                         **({"restarts": run.restarts} if run.restarts else {}),
+                        **({"ppo_overrides": self.subtask_ppo[k][0]} if k in self.subtask_ppo else {}),
                     }
                     curves[name] = run.curve
                     policy = SubtaskPolicy(run.model, run.obs_rms)
                     if self.rollout_videos:
                         rollouts = record_episodes(policy, make_env, self.rollout_videos,
-                                                   seed=self.settings.seed + ROLLOUT_SEED_OFFSET)
+                                                   seed=settings.seed + ROLLOUT_SEED_OFFSET)
                         published = self._publish_rollouts(trainer, tag, name, root, rollouts)
                         results["subtasks"][name]["rollouts"] = published
                     if learned:
