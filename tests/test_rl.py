@@ -351,6 +351,8 @@ def test_subtask_not_in_task_and_bad_settings_are_clear_errors():
         PPOEvaluation(ppo={"n_minibatches": 32}, subtask_ppo={1: {"n_steps": 100}})
     with pytest.raises(ValueError, match=r"subtask_ppo\.first: expected a subtask id"):
         PPOEvaluation(subtask_ppo={"first": {"n_envs": 4}})
+    with pytest.raises(ValueError, match=r"subtask_ppo\.0: expected a mapping"):
+        PPOEvaluation(subtask_ppo={0: 4})
     with pytest.raises(ValueError, match=r"subtask_ppo\.0\.max_episode_steps: .*set it in"):
         PPOEvaluation(subtask_ppo={0: {"max_episode_steps": 50}})
     with pytest.raises(ValueError, match=r"subtask_ppo: subtask 3"):

@@ -35,10 +35,12 @@ a WandbLogger gets them under ``ppo_rollouts/<tag>/<prefix>_subtask_<k>`` (and `
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from pathlib import Path
 
 import lightning as L
 import torch
+from omegaconf import DictConfig, OmegaConf
 
 from lfo import runs
 from lfo.plots import log_images, save_figure, success_curve_figure
@@ -112,14 +114,16 @@ class PPOEvaluation(L.Callback):
     @staticmethod
     def _subtask_overrides(ppo: dict, subtask_ppo: dict | None) -> dict[int, tuple[dict, PPOSettings]]:
         """subtask id -> (its overrides, ``ppo`` with them), each checked as ``ppo`` is."""
+        if isinstance(subtask_ppo, DictConfig):  # plain values, so that results.json can hold them
+            subtask_ppo = OmegaConf.to_container(subtask_ppo, resolve=True)
         overrides = {}
         for key, values in dict(subtask_ppo or {}).items():
             where = f"callbacks.ppo_evaluation.subtask_ppo.{key}"
-            try:
-                k = int(key)
-            except (TypeError, ValueError):
-                raise ValueError(f"{where}: expected a subtask id (an integer) as the key") from None
-            values = dict(values or {})
+            if isinstance(key, bool) or not (isinstance(key, int) or (isinstance(key, str) and key.isdigit())):
+                raise ValueError(f"{where}: expected a subtask id (an integer) as the key")
+            if not isinstance(values, Mapping):
+                raise ValueError(f"{where}: expected a mapping of PPO settings, e.g. {{n_envs: 4}}, got {values!r}")
+            k, values = int(key), dict(values)
             if "max_episode_steps" in values:
                 raise ValueError(f"{where}.max_episode_steps: the chained whole task shares one step limit per "
                                  "subtask; set it in callbacks.ppo_evaluation.ppo")
