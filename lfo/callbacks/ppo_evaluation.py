@@ -76,7 +76,10 @@ class PPOEvaluation(L.Callback):
         super().__init__()
         # bad settings fail here, before any training
         self.settings = PPOSettings.from_dict(dict(ppo) if ppo is not None else None)
-        self.subtask_ppo = self._subtask_overrides(dict(ppo or {}), subtask_ppo)
+        self.subtask_ppo = self._subtask_overrides(subtask_ppo)
+        # each subtask's overrides on top of ppo, checked as ppo is
+        self._subtask_settings = {k: self._checked_settings(k, {**dict(ppo or {}), **values})
+                                  for k, values in self.subtask_ppo.items()}
         if every_n_epochs < 0 or chain_trials < 0 or rollout_videos < 0:
             raise ValueError(f"callbacks.ppo_evaluation: every_n_epochs, chain_trials and rollout_videos must be "
                              f">= 0, got {every_n_epochs}, {chain_trials}, {rollout_videos}")
@@ -112,8 +115,8 @@ class PPOEvaluation(L.Callback):
                 raise ValueError(f"callbacks.ppo_evaluation.subtask_ppo: {error}") from None
 
     @staticmethod
-    def _subtask_overrides(ppo: dict, subtask_ppo: dict | None) -> dict[int, tuple[dict, PPOSettings]]:
-        """subtask id -> (its overrides, ``ppo`` with them), each checked as ``ppo`` is."""
+    def _subtask_overrides(subtask_ppo: dict | None) -> dict[int, dict]:
+        """subtask id -> its PPO overrides, as plain values."""
         if isinstance(subtask_ppo, DictConfig):  # plain values, so that results.json can hold them
             subtask_ppo = OmegaConf.to_container(subtask_ppo, resolve=True)
         overrides = {}
@@ -127,14 +130,18 @@ class PPOEvaluation(L.Callback):
             if "max_episode_steps" in values:
                 raise ValueError(f"{where}.max_episode_steps: the chained whole task shares one step limit per "
                                  "subtask; set it in callbacks.ppo_evaluation.ppo")
-            try:
-                overrides[k] = (values, PPOSettings.from_dict({**ppo, **values}))
-            except (TypeError, ValueError) as error:
-                raise ValueError(f"{where}: {error}") from None
+            overrides[k] = values
         return overrides
 
+    @staticmethod
+    def _checked_settings(subtask: int, values: dict) -> PPOSettings:
+        try:
+            return PPOSettings.from_dict(values)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"callbacks.ppo_evaluation.subtask_ppo.{subtask}: {error}") from None
+
     def _settings(self, subtask: int) -> PPOSettings:
-        return self.subtask_ppo[subtask][1] if subtask in self.subtask_ppo else self.settings
+        return self._subtask_settings.get(subtask, self.settings)
 
     @staticmethod
     def _task(pl_module) -> dict:
@@ -206,7 +213,7 @@ class PPOEvaluation(L.Callback):
                         **run.evaluation, "wall_s": run.wall_s, "steps_per_s": run.steps_per_s,
                         "steps": int(run.model.num_timesteps),
                         **({"restarts": run.restarts} if run.restarts else {}),
-                        **({"ppo_overrides": self.subtask_ppo[k][0]} if k in self.subtask_ppo else {}),
+                        **({"ppo_overrides": self.subtask_ppo[k]} if k in self.subtask_ppo else {}),
                     }
                     curves[name] = run.curve
                     policy = SubtaskPolicy(run.model, run.obs_rms)
