@@ -444,6 +444,7 @@ def test_restarts_chosen_early_train_only_the_kept_one_on_as_if_never_paused(tmp
     kept = next(r for r in record if r["kept"])
     # seed 6 keeps its first restart: it waited while the second trained, so the pause is tested
     assert kept["seed"] == 6 and [r["steps"] for r in record] == [128, 64]
+    assert sum(r["steps"] for r in record) == settings.steps_per_policy
     assert kept["training_return"] == max(r["training_return"] for r in record)  # the returns at 64 steps
     # the kept restart went on exactly as an uninterrupted run of its seed
     alone = train_ppo(replace(settings, restarts=1, restart_select_at=0, seed=kept["seed"]), make_env,
@@ -453,6 +454,18 @@ def test_restarts_chosen_early_train_only_the_kept_one_on_as_if_never_paused(tmp
     assert [row["steps"] for row in run.curve] == [row["steps"] for row in alone.curve]
     with pytest.raises(ValueError, match="restart_select_at"):
         PPOSettings(total_timesteps=100, restart_select_at=200)
+
+
+def test_steps_per_policy_counts_whole_rollouts_as_ppo_trains_them(tmp_path):
+    settings = PPOSettings(total_timesteps=100, n_steps=32, n_minibatches=2, n_epochs=1, n_envs=1,
+                           eval_episodes=0, max_episode_steps=20, restarts=2, restart_select_at=40, seed=0,
+                           progress_bar=False)
+    assert settings.steps_per_policy == 128 + 64  # 100 and 40 rounded up to rollouts of 32
+    assert replace(settings, n_envs=2).steps_per_policy == 128 + 64  # rollouts of 64
+    assert replace(settings, restarts=1, restart_select_at=0).steps_per_policy == 128
+    train_ppo(settings, subtask_env_factory(TASK, 0, settings.max_episode_steps), _random_reward(), output_dir=tmp_path)
+    record = json.loads((tmp_path / "restarts.json").read_text())
+    assert sum(r["steps"] for r in record) == settings.steps_per_policy
 
 
 def test_entropy_bonus_falls_on_its_schedule_and_reaches_the_updates(tmp_path):

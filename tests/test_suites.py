@@ -98,7 +98,7 @@ def test_table2_classifier_clips_localizes_with_the_classifier_and_counts_every_
         ppo = columns[name][1].callbacks.ppo_evaluation
         assert ppo.ppo.restarts == 2 and ppo.ppo.ent_coef == 0.01 and ppo.ppo.total_timesteps == 300_000
         assert ppo.ppo.subtask_start == "previous_target" and ppo.chain_trials == 300
-        assert ppo_steps(columns[name][1]) == 600_000  # both restarts spend the budget
+        assert ppo_steps(columns[name][1]) == 2 * 301_056  # both restarts spend the budget, in whole rollouts
     assert list(cfg.suite.seeds) == [0, 1, 2, 3]
     # the seeds share the classifier, as they share table2_localized's MAML localizer
     with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
@@ -122,7 +122,7 @@ def test_table2_meta_clips_localizes_with_head_only_maml_at_its_best_checkpoint(
         ppo = columns[name][1].callbacks.ppo_evaluation
         assert ppo.ppo.restarts == 2 and ppo.ppo.ent_coef == 0.01 and ppo.ppo.total_timesteps == 300_000
         # the losing restart stops at restart_select_at: only its steps until then count
-        assert ppo.ppo.restart_select_at == 200_000 and ppo_steps(columns[name][1]) == 500_000
+        assert ppo.ppo.restart_select_at == 200_000 and ppo_steps(columns[name][1]) == 301_056 + 200_704
     _, classifier_clips = _columns(["experiment=table2_classifier_clips"], tmp_path)
     assert classifier_clips["localizer_clips"][1].data.localizer_ckpt.endswith("/checkpoints/last.ckpt")
 
@@ -143,7 +143,7 @@ def test_table2_keypoints_gives_every_paper_source_the_same_recipe(tmp_path):
         ppo = column.callbacks.ppo_evaluation
         assert ppo.behavior_cloning is True and ppo.ppo.subtask_start == "previous_target"
         assert ppo.ppo.joint_speed_cost == 0.002 and ppo.ppo.ent_coef == 0.01
-        assert ppo.ppo.restarts == 2 and ppo_steps(column) == 600_000  # both restarts to 3e5
+        assert ppo.ppo.restarts == 2 and ppo_steps(column) == 2 * 301_056  # both restarts to 3e5 (147 rollouts)
     assert columns["gt_segmentation"][1].callbacks.ppo_evaluation.gt_reward is True
     assert columns["single_demo"][1].callbacks.model_checkpoint.monitor is None
     assert columns["localizer_clips"][1].data.localizer_boundary_trim == 24
@@ -151,7 +151,7 @@ def test_table2_keypoints_gives_every_paper_source_the_same_recipe(tmp_path):
 
 
 def test_table2_body_reads_each_source_from_its_column_and_prefix(tmp_path):
-    cfg, _ = _columns(["experiment=table2", "suite.ppo_steps=500"], tmp_path)
+    cfg, _ = _columns(["experiment=table2", "suite.ppo_steps=4096"], tmp_path)
     results = {
         "gt_segmentation": {"ppo/success_rate_subtask_0": 0.5, "ppo/success_rate_subtask_1": 0.6,
                             "ppo_gt/success_rate_subtask_0": 0.9, "ppo_gt/success_rate_subtask_1": 1.0},
@@ -159,21 +159,21 @@ def test_table2_body_reads_each_source_from_its_column_and_prefix(tmp_path):
                             "ppo/whole_task_success": 0.55},
         "single_demo": {"ppo/success_rate_subtask_0": 0.1},
     }
-    _, columns = _columns(["experiment=table2", "suite.ppo_steps=500"], tmp_path)
+    _, columns = _columns(["experiment=table2", "suite.ppo_steps=4096"], tmp_path)
     steps = {name: ppo_steps(column) for name, (_, column) in columns.items()}
-    assert steps["localizer"] is None and steps["single_demo"] == 500
+    assert steps["localizer"] is None and steps["single_demo"] == 4096
     steps["single_demo"] = 100  # a column run (and read back) with another budget
     body = table2_body(cfg.suite, results, steps)
-    assert body["gt_reward"] == {"subtask_0": 0.9, "subtask_1": 1.0, "steps": 500}
-    assert body["gt_segmentation"] == {"subtask_0": 0.5, "subtask_1": 0.6, "steps": 500}
+    assert body["gt_reward"] == {"subtask_0": 0.9, "subtask_1": 1.0, "steps": 4096}
+    assert body["gt_segmentation"] == {"subtask_0": 0.5, "subtask_1": 0.6, "steps": 4096}
     assert body["localizer"]["subtask_1"] == 0.8 and body["whole_task"] == 0.55
     assert body["single_demo"] == {"subtask_0": 0.1, "subtask_1": None, "steps": 100}
     assert body["unsegmented"]["subtask_0"] is None
     record = {"command": "python train.py experiment=table2", "seeds": [0], "wall_s": 12.0, "machine": "2-core CPU"}
     markdown = table2_markdown("table2", body, record, {"localizer: test/miou_same_task": 0.4})
-    assert "| localizer | 0.7000 | 0.8000 | 0.8533 | 0.6800 | 500 |" in markdown
+    assert "| localizer | 0.7000 | 0.8000 | 0.8533 | 0.6800 | 4096 |" in markdown
     assert "| unsegmented | – | – |" in markdown
-    assert "| gt_segmentation_bc | – | – | – | – | 500 |" in markdown  # beyond the paper: no paper numbers
+    assert "| gt_segmentation_bc | – | – | – | – | 4096 |" in markdown  # beyond the paper: no paper numbers
     assert "**0.5500**" in markdown and "test/miou_same_task: 0.4000" in markdown
 
 

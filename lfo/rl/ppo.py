@@ -180,9 +180,13 @@ class PPOSettings:
 
     @property
     def steps_per_policy(self) -> int:
-        """Env steps spent on one policy, all restarts counted (the kept one trains to the end)."""
+        """Env steps spent on one policy, all restarts counted (the kept one trains to the end).
+        PPO trains in whole rollouts, so each budget is rounded up to one (3e5 with 2 048-step
+        rollouts is 301 056)."""
+        rollout = self.n_steps * self.n_envs
+        whole = lambda steps: -(-steps // rollout) * rollout  # noqa: E731
         select_at = self.restart_select_at or self.total_timesteps
-        return self.total_timesteps + (self.restarts - 1) * select_at
+        return whole(self.total_timesteps) + (self.restarts - 1) * whole(select_at)
 
     @property
     def batch_size(self) -> int:
