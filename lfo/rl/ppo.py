@@ -183,14 +183,20 @@ class PPOSettings:
         """Env steps spent on one policy, all restarts counted (the kept one trains to the end).
         PPO trains in whole rollouts, so each budget is rounded up to one (3e5 with 2 048-step
         rollouts is 301 056)."""
-        rollout = self.n_steps * self.n_envs
-        whole = lambda steps: -(-steps // rollout) * rollout  # noqa: E731
         select_at = self.restart_select_at or self.total_timesteps
-        return whole(self.total_timesteps) + (self.restarts - 1) * whole(select_at)
+        return self._whole_rollouts(self.total_timesteps) + (self.restarts - 1) * self._whole_rollouts(select_at)
+
+    @property
+    def rollout_size(self) -> int:
+        """Env steps in one rollout (all envs), the unit PPO trains and stops in."""
+        return self.n_steps * self.n_envs
+
+    def _whole_rollouts(self, steps: int) -> int:
+        return -(-steps // self.rollout_size) * self.rollout_size
 
     @property
     def batch_size(self) -> int:
-        rollout = self.n_steps * self.n_envs
+        rollout = self.rollout_size
         if rollout % self.n_minibatches:
             raise ValueError(
                 f"ppo: n_steps * n_envs = {rollout} is not divisible by n_minibatches = {self.n_minibatches}"
