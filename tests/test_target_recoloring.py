@@ -208,3 +208,45 @@ def test_close_goals_take_the_demos_first_two_steps_in_their_fraction_and_leave_
         assert [recoloring.draw_hues(rng, 4).tolist() for _ in range(2)] == [[300.1, 184.6, 121.5, 42.3], [111.5, 17.4, 48.8, 150.8]]
     with pytest.raises(ValueError, match="data.recolor_close_goals.*close_width"):
         TargetRecoloring(scenes, HELD_OUT, 1.0, env, max_colors=4, close_goals=0.5, close_width=0.0)
+
+
+def test_paler_colours_show_middle_red_at_full_green_and_keep_their_distance_in_rgb():
+    scenes = [VideoScene(np.zeros((2, 2)), np.zeros((4, 2)), (0, 1, 2, 3))]
+    env = {"n_targets": 4, "n_joints": 2, "image_size": 64}
+
+    def drawn(min_saturation):
+        recoloring = TargetRecoloring(scenes, HELD_OUT, 1.0, env, max_colors=4, min_saturation=min_saturation)
+        rng = np.random.default_rng(0)
+        return recoloring, [list(recoloring.new_colors(rng, [0, 1, 2, 3]).values()) for _ in range(300)]
+
+    def middle_red_at_full_green(episodes):
+        return sum(1 for colors in episodes for r, g, _ in colors if g > 0.999 and 0.3 < r < 0.7)
+
+    full, full_episodes = drawn(1.0)
+    assert full.margin_rgb == pytest.approx(1 / 6)
+    # full hues never show the red levels that tell 80° (.67, 1, 0) from 100° (.33, 1, 0)
+    assert middle_red_at_full_green(full_episodes) == 0
+    pale, episodes = drawn(0.5)
+    assert middle_red_at_full_green(episodes) >= 20
+    held = np.array([color_rgb(c) for c in HELD_OUT])
+    saturations = []
+    for colors in episodes:
+        rgb = np.array(colors)
+        assert np.linalg.norm(rgb[:, None] - held[None], axis=-1).min() >= 1 / 6 - 1e-9
+        apart = np.linalg.norm(rgb[:, None] - rgb[None], axis=-1)[np.triu_indices(len(rgb), 1)]
+        assert apart.min() >= 1 / 6 - 1e-9
+        saturations.extend(colorsys.rgb_to_hsv(*c)[1] for c in colors)
+    # the factor's range, nearly always drawn (a colour keeps its own saturation only when no try keeps the distance)
+    assert min(saturations) >= 0.5 - 1e-9 and np.mean(np.array(saturations) < 0.95) > 0.8
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match="data.recolor_min_saturation"):
+            TargetRecoloring(scenes, HELD_OUT, 1.0, env, max_colors=4, min_saturation=bad)
+    # the datamodule passes it on, and refuses it where it would do nothing
+    dm = ReacherDataModule(data_dir="unused", preset="a", recolor_targets=0.5, recolor_min_saturation=0.5,
+                           unseen_val_colors=[8, 9, 10, 11])
+    assert dm._recoloring([], 4).min_saturation == 0.5
+    for bad in (0.0, 1.5, True, "pale"):
+        with pytest.raises(ValueError, match="data.recolor_min_saturation"):
+            ReacherDataModule(data_dir="unused", preset="a", recolor_targets=0.5, recolor_min_saturation=bad)
+    with pytest.raises(ValueError, match="data.recolor_min_saturation.*recolor_targets above 0"):
+        ReacherDataModule(data_dir="unused", preset="a", recolor_min_saturation=0.5)

@@ -58,6 +58,12 @@ recolor_targets: 0.0
 # apart; panel A's hardest tasks are its 20° goal pairs (seen 40°/60°, unseen 80°/100°), which a
 # uniform draw gives in 5-6% of the episodes
 recolor_close_goals: 0.0
+# of those recoloured episodes' colours (beyond the paper), the lowest saturation factor: each drawn
+# colour's saturation is its own times U(this, 1) (1: off). Full hues outside the held-out windows
+# never show panel A's red at a middle level where green is 1, which is all that tells its unseen
+# 80° from 100°; paler colours do. Drawn colours keep 1/6 (the 10° margin) from every held-out colour
+# and each other in RGB too
+recolor_min_saturation: 1.0
 # "none of the above" test set (last test set, none_of_the_above): each held-out demo paired with a
 # video of another task that reaches one colour the demo shows but never reaches (its distractor);
 # those target snippets are labelled -1. null: on for preset b only. At most this many pairs per

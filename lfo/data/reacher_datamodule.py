@@ -208,6 +208,7 @@ class ReacherDataModule(L.LightningDataModule):
         color_mix: float = 0.0,
         recolor_targets: float = 0.0,
         recolor_close_goals: float = 0.0,
+        recolor_min_saturation: float = 1.0,
         none_test: bool | None = None,
         none_max_pairs_per_task: int = 25,
         unseen_val_colors: Sequence[int] | None = None,
@@ -293,6 +294,13 @@ class ReacherDataModule(L.LightningDataModule):
         _check_fraction("recolor_close_goals", hp.recolor_close_goals, "the fraction of recoloured episodes given close goal hues")
         if hp.recolor_close_goals > 0 and hp.recolor_targets <= 0:
             raise ValueError(f"data.recolor_close_goals={hp.recolor_close_goals} acts on recoloured episodes only; "
+                             "set data.recolor_targets above 0 too")
+        saturation = hp.recolor_min_saturation
+        if not isinstance(saturation, (int, float)) or isinstance(saturation, bool) or not 0.0 < saturation <= 1.0:
+            raise ValueError(f"data.recolor_min_saturation: expected the lowest saturation factor, a number in (0, 1] "
+                             f"(1: off), got {saturation!r}")
+        if saturation < 1.0 and hp.recolor_targets <= 0:
+            raise ValueError(f"data.recolor_min_saturation={saturation} acts on recoloured episodes only; "
                              "set data.recolor_targets above 0 too")
         if not 0.0 <= hp.heldout_fraction < 1.0:
             raise ValueError(f"data.heldout_fraction: expected a number in [0, 1), got {hp.heldout_fraction!r}")
@@ -566,7 +574,7 @@ class ReacherDataModule(L.LightningDataModule):
             return TargetRecoloring(
                 scenes, held_out, hp.recolor_targets,
                 {"n_targets": config["n_shown"], "n_joints": config["n_joints"], "image_size": config["image_size"]},
-                max_colors=max_colors, close_goals=hp.recolor_close_goals,
+                max_colors=max_colors, close_goals=hp.recolor_close_goals, min_saturation=hp.recolor_min_saturation,
             )
         except ValueError as error:
             raise ValueError(f"data.recolor_targets={hp.recolor_targets} with preset {hp.preset!r}: {error}") from error
@@ -583,9 +591,9 @@ class ReacherDataModule(L.LightningDataModule):
         for video, scene in zip(self.train_videos, scenes):
             colors_of_task.setdefault(video.task_id, set()).update(scene.color_ids)
         recoloring = self._recoloring(scenes, max(len(c) for c in colors_of_task.values()))
-        log.info("data.recolor_targets=%g (close goal hues in %g of them): %.0f%% of the hue circle may be drawn "
-                 "(held-out hues %s)", hp.recolor_targets, hp.recolor_close_goals, 100 * recoloring.allowed_fraction,
-                 recoloring.held_out_hues.round(0).tolist())
+        log.info("data.recolor_targets=%g (close goal hues in %g of them, saturation factor from %g): %.0f%% of the hue "
+                 "circle may be drawn (held-out hues %s)", hp.recolor_targets, hp.recolor_close_goals,
+                 hp.recolor_min_saturation, 100 * recoloring.allowed_fraction, recoloring.held_out_hues.round(0).tolist())
         return recoloring
 
     def _episodes_done_this_epoch(self) -> int:

@@ -17,7 +17,15 @@ random, and both videos are rendered again from their stored states.
   (the demo's first two steps) lie ``min_separation`` to ``min_separation + close_width`` degrees
   apart (20° to 30°). Panel A's hardest tasks on both test rows are its 20° goal pairs (40° / 60°
   seen, 80° / 100° unseen), and a uniform draw gives a goal pair under 30° in 5–6 % of the episodes.
-- Each colour keeps its saturation and value; only the hue changes.
+- Each colour keeps its saturation and value; only the hue changes, unless ``min_saturation`` is
+  below 1: then each colour's saturation is its own times U(``min_saturation``, 1). Full hues
+  outside panel A's held-out windows keep red within 1/6 of 0 or 1 wherever green is 1 (the
+  60-120° sector holds the held-out 80° and 100°), so training never shows the middle red levels
+  that tell the unseen 80° (.67, 1, 0) from 100° (.33, 1, 0); paler colours have them (120° at
+  saturation .6 is (.4, 1, .4)). A paler colour may lie nearer a held-out one in RGB than its hue
+  says, so each drawn colour also keeps the RGB distance of ``margin`` at full saturation
+  (10°: 1/6) from every held-out colour and from the episode's other colours, else it keeps its
+  own saturation.
 - The same new colours serve both videos of the episode (demo and target), so that the demo's
   steps still name the target's.
 
@@ -82,24 +90,35 @@ class TargetRecoloring:
             drawable).
         close_goals: the fraction of recoloured episodes whose first two goal colours (the demo's
             first two steps) are drawn ``min_separation`` to ``min_separation + close_width`` apart.
+        min_saturation: in (0, 1]; below 1, each drawn colour's saturation is its own times
+            U(min_saturation, 1) (1: each colour keeps its own).
         env_kwargs: ``MultiReacherEnv`` arguments of the stored videos (``n_targets``, ``n_joints``,
             ``image_size``); the renderer is made on first use, in the process that uses it.
     """
 
     def __init__(self, scenes: Sequence[VideoScene], held_out_color_ids: Sequence[int], probability: float,
                  env_kwargs: dict[str, Any], max_colors: int, margin: float = 10.0, min_separation: float = 20.0,
-                 close_goals: float = 0.0, close_width: float = 10.0):
+                 close_goals: float = 0.0, close_width: float = 10.0, min_saturation: float = 1.0):
         if not 0.0 < probability <= 1.0:
             raise ValueError(f"target recolouring (data.recolor_targets): expected a probability in (0, 1], got {probability!r}")
         if not 0.0 <= close_goals <= 1.0:
             raise ValueError(f"target recolouring (data.recolor_close_goals): expected a fraction in [0, 1], got {close_goals!r}")
+        if not 0.0 < min_saturation <= 1.0:
+            raise ValueError(f"target recolouring (data.recolor_min_saturation): expected a number in (0, 1] (1: off), "
+                             f"got {min_saturation!r}")
         self.scenes = list(scenes)
+        self.min_saturation = float(min_saturation)
+        self.held_out_rgb = np.array([color_rgb(c) for c in sorted(set(int(c) for c in held_out_color_ids))],
+                                     dtype=float).reshape(-1, 3)
         self.held_out_hues = np.array(sorted({round(color_hue(c), 6) for c in held_out_color_ids}), dtype=float)
         self.probability = float(probability)
         self.env_kwargs = dict(env_kwargs)
         self.margin, self.min_separation = float(margin), float(min_separation)
         self.close_goals, self.close_width = float(close_goals), float(close_width)
         self.allowed_hues = self._allowed_grid()
+        # the RGB distance of two full colours ``margin`` apart in hue
+        self.margin_rgb = float(np.linalg.norm(np.subtract(colorsys.hsv_to_rgb(0.0, 1.0, 1.0),
+                                                           colorsys.hsv_to_rgb(self.margin / 360.0, 1.0, 1.0))))
         self._env = None
         # fail now, not in a DataLoader worker, if one try of an episode's draw fails (seeded, so the
         # same every run)
@@ -154,8 +173,9 @@ class TargetRecoloring:
 
     def new_colors(self, rng: np.random.Generator, color_ids: Sequence[int],
                    close_ids: Sequence[int] = ()) -> dict[int, tuple[float, float, float]]:
-        """A new RGB colour for each distinct colour id: a drawn hue at the colour's own saturation
-        and value. Two ``close_ids`` (colours among ``color_ids``) get a close pair of hues."""
+        """A new RGB colour for each distinct colour id: a drawn hue at the colour's own value and
+        saturation (times a drawn factor when ``min_saturation`` < 1). Two ``close_ids`` (colours
+        among ``color_ids``) get a close pair of hues."""
         distinct = set(int(c) for c in color_ids)
         close = sorted(set(int(c) for c in close_ids))
         if close and len(close) != 2:
@@ -164,11 +184,25 @@ class TargetRecoloring:
             raise ValueError(f"target recolouring: the close pair {close} is not among the colours {sorted(distinct)}")
         ids = close + sorted(distinct - set(close))
         hues = self.draw_hues(rng, len(ids), close_pair=bool(close))
-        colors = {}
+        colors: dict[int, tuple[float, float, float]] = {}
         for color_id, hue in zip(ids, hues):
             _, saturation, value = colorsys.rgb_to_hsv(*color_rgb(color_id))
-            colors[color_id] = colorsys.hsv_to_rgb(hue / 360.0, saturation, value)
+            full = colorsys.hsv_to_rgb(hue / 360.0, saturation, value)
+            # drawn only when asked for, so that runs without it keep their streams
+            colors[color_id] = full if self.min_saturation >= 1.0 else self._paler(rng, hue, saturation, value, full, colors)
         return colors
+
+    def _paler(self, rng: np.random.Generator, hue: float, saturation: float, value: float,
+               full: tuple[float, float, float], drawn: dict[int, tuple[float, float, float]],
+               tries: int = 20) -> tuple[float, float, float]:
+        """``hue`` at a drawn lower saturation, at least ``margin_rgb`` from every held-out colour and
+        every colour already ``drawn``; ``full`` (the colour's own saturation) when no try is."""
+        others = np.concatenate([self.held_out_rgb, np.array(list(drawn.values()), dtype=float).reshape(-1, 3)])
+        for _ in range(tries):
+            rgb = colorsys.hsv_to_rgb(hue / 360.0, saturation * rng.uniform(self.min_saturation, 1.0), value)
+            if not len(others) or np.linalg.norm(others - np.array(rgb), axis=1).min() >= self.margin_rgb - 1e-9:
+                return rgb
+        return full
 
     def render(self, scene: VideoScene, colors: dict[int, tuple[float, float, float]]) -> np.ndarray:
         """The video of ``scene`` with its targets in ``colors`` (colour id -> RGB), (T, H, W, 3) uint8."""
