@@ -62,7 +62,8 @@ recolor_close_goals: 0.0
 # colour's saturation is its own times U(this, 1) (1: off). Full hues outside the held-out windows
 # never show panel A's red at a middle level where green is 1, which is all that tells its unseen
 # 80° from 100°; paler colours do. Drawn colours keep 1/6 (the 10° margin) from every held-out colour
-# and each other in RGB too
+# and each other in RGB too. Seed 2, 800 iterations, s = 0.5: 80° / 100° stayed at chance (0.34 against
+# 0.33) and the unseen row fell 0.711 -> 0.691 (docs/results.md, twenty-seventh session)
 recolor_min_saturation: 1.0
 # "none of the above" test set (last test set, none_of_the_above): each held-out demo paired with a
 # video of another task that reaches one colour the demo shows but never reaches (its distractor);
