@@ -292,16 +292,13 @@ class ReacherDataModule(L.LightningDataModule):
                              "labels but not a classifier's colour labels; it needs data.train_sampling=episodes, got "
                              f"{hp.train_sampling!r}")
         _check_fraction("recolor_close_goals", hp.recolor_close_goals, "the fraction of recoloured episodes given close goal hues")
-        if hp.recolor_close_goals > 0 and hp.recolor_targets <= 0:
-            raise ValueError(f"data.recolor_close_goals={hp.recolor_close_goals} acts on recoloured episodes only; "
-                             "set data.recolor_targets above 0 too")
         saturation = hp.recolor_min_saturation
         if not isinstance(saturation, (int, float)) or isinstance(saturation, bool) or not 0.0 < saturation <= 1.0:
             raise ValueError(f"data.recolor_min_saturation: expected the lowest saturation factor, a number in (0, 1] "
                              f"(1: off), got {saturation!r}")
-        if saturation < 1.0 and hp.recolor_targets <= 0:
-            raise ValueError(f"data.recolor_min_saturation={saturation} acts on recoloured episodes only; "
-                             "set data.recolor_targets above 0 too")
+        for key, on in (("recolor_close_goals", hp.recolor_close_goals > 0), ("recolor_min_saturation", saturation < 1.0)):
+            if on and hp.recolor_targets <= 0:
+                raise ValueError(f"data.{key}={hp[key]} acts on recoloured episodes only; set data.recolor_targets above 0 too")
         if not 0.0 <= hp.heldout_fraction < 1.0:
             raise ValueError(f"data.heldout_fraction: expected a number in [0, 1), got {hp.heldout_fraction!r}")
 

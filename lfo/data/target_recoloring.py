@@ -187,22 +187,21 @@ class TargetRecoloring:
         colors: dict[int, tuple[float, float, float]] = {}
         for color_id, hue in zip(ids, hues):
             _, saturation, value = colorsys.rgb_to_hsv(*color_rgb(color_id))
-            full = colorsys.hsv_to_rgb(hue / 360.0, saturation, value)
             # drawn only when asked for, so that runs without it keep their streams
-            colors[color_id] = full if self.min_saturation >= 1.0 else self._paler(rng, hue, saturation, value, full, colors)
+            colors[color_id] = (self._paler(rng, hue, saturation, value, colors) if self.min_saturation < 1.0
+                                else colorsys.hsv_to_rgb(hue / 360.0, saturation, value))
         return colors
 
     def _paler(self, rng: np.random.Generator, hue: float, saturation: float, value: float,
-               full: tuple[float, float, float], drawn: dict[int, tuple[float, float, float]],
-               tries: int = 20) -> tuple[float, float, float]:
+               drawn: dict[int, tuple[float, float, float]], tries: int = 20) -> tuple[float, float, float]:
         """``hue`` at a drawn lower saturation, at least ``margin_rgb`` from every held-out colour and
-        every colour already ``drawn``; ``full`` (the colour's own saturation) when no try is."""
+        every colour already ``drawn``; at its own ``saturation`` when no try is."""
         others = np.concatenate([self.held_out_rgb, np.array(list(drawn.values()), dtype=float).reshape(-1, 3)])
         for _ in range(tries):
             rgb = colorsys.hsv_to_rgb(hue / 360.0, saturation * rng.uniform(self.min_saturation, 1.0), value)
             if not len(others) or np.linalg.norm(others - np.array(rgb), axis=1).min() >= self.margin_rgb - 1e-9:
                 return rgb
-        return full
+        return colorsys.hsv_to_rgb(hue / 360.0, saturation, value)
 
     def render(self, scene: VideoScene, colors: dict[int, tuple[float, float, float]]) -> np.ndarray:
         """The video of ``scene`` with its targets in ``colors`` (colour id -> RGB), (T, H, W, 3) uint8."""
