@@ -1,0 +1,7 @@
+# Beyond the paper: validate, checkpoint and test an exponential moving average of the weights
+# (lfo/callbacks/weight_averaging.py); the optimizer still steps the raw weights, which checkpoints
+# keep for resuming. decay 0.99 averages over about the last 100 steps.
+# Use: python train.py "callbacks=[default,weight_averaging]"
+weight_averaging:
+  _target_: lfo.callbacks.weight_averaging.NetWeightAveraging
+  decay: 0.99
