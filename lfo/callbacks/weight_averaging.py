@@ -19,8 +19,8 @@ class NetWeightAveraging(EMAWeightAveraging):
 
     Lightning calls the callbacks' ``setup`` before the module's, and the localizers size their head
     from the datamodule there (``lfo.models.checkpoints.NetFromSpec``): the average would be copied
-    from a module without its net. So the module's ``setup`` runs first; it returns at once when
-    Lightning calls it again.
+    from a module without its net. So the module's ``setup`` runs first, and Lightning calls it
+    again: it must be safe to run twice (every lfo module's is; ``NetFromSpec.setup`` returns at once).
     """
 
     def __init__(self, decay: float = 0.99, update_starting_at_step: int | None = None):
