@@ -22,7 +22,7 @@ class WeightProbe(L.Callback):
     the weights each validation sees."""
 
     def __init__(self):
-        self.start, self.raw, self.validated = None, [], []
+        self.start, self.raw, self.validated, self.tested = None, [], [], None
 
     @staticmethod
     def _weights(pl_module):
@@ -37,6 +37,9 @@ class WeightProbe(L.Callback):
     def on_validation_batch_start(self, trainer, pl_module, batch, batch_idx, dataloader_idx=0):
         if batch_idx == 0:
             self.validated.append(self._weights(pl_module))
+
+    def on_test_batch_start(self, trainer, pl_module, batch, batch_idx, dataloader_idx=0):
+        self.tested = self._weights(pl_module)
 
 
 def _ema(history: list[dict]) -> dict:
@@ -59,6 +62,7 @@ def _fit(tmp_path, max_steps, ckpt_path=None):
         val_check_interval=1,
         num_sanity_val_steps=0,
         limit_val_batches=1,
+        limit_test_batches=1,
         inference_mode=False,
         logger=False,
         callbacks=[NetWeightAveraging(decay=DECAY), probe, ModelCheckpoint(dirpath=tmp_path / "ckpt", save_last=True)],
@@ -66,7 +70,10 @@ def _fit(tmp_path, max_steps, ckpt_path=None):
         enable_model_summary=False,
         default_root_dir=tmp_path,
     )
-    trainer.fit(model, datamodule=EpisodeDataModule(feature_sequences(), episodes_per_epoch=8), ckpt_path=ckpt_path)
+    data = EpisodeDataModule(feature_sequences(), episodes_per_epoch=8)
+    trainer.fit(model, datamodule=data, ckpt_path=ckpt_path)
+    # as lfo.training tests a fit: the saved checkpoint, by the same trainer
+    trainer.test(model, datamodule=data, ckpt_path=tmp_path / "ckpt" / "last.ckpt", weights_only=True)
     return model, probe, torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=True)
 
 
@@ -90,7 +97,9 @@ def test_validation_and_checkpoints_get_the_average_and_training_the_raw_weights
     _assert_close(_net(checkpoint["state_dict"]), _ema(probe.raw))
     _assert_close(_net(checkpoint["current_model_state"]), probe.raw[-1])
     assert int(checkpoint["averaging_state"]["n_averaged"]) == 3
-    # the fitted module ends on the average, and loading the checkpoint for a test gives it too
+    # the fitted module ends on the average, a test on the checkpoint by the same trainer runs on
+    # it, and so does one on the checkpoint loaded alone
+    _assert_close(probe.tested, _ema(probe.raw))
     _assert_close(_net(model.state_dict()), _ema(probe.raw))
     loaded = MetaLocalizer.load_from_checkpoint(tmp_path / "ckpt" / "last.ckpt", weights_only=True)
     _assert_close(_net(loaded.state_dict()), _ema(probe.raw))

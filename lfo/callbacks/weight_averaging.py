@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import lightning as L
 from lightning.pytorch.callbacks import EMAWeightAveraging
+from lightning.pytorch.trainer.states import TrainerFn
 
 
 class NetWeightAveraging(EMAWeightAveraging):
@@ -21,6 +22,10 @@ class NetWeightAveraging(EMAWeightAveraging):
     from the datamodule there (``lfo.models.checkpoints.NetFromSpec``): the average would be copied
     from a module without its net. So the module's ``setup`` runs first, and Lightning calls it
     again: it must be safe to run twice (every lfo module's is; ``NetFromSpec.setup`` returns at once).
+
+    Lightning also hands a checkpoint to the callbacks when ``trainer.test(ckpt_path=...)`` loads one
+    after the fit, and ``EMAWeightAveraging`` would then put the raw weights back in place of the
+    average: only a fit (resuming) restores them here.
     """
 
     def __init__(self, decay: float = 0.99, update_starting_at_step: int | None = None):
@@ -32,3 +37,7 @@ class NetWeightAveraging(EMAWeightAveraging):
         if stage == "fit":
             pl_module.setup(stage)
         super().setup(trainer, pl_module, stage)
+
+    def on_load_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict) -> None:
+        if trainer.state.fn == TrainerFn.FITTING:
+            super().on_load_checkpoint(trainer, pl_module, checkpoint)
