@@ -19,7 +19,7 @@ DECAY = 0.5
 
 class WeightProbe(L.Callback):
     """Listed after the average: the weights training starts from, the raw weights after each step,
-    the weights each validation sees."""
+    the weights each validation and the test see."""
 
     def __init__(self):
         self.start, self.raw, self.validated, self.tested = None, [], [], None

@@ -5,3 +5,5 @@
 weight_averaging:
   _target_: lfo.callbacks.weight_averaging.NetWeightAveraging
   decay: 0.99
+  # null: average from the first step; n: from step n on
+  update_starting_at_step: null
