@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import csv
 import importlib
-import io
 import json
 import math
 import os
@@ -88,23 +87,42 @@ def write_metrics(metrics: dict[str, Any], output_dir: str | Path) -> Path:
     return path
 
 
+def checkpoint_step(path: str | Path) -> int | None:
+    """The ``global_step`` a checkpoint file was saved at; None when ``path`` is no file (Lightning's
+    ``ckpt_path="last"`` and the like)."""
+    if not Path(path).is_file():
+        return None
+    return int(torch.load(path, map_location="cpu", weights_only=True, mmap=True)["global_step"])
+
+
 @rank_zero_only  # other ranks log nothing (their experiment is a dummy)
-def keep_csv_history(loggers) -> None:
-    """A resumed run (``ckpt_path=``) keeps the rows its CSV logs already hold.
+def keep_csv_history(loggers, resume_step: int | None = None) -> None:
+    """A resumed run (``ckpt_path=``) keeps the rows its CSV logs already hold, up to its checkpoint.
 
     Lightning's CSVLogger deletes an existing ``metrics.csv`` when its writer starts; this starts
     the writer, puts the old rows back and makes the writer know their columns, so that its later
-    saves append to them (or rewrite them under a wider header)."""
+    saves append to them (or rewrite them under a wider header). Rows at ``resume_step`` or later
+    were logged after the checkpoint by the process that stopped, and the resumed run logs those
+    steps again: they are dropped, so that each step is in the file once."""
     for logger in loggers:
         if not isinstance(logger, L.pytorch.loggers.CSVLogger):
             continue
         path = Path(logger.log_dir) / "metrics.csv"
         if not path.is_file():
             continue
-        history = path.read_bytes()  # bytes: the csv module's line endings stay as they were
+        # bytes, line by line: the csv module's line endings stay as they were
+        lines = path.read_bytes().splitlines(keepends=True)
+        header = next(csv.reader([lines[0].decode()]), []) if lines else []
+        if resume_step is not None and "step" in header:
+            column = header.index("step")
+
+            def before_resume(line: bytes) -> bool:
+                step = next(csv.reader([line.decode()]), [])[column:column + 1]
+                return not step or not step[0] or int(float(step[0])) < resume_step
+
+            lines = lines[:1] + [line for line in lines[1:] if before_resume(line)]
         writer = logger.experiment  # deletes the file
-        path.write_bytes(history)
-        header = next(csv.reader(io.StringIO(history.decode())), [])
+        path.write_bytes(b"".join(lines))
         writer.metrics_keys = sorted(set(writer.metrics_keys) | set(header))
 
 

@@ -44,7 +44,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
     loggers = runs.instantiate_group(cfg.get("logger"))
     trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
     if cfg.get("train") and cfg.get("ckpt_path"):
-        runs.keep_csv_history(loggers)
+        runs.keep_csv_history(loggers, resume_step=runs.checkpoint_step(cfg.ckpt_path))
     for logger in loggers:
         logger.log_hyperparams(OmegaConf.to_container(cfg, resolve=True))
 

@@ -221,6 +221,11 @@ def test_resume_continues_a_column_stopped_mid_training_from_its_last_checkpoint
     out.rename(moved)
     column = moved / "classifier"
     base = [o.replace(f"paths.output_dir={out}", f"paths.output_dir={moved}") for o in base]
+    # the stopped process had logged two steps past its checkpoint, which the resumed run logs again
+    with open(column / "csv" / "metrics.csv", newline="") as f:
+        header = next(csv.reader(f))
+    with open(column / "csv" / "metrics.csv", "a", newline="") as f:
+        csv.DictWriter(f, fieldnames=header).writerows([{"epoch": 0, "step": s, "train/loss": 99.0} for s in (2, 3)])
     # tested this time: its new test/* keys make Lightning rewrite the restored file under a wider header
     second = run_script("train.py", base + classifier_steps(4) + ["suite.resume=true", "test=true"], tmp_path, timeout=600)
     assert second.returncode == 0, second.stderr[-3000:]
@@ -230,10 +235,13 @@ def test_resume_continues_a_column_stopped_mid_training_from_its_last_checkpoint
     assert json.loads((column / "suite_column.json").read_text())["resumed_from"] == str(last)
     assert torch.load(last, weights_only=False)["global_step"] == 4  # overwritten, not beside it as last-v1.ckpt
     assert not list((column / "checkpoints").glob("last-v*.ckpt"))
-    # the first process's rows are kept; the second logged only its own two training steps
+    # the first process's rows up to the checkpoint are kept, those past it dropped; the second
+    # logged only its own two training steps
     with open(column / "csv" / "metrics.csv", newline="") as f:
-        trained = [int(row["step"]) for row in csv.DictReader(f) if row["train/loss"]]
-    assert trained[:2] == [0, 1] and len(trained) == 4 and min(trained[2:]) >= 2, trained
+        trained = [(int(row["step"]), float(row["train/loss"])) for row in csv.DictReader(f) if row["train/loss"]]
+    steps = [step for step, _ in trained]
+    assert steps[:2] == [0, 1] and len(steps) == 4 and min(steps[2:]) >= 2, trained
+    assert 99.0 not in [loss for _, loss in trained]
     assert (column / "metrics.json").is_file()
     with open(column / "csv" / "metrics.csv", newline="") as f:
         assert any(k.startswith("test/") for k in csv.DictReader(f).fieldnames)
