@@ -110,17 +110,16 @@ def keep_csv_history(loggers, resume_step: int | None = None) -> None:
         path = Path(logger.log_dir) / "metrics.csv"
         if not path.is_file():
             continue
-        # bytes, line by line: the csv module's line endings stay as they were
+        # kept as bytes, line by line, so that the csv module's line endings stay as they were;
+        # one row per line (metrics hold no newlines)
         lines = path.read_bytes().splitlines(keepends=True)
-        header = next(csv.reader([lines[0].decode()]), []) if lines else []
+        rows = list(csv.reader(line.decode() for line in lines))
+        header = rows[0] if rows else []
         if resume_step is not None and "step" in header:
             column = header.index("step")
-
-            def before_resume(line: bytes) -> bool:
-                step = next(csv.reader([line.decode()]), [])[column:column + 1]
-                return not step or not step[0] or int(float(step[0])) < resume_step
-
-            lines = lines[:1] + [line for line in lines[1:] if before_resume(line)]
+            steps = [row[column] if column < len(row) else "" for row in rows[1:]]
+            kept = [line for line, step in zip(lines[1:], steps) if not step or int(float(step)) < resume_step]
+            lines = lines[:1] + kept
         writer = logger.experiment  # deletes the file
         path.write_bytes(b"".join(lines))
         writer.metrics_keys = sorted(set(writer.metrics_keys) | set(header))
