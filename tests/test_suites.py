@@ -235,6 +235,8 @@ def test_resume_continues_a_column_stopped_mid_training_from_its_last_checkpoint
     assert json.loads((column / "suite_column.json").read_text())["resumed_from"] == str(last)
     assert torch.load(last, weights_only=False)["global_step"] == 4  # overwritten, not beside it as last-v1.ckpt
     assert not list((column / "checkpoints").glob("last-v*.ckpt"))
+    # the best save before the move is still tracked: one best file, not an untracked one beside a new one
+    assert len(list((column / "checkpoints").glob("step_*.ckpt"))) == 1
     # the first process's rows up to the checkpoint are kept, those past it dropped; the second
     # logged only its own two training steps
     with open(column / "csv" / "metrics.csv", newline="") as f:

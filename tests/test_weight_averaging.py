@@ -10,6 +10,7 @@ from hydra import compose, initialize_config_dir
 from lightning.pytorch.callbacks import ModelCheckpoint
 
 from lfo import runs
+from lfo.callbacks import checkpointing
 from lfo.callbacks.weight_averaging import NetWeightAveraging
 from lfo.models.meta_localizer_module import MetaLocalizer
 from test_meta_localizer_module import CONFIGS, GRU_SPEC, EpisodeDataModule, feature_sequences
@@ -127,4 +128,4 @@ def test_the_callbacks_config_adds_the_average_to_the_default_callbacks(tmp_path
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
         cfg = compose("train", overrides=overrides)
     kinds = [type(c) for c in runs.instantiate_group(cfg.callbacks)]
-    assert kinds == [ModelCheckpoint, NetWeightAveraging]
+    assert kinds == [checkpointing.ModelCheckpoint, NetWeightAveraging]

@@ -1,5 +1,6 @@
 model_checkpoint:
-  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  # Lightning's, keeping its best score when a run folder is moved and resumed (lfo/callbacks/checkpointing.py)
+  _target_: lfo.callbacks.checkpointing.ModelCheckpoint
   dirpath: ${paths.output_dir}/checkpoints
   filename: "step_{step:06d}"
   auto_insert_metric_name: false

@@ -1,1 +1,1 @@
-"""Lightning callbacks: segmentation plots, PPO evaluation, rollout videos, weight averaging."""
+"""Lightning callbacks: checkpointing, segmentation plots, PPO evaluation, rollout videos, weight averaging."""
