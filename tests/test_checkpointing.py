@@ -43,7 +43,7 @@ def _stopped_and_moved(tmp_path):
     _fit(tmp_path / "run", max_steps=2)
     moved = tmp_path / "moved"
     shutil.move(tmp_path / "run", moved)
-    return moved
+    return moved.resolve()  # as Lightning stores folders
 
 
 def test_a_moved_run_resumes_with_its_best_score_and_save(tmp_path):
