@@ -77,6 +77,7 @@ ppo_evaluation:
     # whose last training episodes earned the most learned reward (restarts.json in its folder)
     restarts: 1
     # with restarts: choose at this many steps and train only the kept one on (0: all to the end).
-    # At 2e5 of 3e5 the choice was the final one in 8 of 8 pairs (docs/results.md, Table II,
-    # fifteenth session)
+    # At 2e5 of 3e5 the choice was the final one in 8 of 8 pairs with the paper's g (docs/results.md,
+    # Table II, fifteenth session), in 6 of 8 with the keypoint g (eighteenth session), so
+    # experiment=table2_keypoints chooses at the end
     restart_select_at: 0

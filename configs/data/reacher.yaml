@@ -55,8 +55,8 @@ color_mix: 0.0
 # training pairs of close hues (lfo/data/target_recoloring.py)
 recolor_targets: 0.0
 # of those recoloured episodes, this fraction (0: none) draws the demo's first two goal colours 20-30°
-# apart; panel A's hardest tasks are its 20° goal pairs (seen 40°/60°, unseen 80°/100°), which a
-# uniform draw gives in 5-6% of the episodes
+# apart; panel A's hardest tasks are its 20° goal pairs (seen 40°/60°, unseen 80°/100°), and a
+# uniform draw puts the goal pair under 30° apart in only 5-6% of the episodes
 recolor_close_goals: 0.0
 # of those recoloured episodes' colours (beyond the paper), the lowest saturation factor: each drawn
 # colour's saturation is its own times U(this, 1) (1: off). Full hues outside the held-out windows

@@ -4,7 +4,7 @@
 # experiment=table1_a, but half of MAML's training episodes give each target colour a hue of its own
 # (data.recolor_targets=0.5, lfo/data/target_recoloring.py), drawn 20 degrees or more apart and
 # never within 10 degrees of a test or validation colour, so that training shows close hues. At
-# 1 200 iterations, on seeds 0 and 1, it lifted the unseen row from 0.587 to 0.683 and cost the
+# 1 200 iterations, on seeds 0 and 1, it lifted the unseen row from 0.586 to 0.683 and cost the
 # same-task row 0.886 -> 0.853; validation saw the same trade (docs/results.md, Table I panel A,
 # twenty-second and twenty-third sessions). The classifier column is table1_a's: its labels are
 # colours, which a recolouring would change.

@@ -36,8 +36,9 @@ suite:
     meta_learning:
       - model=maml_cnn3d_head
       - "model.init_from={classifier}/checkpoints/last.ckpt"
-      # 600: validation still rose at 300 (0.701) and to 599 (0.736; docs/results.md, panel B,
-      # eleventh session)
+      # 600: validation was still rising at 299 in the tenth session (0.677) and reached 0.736 at
+      # 599 (eleventh session); resumed to 1 200 it peaked at 800 (0.749), for +0.011 / -0.001 on
+      # the test (docs/results.md, panel B, fourteenth session), so 600 was kept
       - trainer.max_steps=600
       - trainer.val_check_interval=50
       # beyond the paper: one view, or the average over the 8 symmetries of the image plane,

@@ -119,7 +119,8 @@ suite:
       - callbacks.ppo_evaluation.ppo.total_timesteps=${suite.ppo_steps}
       - callbacks.ppo_evaluation.ppo.normalize_reward=${suite.ppo_normalize_reward}
       - callbacks.ppo_evaluation.ppo.curve_every=${suite.ppo_curve_every}
-  # beyond the paper (chosen on the gt-segmentation development cell's training episodes, docs/results.md)
+  # beyond the paper (chosen on the gt-segmentation development cell, subtask 0 with an earlier g, by its
+  # 50-episode curve evaluations, not the test episodes; docs/results.md, Table II)
   ppo_normalize_reward: true
   # success-vs-steps curve: a 50-episode deterministic evaluation every this many steps
   ppo_curve_every: 50000

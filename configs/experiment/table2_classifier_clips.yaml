@@ -1,5 +1,6 @@
 # @package _global_
-# Our best recipe for the paper's method so far (beyond the paper), four seeds:
+# The ninth session's recipe for the paper's method (beyond the paper; since overtaken by
+# experiment=table2_meta_clips and experiment=table2_keypoints), four seeds:
 #   python train.py experiment=table2_classifier_clips
 # On top of experiment=table2_localized: the clips are localized by the 10 000-step classifier
 # (nearest demo snippet; Table I's best localizer on the reward task's panel A before head-only

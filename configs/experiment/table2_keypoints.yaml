@@ -1,14 +1,15 @@
 # @package _global_
-# Table II with every reward source on the seventeenth session's recipe (beyond the paper), four
+# Table II with every reward source on the seventeenth and eighteenth sessions' recipe (beyond the paper), four
 # seeds:
 #   python train.py experiment=table2_keypoints
 # On top of experiment=table2_meta_clips (clips localized by head-only MAML, the same seeds, two PPO
 # restarts kept by learned return): g reads positions (model.embedder=keypoints), the learned
 # reward pays a joint-speed cost (ppo.joint_speed_cost=0.002, sixteenth session), both restarts
 # train to 3e5 steps (6e5 per policy), and the paper's five reward sources are all back, each with
-# the same g recipe and the same PPO. With that recipe the localized clips gave 0.96 / 0.89 per
-# subtask and 0.85 on the whole task, four seeds (docs/results.md, Table II, seventeenth and
-# eighteenth sessions).
+# the same g recipe and the same PPO. With that recipe (two restarts on both subtasks) the
+# localized clips gave 0.96 / 0.95 per subtask and 0.91 on the whole task, four seeds of separate
+# runs (docs/results.md, Table II, eighteenth session); seed 0 as one command: 0.937 / 0.990 and
+# 0.933 (twenty-sixth session).
 defaults:
   - table2_meta_clips
   - _self_

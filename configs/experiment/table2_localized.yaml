@@ -3,11 +3,12 @@
 # ground-truth clips with the same help, at the paper's PPO budget (beyond the paper):
 #   python train.py experiment=table2_localized
 # On top of experiment=table2_beyond's reward recipe: a longer localizer (1 100 first-order MAML
-# iterations, Table I's best), localized clips cut 24 frames short where they end at a predicted
+# iterations, Table I's best MAML at the time), localized clips cut 24 frames short where they end at a predicted
 # boundary (the localizer ends steps late, while the arm rests at its goal), the behavioural-cloning
 # warm start, and subtask 1's episodes starting at rest on subtask 0's target, where its clips and
 # the chained task start.
-# docs/results.md (Table II, fourth and fifth sessions) measures each piece.
+# docs/results.md (Table II, fourth and fifth sessions) measures the recipe as a whole; of its
+# pieces only subtask 1's start was measured on its own.
 defaults:
   - table2_beyond
   - _self_
