@@ -67,6 +67,18 @@ def test_second_order_gradients_flow_through_the_gru(use_cudnn):
     assert any(g.abs().sum() > 0 for g in second)
 
 
+@pytest.mark.parametrize("use_cudnn", [True, False])
+def test_the_gru_runs_without_cudnn_exactly_when_asked(use_cudnn):
+    # checkable on a CPU too: what cuDNN's switch says while the GRU itself runs
+    net = GRUNet(n_way=3, fc_dim=16, hidden_dim=8, use_cudnn=use_cudnn)
+    seen = []
+    net.backbone.gru.register_forward_pre_hook(lambda module, args: seen.append(torch.backends.cudnn.enabled))
+    with torch.backends.cudnn.flags(enabled=True):
+        net(torch.randn(4, 500))
+        assert torch.backends.cudnn.enabled  # restored after the forward
+    assert seen == [use_cudnn]
+
+
 # -- configs on the real Lightning path -----------------------------------------------------------
 def _compose(overrides: list[str]):
     GlobalHydra.instance().clear()

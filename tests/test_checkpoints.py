@@ -108,19 +108,25 @@ def test_checkpoint_callback_keeps_last_and_best_on_a_logged_key(resumed_runs):
     assert 0.0 <= float(callback_state["best_model_score"]) <= 1.0
 
 
-@pytest.mark.slow
-def test_finetune_loads_weights_only_without_the_head(resumed_runs):
+@pytest.fixture(scope="module")
+def finetuned_runs(resumed_runs):
+    """A classifier run, and a 2-way Reptile run fine-tuned from it (beside the resume runs); the log."""
     tmp = resumed_runs
     # a classifier checkpoint (head over the 4 training colours) starts a 2-way Reptile run
     _train(["model=classifier", "trainer.max_steps=2", "test=false"], tmp, tmp / "classifier")
-    source = _load(tmp / "classifier/checkpoints/last.ckpt")
     # lr 0: one optimizer step leaves the weights as loaded
     proc = _train(
         REPTILE + ["trainer.max_steps=1", "model.lr=0.0", f"model.init_from={tmp}/classifier/checkpoints/last.ckpt"],
         tmp, tmp / "finetuned",
     )
+    return tmp, proc.stdout + proc.stderr
+
+
+@pytest.mark.slow
+def test_finetune_loads_weights_only_without_the_head(finetuned_runs):
+    tmp, log = finetuned_runs
+    source = _load(tmp / "classifier/checkpoints/last.ckpt")
     tuned = _load(tmp / "finetuned/checkpoints/last.ckpt")
-    log = proc.stdout + proc.stderr
     # Lightning's lines once each: train.py imports it before Hydra sets up logging
     assert log.count("GPU available") == 1, log[-3000:]
     assert "missing (left fresh): ['head.bias', 'head.weight']" in log
@@ -140,12 +146,10 @@ def test_finetune_loads_weights_only_without_the_head(resumed_runs):
 
 
 @pytest.mark.slow
-def test_cli_checkpoints_load_with_weights_only(resumed_runs):
+def test_cli_checkpoints_load_with_weights_only(finetuned_runs):
+    tmp, _ = finetuned_runs
     for run in ["whole", "classifier", "finetuned"]:
-        path = resumed_runs / run / "checkpoints/last.ckpt"
-        if not path.is_file():
-            pytest.skip("the fine-tune test did not run")
-        module = runs.load_module(path)
+        module = runs.load_module(tmp / run / "checkpoints/last.ckpt")
         assert module.net is not None and sum(p.numel() for p in module.parameters()) > 0
 
 

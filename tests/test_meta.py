@@ -91,6 +91,9 @@ def test_a_maml_step_lowers_the_query_loss_on_a_fixed_episode():
     maml = l2l.algorithms.MAML(net, lr=0.1)
     outer = torch.optim.SGD(maml.parameters(), lr=0.05)
     loss_before = _maml_query_loss(maml, support, query)
+    with torch.no_grad():
+        unadapted = masked_cross_entropy(net(query[0]), query[1])
+    assert loss_before < unadapted - 1e-3  # the outer loss is the adapted clone's, and the demo helps
     outer.zero_grad()
     loss_before.backward()
     outer.step()

@@ -29,6 +29,7 @@ from lfo.data.episodes import (
     make_episode,
 )
 from lfo.decoding import HoldOutClassDataset
+from lfo.meta import masked_cross_entropy
 from lfo.models.meta_localizer_module import MetaLocalizer
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -176,6 +177,10 @@ def test_a_training_step_changes_every_weight_and_meta_training_lowers_the_query
         loss.backward()
         if not losses:
             assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.net.parameters())
+            with torch.no_grad():  # the loss is the adapted copies', not the meta-net's own
+                unadapted = np.mean([masked_cross_entropy(model.net(qx), qy).item()
+                                     for _, _, qx, qy in model._episodes(batch)])
+            assert abs(loss.item() - unadapted) > 1e-3
         optimizer.step()
         losses.append(loss.item())
     assert losses[-1] < losses[0] - 0.1
@@ -206,11 +211,16 @@ def test_head_only_inner_loop_adapts_the_head_and_meta_trains_every_weight():
 def test_validation_adapts_even_under_inference_mode(tmp_path):
     torch.manual_seed(0)
     model = MetaLocalizer(net=GRU_SPEC, algorithm="maml", inner_lr=0.5, inner_steps=5)
-    data = EpisodeDataModule(feature_sequences())
-    trainer = _trainer(tmp_path, inference_mode=True)
-    trainer.validate(model, datamodule=data)
-    adapted_miou = trainer.callback_metrics["val/miou"]
-    assert torch.isfinite(adapted_miou)
+
+    def val_miou(inference_mode):
+        trainer = _trainer(tmp_path, inference_mode=inference_mode)
+        trainer.validate(model, datamodule=EpisodeDataModule(feature_sequences()), verbose=False)
+        return float(trainer.callback_metrics["val/miou"])
+
+    under_inference_mode = val_miou(True)
+    assert under_inference_mode == pytest.approx(val_miou(False))  # the same adaptation either way
+    model.adapt = lambda support_x, support_y: model.net  # no adaptation at all
+    assert abs(val_miou(False) - under_inference_mode) > 0.05  # so adapting changes these labels
 
 
 class TwoValidationSets(EpisodeDataModule):
@@ -357,9 +367,12 @@ def test_none_of_the_above_on_episodes_whose_demo_lacks_a_goal(tmp_path):
     trainer.test(model, datamodule=data)
     metrics = trainer.callback_metrics
     for name in EpisodeDataModule.test_set_names:
-        recall = metrics[f"test/none_recall_{name}"]
-        assert 0.0 <= recall <= 1.0
+        # the test labels "none" at the model's threshold: its metrics are the sweep's row at 0.75
+        (at_threshold,) = model.none_threshold_sweep(name, [0.75])
+        for key in ("none_recall", "none_precision"):
+            assert float(metrics[f"test/{key}_{name}"]) == pytest.approx(at_threshold[key], nan_ok=True), (name, key)
     rows = model.none_threshold_sweep("same_task", [0.5, 0.75, 0.99])
+    assert rows[0]["none_recall"] != rows[2]["none_recall"]  # so the threshold in use matters
     assert [row["threshold"] for row in rows] == [0.5, 0.75, 0.99]
     # the held-out class is never predicted; a higher threshold finds more of its snippets
     assert rows[0]["none_recall"] <= rows[1]["none_recall"] <= rows[2]["none_recall"]

@@ -132,6 +132,10 @@ VAL_NONE_FAVOURS_80 = [_episode([0.7, 0.75, 0.9], [-1, -1, 0])]
 # validation episodes: an isolated flip that Viterbi (penalty 4) removes / a real 1-snippet segment
 FLIP = [_episode([0.8] * 5 + [0.4] + [0.8] * 4, [0] * 10)]
 SHORT_SEGMENT = [_episode([0.8] * 5 + [0.6] + [0.8] * 4, [0] * 5 + [1] + [0] * 4)]
+# the test episodes: two flips and a short segment, so that smoothing (flips 1.0, the segment 0.45)
+# and no smoothing (0.45, 1.0) give different means
+TEST_SAME = FLIP * 2 + SHORT_SEGMENT
+SMOOTHED, UNSMOOTHED = (1.0 + 1.0 + 0.45) / 3, (0.45 + 0.45 + 1.0) / 3
 
 
 class HandMadeEpisodes(L.LightningDataModule):
@@ -152,7 +156,7 @@ class HandMadeEpisodes(L.LightningDataModule):
         return self._loader(self.none_val)
 
     def test_dataloader(self):
-        return [self._loader(FLIP + SHORT_SEGMENT), self._loader(self.test_none)]
+        return [self._loader(TEST_SAME), self._loader(self.test_none)]
 
 
 def _test(tmp_path, data, **model_kwargs):
@@ -198,12 +202,13 @@ def test_the_switch_penalty_follows_the_validation_episodes_unless_set(tmp_path)
     _, smoothing_helps = _test(tmp_path, HandMadeEpisodes(FLIP, [], TEST_NONE))
     _, smoothing_hurts = _test(tmp_path, HandMadeEpisodes(SHORT_SEGMENT, [], TEST_NONE))
     assert smoothing_helps["test/viterbi_penalty"] == 4.0 and smoothing_hurts["test/viterbi_penalty"] == 0.0
-    # same test episodes (a flip, then a short real segment), scored with each choice
-    assert smoothing_helps["test/miou_smoothed_same_task"] == pytest.approx((1.0 + 0.45) / 2)
-    assert smoothing_hurts["test/miou_smoothed_same_task"] == pytest.approx((0.45 + 1.0) / 2)
-    assert smoothing_hurts["test/miou_smoothed_same_task"] == smoothing_hurts["test/miou_same_task"]
+    # the same test episodes, scored with each choice
+    assert smoothing_helps["test/miou_smoothed_same_task"] == pytest.approx(SMOOTHED)
+    assert smoothing_hurts["test/miou_smoothed_same_task"] == pytest.approx(UNSMOOTHED)
+    assert smoothing_hurts["test/miou_same_task"] == pytest.approx(UNSMOOTHED)
     _, fixed = _test(tmp_path, HandMadeEpisodes(SHORT_SEGMENT, [], TEST_NONE), switch_penalty=4.0)
     assert fixed["test/viterbi_penalty"] == 4.0
+    assert fixed["test/miou_smoothed_same_task"] == pytest.approx(SMOOTHED)  # set, not chosen
     assert "test/none_threshold" not in fixed  # none_threshold null: off
 
 
@@ -213,17 +218,23 @@ def test_the_decoding_is_chosen_on_validation_when_auto(tmp_path):
     assert model.chosen_decoding == "median" and model.decoding == "median"
     assert filtering_helps["test/val_miou_smoothed_median"] == 1.0
     assert filtering_helps["test/val_miou_smoothed_argmax"] == pytest.approx(0.45)
-    # the same test episodes (a flip, then a short real segment), decoded with the choice
-    assert filtering_helps["test/miou_smoothed_same_task"] == pytest.approx((1.0 + 0.45) / 2)
+    # the same test episodes, decoded with the choice
+    assert filtering_helps["test/miou_smoothed_same_task"] == pytest.approx(SMOOTHED)
     assert "test/viterbi_penalty" not in filtering_helps  # Viterbi is not in use
     model, filtering_hurts = _test(tmp_path, HandMadeEpisodes(SHORT_SEGMENT, [], TEST_NONE), **grid)
     assert model.chosen_decoding == "argmax"
-    assert filtering_hurts["test/miou_smoothed_same_task"] == filtering_hurts["test/miou_same_task"]
+    assert filtering_hurts["test/miou_smoothed_same_task"] == pytest.approx(UNSMOOTHED)
     assert filtering_hurts["test/decoding_chosen_argmax"] == 1.0 and "test/decoding_chosen_median" not in filtering_hurts
     # with Viterbi among the candidates, its penalty is chosen first and it is scored with it
-    model, _ = _test(tmp_path, HandMadeEpisodes(FLIP, [], TEST_NONE), decoding="auto", decoding_grid=["viterbi", "median"])
+    model, scored = _test(tmp_path, HandMadeEpisodes(FLIP, [], TEST_NONE), decoding="auto", decoding_grid=["viterbi", "median"])
     assert model.chosen_switch_penalty == 4.0
     assert [row["miou_smoothed"] for row in model.decoding_scores] == [1.0, 1.0] and model.chosen_decoding == "viterbi"
+    assert scored["test/miou_smoothed_same_task"] == pytest.approx(SMOOTHED)
+    # a penalty of 0 keeps the flips: Viterbi scored with the chosen penalty, not a fixed one
+    model, scored = _test(tmp_path, HandMadeEpisodes(SHORT_SEGMENT, [], TEST_NONE), decoding="auto",
+                          decoding_grid=["viterbi", "median"])
+    assert model.chosen_switch_penalty == 0.0 and model.chosen_decoding == "viterbi"
+    assert scored["test/miou_smoothed_same_task"] == pytest.approx(UNSMOOTHED)
 
 
 def test_auto_decoding_before_its_choice_and_without_validation_episodes():

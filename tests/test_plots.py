@@ -139,8 +139,9 @@ class _LocalizerStandIn(L.LightningModule):
         self.localized = []
 
     def localize(self, support_x, support_y, query_x):
-        self.localized.append((len(support_x), len(query_x)))
-        return self.layer(query_x).softmax(-1)
+        probs = self.layer(query_x).softmax(-1)
+        self.localized.append(probs.detach().clone())  # what each call answered, in order
+        return probs
 
     def label(self, probs):
         return probs.argmax(-1)
@@ -182,13 +183,15 @@ def test_callback_writes_barcodes_of_the_first_episodes_after_each_validation(tm
     assert names == [f"val_barcode_ep{e}_step{s:06d}.png" for e in range(4) for s in (2, 4)]
     assert cv2.imread(str(tmp_path / "plots" / names[0])) is not None
     assert len(module.localized) == 8
-    # padding removed: the strips have each video's own length, and the labels match the episodes
+    # padding removed: the strips have each video's own length, the labels match the episodes, and
+    # the prediction strip is the module's own labelling of what it localized
     episodes = [e for batch in _episode_loader() for e in _unbatch(batch)][:4]
-    for (demo, gt, pred, names), (support_y, query_y) in zip(drawn[:4], episodes):
+    for (demo, gt, pred, names), (support_y, query_y), probs in zip(drawn[:4], episodes, module.localized[:4]):
         assert names == ["demo step 0", "demo step 1"]
         np.testing.assert_array_equal(demo, support_y)
         np.testing.assert_array_equal(gt, query_y)
-        assert pred.shape == query_y.shape
+        np.testing.assert_array_equal(pred, probs.argmax(-1).numpy())
+    assert any((pred != gt).any() for _, gt, pred, _ in drawn[:4])  # an untrained layer: not the ground truth
 
 
 def _unbatch(batch):

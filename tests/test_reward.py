@@ -455,11 +455,22 @@ def test_localizer_checkpoint_labels_every_target_snippet(tmp_path):
     rng = np.random.default_rng(7)
     demo, target = moving_square_video(rng), moving_square_video(rng, lengths=(50, 70))
     n_snippets = (120 - 16) // 8 + 1
+    labels = {}
     for decoding in ("argmax", "model", "segments"):
         (localized,) = localize_videos(ckpt, demo, [target], subtask_colors=[10, 11], decoding=decoding)
         assert localized.labels.shape == (n_snippets,) and set(localized.labels.tolist()) <= {-1, 0, 1}
         assert np.log(0.5) - 1e-6 <= localized.confidence <= 0.0  # mean log-probability of the best of 2 or more
-    assert sorted(set(localized.labels.tolist())) == [0, 1]  # segments: each subtask once
+        labels[decoding] = localized.labels
+    assert sorted(set(labels["segments"].tolist())) == [0, 1]  # segments: each subtask once
+    assert not np.array_equal(labels["segments"], labels["argmax"])
+    # "model" is the checkpoint's own decoding: segments, where the checkpoint says so
+    segments = _save_module(MetaLocalizer(net={"name": "cnn3d", "n_way": 2}, inner_steps=1, decoding="segments"),
+                            tmp_path / "segments.ckpt", "lfo.models.meta_localizer_module.MetaLocalizer")
+    (stored,) = localize_videos(segments, demo, [target], subtask_colors=[10, 11], decoding="model")
+    (named,) = localize_videos(segments, demo, [target], subtask_colors=[10, 11], decoding="segments")
+    (plain,) = localize_videos(segments, demo, [target], subtask_colors=[10, 11], decoding="argmax")
+    np.testing.assert_array_equal(stored.labels, named.labels)
+    assert not np.array_equal(stored.labels, plain.labels)
     with pytest.raises(ValueError, match="localizer_decoding"):
         localize_videos(ckpt, demo, [target], subtask_colors=[10, 11], decoding="beam")
     # a decoding chosen at test time is not in the checkpoint: "model" cannot mean it, a named one can

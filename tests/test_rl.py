@@ -31,8 +31,8 @@ from lfo.envs.reacher import MultiReacherEnv
 from lfo.models.components.reward_net import LearnedReward, TimeOrderNet
 from lfo.models.reward_module import RewardPairwiseModule
 from lfo.rl.chain import SubtaskPolicy, run_chained
-from lfo.rl.ppo import (PPORun, PPOSettings, load_policy, observations_from_states, read_curve, save_policy,
-                        subtask_env_factory, subtask_target, train_ppo)
+from lfo.rl.ppo import (PPORun, PPOSettings, demo_subtask_pairs, load_policy, observations_from_states, read_curve,
+                        save_policy, subtask_env_factory, subtask_target, train_ppo)
 from lfo.rl.wrappers import EmbeddingWorker, LearnedRewardVecEnv, LearnedRewardWrapper, RenderFrame
 
 COLORS = (10, 11)
@@ -549,14 +549,39 @@ def test_reward_sign_approaching_and_leaving_the_subtask_target(expert_videos, t
     assert all(approach and leave for approach, leave in signs), signs
 
 
-def test_tiny_ppo_runs_through_the_callback(expert_videos, tmp_path):
+def test_tiny_ppo_runs_through_the_callback(expert_videos, tmp_path, monkeypatch):
+    import lfo.callbacks.ppo_evaluation as ppo_evaluation
+    import lfo.rl.ppo as ppo_module
+
+    # what the callback hands each PPO run, and the behavioural cloning that run then does
+    handed, cloned = [], []
+    train_ppo, behavior_clone = ppo_evaluation.train_ppo, ppo_module.behavior_clone
+
+    def recording_train_ppo(settings, make_env, reward, output_dir, bc_pairs):
+        handed.append((Path(output_dir).name, reward, bc_pairs))
+        return train_ppo(settings, make_env, reward, output_dir, bc_pairs)
+
+    def recording_behavior_clone(model, observations, actions, *args, **kwargs):
+        cloned.append(len(actions))
+        return behavior_clone(model, observations, actions, *args, **kwargs)
+
+    monkeypatch.setattr(ppo_evaluation, "train_ppo", recording_train_ppo)
+    monkeypatch.setattr(ppo_module, "behavior_clone", recording_behavior_clone)
     callback = PPOEvaluation(
         ppo={"total_timesteps": 64, "n_steps": 32, "n_minibatches": 2, "n_epochs": 1, "eval_episodes": 2,
              "max_episode_steps": 16, "bc_epochs": 1},
         gt_reward=True, behavior_cloning=True, chain_trials=2,
         subtask_ppo={0: {"n_envs": 2, "n_steps": 16}},  # subtask 0 on two envs, subtask 1 on ppo's one
     )
-    _, trainer = _fit_reward(expert_videos[:6], tmp_path, max_steps=2, callbacks=[callback])
+    module, trainer = _fit_reward(expert_videos[:6], tmp_path, max_steps=2, callbacks=[callback])
+    # the learned reward for "ppo", the true one (None) for "ppo_gt"; each warm-started on its subtask's demo pairs
+    assert [name for name, _, _ in handed] == ["ppo_subtask_0", "ppo_subtask_1", "ppo_gt_subtask_0", "ppo_gt_subtask_1"]
+    demo_pairs = [demo_subtask_pairs(module.task_info, k) for k in (0, 1)]
+    for name, reward, (observations, actions) in handed:
+        assert isinstance(reward, LearnedReward) != name.startswith("ppo_gt"), name
+        np.testing.assert_array_equal(observations, demo_pairs[int(name[-1])][0])
+        np.testing.assert_array_equal(actions, demo_pairs[int(name[-1])][1])
+    assert cloned == [len(demo_pairs[k][1]) for k in (0, 1, 0, 1)]
     metrics = trainer.callback_metrics
     for key in ["ppo/success_rate", "ppo/true_return", "ppo/success_rate_subtask_1", "ppo_gt/success_rate",
                 "ppo/whole_task_success"]:
