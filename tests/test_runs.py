@@ -103,3 +103,36 @@ def test_the_final_weights_are_tested_when_no_key_is_monitored(tmp_path, monitor
     assert checkpoint.best_model_path  # ModelCheckpoint names a "best" either way
     chosen = runs.best_checkpoint(trainer)
     assert (chosen == checkpoint.best_model_path) if tests_a_checkpoint else chosen is None
+
+
+def _classifier(init_from=None):
+    from lfo.models.classifier_module import ClassifierLocalizer
+    return ClassifierLocalizer({"name": "cnn3d", "n_way": 2}, init_from=init_from)
+
+
+def _meta_localizer(init_from=None):
+    from lfo.models.meta_localizer_module import MetaLocalizer
+    return MetaLocalizer({"name": "cnn3d", "n_way": 2}, init_from=init_from)
+
+
+def _reward(init_from=None):
+    from lfo.models.reward_module import RewardPairwiseModule
+    return RewardPairwiseModule(n_subtasks=2, init_from=init_from)
+
+
+@pytest.mark.parametrize("build", [_classifier, _meta_localizer, _reward])
+def test_a_fine_tuned_checkpoint_loads_without_its_init_from_file(tmp_path, build):
+    source = tmp_path / "source.ckpt"
+    torch.save({"state_dict": build().state_dict()}, source)
+    module = build(init_from=str(source))
+    trainer = L.Trainer(max_steps=0, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        enable_model_summary=False)
+    trainer.strategy.connect(module)
+    path = tmp_path / "tuned.ckpt"
+    trainer.save_checkpoint(path)
+    source.unlink()  # gone, or replaced: the checkpoint holds the weights
+    loaded = type(module).load_from_checkpoint(path, weights_only=True)
+    assert loaded.hparams.init_from is None
+    assert torch.load(path, weights_only=True)["lfo_initialized_from"] == str(source)
+    for key, value in module.state_dict().items():
+        assert torch.equal(loaded.state_dict()[key], value), key

@@ -16,6 +16,9 @@ from torch import nn
 
 log = logging.getLogger(__name__)
 
+# where a checkpoint keeps the model.init_from path its weights started from (for the record)
+INITIALIZED_FROM_KEY = "lfo_initialized_from"
+
 
 class LoadReport(NamedTuple):
     loaded: list[str]
@@ -35,6 +38,16 @@ def _net_state_dict(checkpoint: dict, path: Path) -> dict[str, torch.Tensor]:
     return {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
 
 
+def forget_init_from(checkpoint: dict) -> None:
+    """For ``on_save_checkpoint``: the weights are in this checkpoint, so loading it must not read
+    the ``model.init_from`` file again (it may be gone); the path is kept under
+    :data:`INITIALIZED_FROM_KEY`."""
+    hparams = checkpoint.get("hyper_parameters")
+    if hparams is not None and hparams.get("init_from"):
+        checkpoint[INITIALIZED_FROM_KEY] = hparams["init_from"]
+        hparams["init_from"] = None
+
+
 def init_from_checkpoint(net: nn.Module, path: str | Path, exclude: Sequence[str] = ("head.",)) -> LoadReport:
     """Copy the weights of ``path`` into ``net``, except keys starting with ``exclude`` (the head,
     whose size depends on the task). Reports (and logs) the loaded, missing and unexpected keys."""
@@ -52,6 +65,15 @@ def init_from_checkpoint(net: nn.Module, path: str | Path, exclude: Sequence[str
         raise ValueError(f"{path}: weights of another shape than the net's (checkpoint, net): {shapes}{hint}")
     result = net.load_state_dict(source, strict=False)
     report = LoadReport(sorted(set(source) & set(target)), sorted(result.missing_keys), sorted(result.unexpected_keys))
+    missing_backbone = [k for k in report.missing if k.startswith("backbone.")]
+    if missing_backbone:
+        # another architecture: loading what little matches would fine-tune from scratch unnoticed
+        spec = (checkpoint.get("hyper_parameters") or {}).get("net")
+        raise ValueError(
+            f"model.init_from={path}: {len(missing_backbone)} of the net's backbone weights are not in it "
+            f"(first: {missing_backbone[:3]}; it has {len(report.loaded)} of them)"
+            + (f"; the checkpoint's model.net was {spec}" if spec else "")
+        )
     log.info(
         "init_from %s: loaded %d tensors; missing (left fresh): %s; unexpected (ignored): %s",
         path, len(report.loaded), report.missing or "none", report.unexpected or "none",
@@ -65,6 +87,9 @@ class NetFromSpec:
     ``setup`` from the datamodule attribute named by ``n_way_attribute``."""
 
     n_way_attribute: str = "n_way"
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        forget_init_from(checkpoint)
 
     def _build_net(self, spec: dict) -> None:
         from lfo.models.components.registry import build_net

@@ -240,13 +240,6 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         # "none" sweeps over none_threshold_grid: "validation" (what auto chose from), test sets
         self.none_sweeps: dict[str, list[dict]] = {}
 
-    def on_save_checkpoint(self, checkpoint: dict) -> None:
-        # the weights are in this checkpoint: loading it must not need the init_from file again
-        hparams = checkpoint.get("hyper_parameters")
-        if hparams is not None and hparams.get("init_from"):
-            checkpoint["lfo_initialized_from"] = hparams["init_from"]
-            hparams["init_from"] = None
-
     @property
     def n_way(self) -> int:
         return int(self.hparams.net["n_way"])

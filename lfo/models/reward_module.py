@@ -35,6 +35,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from lfo.data.clips import spearman
+from lfo.models.checkpoints import forget_init_from
 from lfo.models.components.reward_net import LearnedReward, TimeOrderEnsemble, TimeOrderNet, frames_to_input
 
 TASK_INFO_KEY = "lfo_reward_task"
@@ -119,6 +120,7 @@ class RewardPairwiseModule(L.LightningModule):
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint[TASK_INFO_KEY] = self.task_info
+        forget_init_from(checkpoint)
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         self.task_info = dict(checkpoint.get(TASK_INFO_KEY, {}))
