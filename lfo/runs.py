@@ -6,9 +6,11 @@ from __future__ import annotations
 
 import csv
 import importlib
+import inspect
 import json
 import math
 import os
+import pickle
 import shutil
 import tempfile
 from collections.abc import Iterator
@@ -21,6 +23,8 @@ import lightning as L
 import torch
 from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, OmegaConf
+
+from lfo.errors import LfoInputError
 
 MODULE_CLASS_KEY = "lfo_module_class"
 
@@ -87,12 +91,32 @@ def write_metrics(metrics: dict[str, Any], output_dir: str | Path) -> Path:
     return path
 
 
+def read_checkpoint(path: str | Path, setting: str, **load_kwargs) -> dict:
+    """``torch.load`` of the file a setting (``ckpt_path``, ``model.init_from``) names, on the CPU and
+    ``weights_only``; a missing or unreadable file is an :class:`LfoInputError` naming both."""
+    path = Path(path)
+    if not path.is_file():
+        raise LfoInputError(f"{setting}={path}: no such checkpoint file")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True, **load_kwargs)
+    except (RuntimeError, EOFError, OSError, pickle.UnpicklingError) as err:
+        raise LfoInputError(f"{setting}={path}: not a readable PyTorch checkpoint (truncated, or another "
+                            f"format?): {err}") from err
+    if not isinstance(checkpoint, dict):
+        raise LfoInputError(f"{setting}={path}: expected a checkpoint (a dict), got {type(checkpoint).__name__}")
+    return checkpoint
+
+
 def checkpoint_step(path: str | Path) -> int | None:
     """The ``global_step`` a checkpoint file was saved at; None when ``path`` is no file (Lightning's
     ``ckpt_path="last"`` and the like)."""
     if not Path(path).is_file():
         return None
-    return int(torch.load(path, map_location="cpu", weights_only=True, mmap=True)["global_step"])
+    checkpoint = read_checkpoint(path, "ckpt_path", mmap=True)
+    if "global_step" not in checkpoint:
+        raise LfoInputError(f"ckpt_path={path}: no 'global_step', so not a Lightning training checkpoint to resume "
+                            f"(to start from its weights only, use model.init_from=)")
+    return int(checkpoint["global_step"])
 
 
 @rank_zero_only  # other ranks log nothing (their experiment is a dummy)
@@ -159,9 +183,7 @@ class RecordModuleClass(L.Callback):
 
 def checkpoint_module_class(ckpt_path: str | Path) -> type[L.LightningModule]:
     path = Path(ckpt_path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    checkpoint = read_checkpoint(path, "ckpt_path")
     if MODULE_CLASS_KEY not in checkpoint:
         raise ValueError(
             f"{path}: no '{MODULE_CLASS_KEY}' entry; expected a checkpoint written by lfo's train.py"
@@ -176,6 +198,13 @@ def load_module(ckpt_path: str | Path, expected: type | tuple[type, ...] | None 
     if expected is not None and not issubclass(cls, expected):
         names = expected.__name__ if isinstance(expected, type) else " or ".join(e.__name__ for e in expected)
         raise TypeError(f"{ckpt_path}: a {cls.__name__} checkpoint, expected {names}")
+    # Lightning drops keywords the module does not take: a misspelt override would go unnoticed
+    parameters = inspect.signature(cls.__init__).parameters
+    settings = [name for name in parameters if name != "self"]
+    unknown = sorted(set(overrides) - set(settings))
+    if unknown and not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
+        raise LfoInputError(f"model_overrides.{unknown[0]}: {cls.__name__} ({ckpt_path}) has no such setting; "
+                            f"its settings: {settings}")
     return cls.load_from_checkpoint(ckpt_path, map_location="cpu", weights_only=True, **overrides)
 
 

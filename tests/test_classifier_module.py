@@ -18,6 +18,7 @@ from lfo.data.episodes import (
     collate_snippets,
     evaluation_pairs,
 )
+from lfo.errors import LfoInputError
 from lfo.models.checkpoints import init_from_checkpoint
 from lfo.models.classifier_module import ClassifierLocalizer, nearest_snippet_labels, nearest_snippet_pair_metrics
 from lfo.models.components.cnn3d import Cnn3d
@@ -101,7 +102,7 @@ def test_init_from_loads_backbone_and_leaves_head_fresh(tmp_path):
     # through the module's own key
     module = ClassifierLocalizer({"name": "cnn3d", "n_way": 2}, init_from=str(path))
     assert torch.equal(module.net.backbone[0].weight, source.net.backbone[0].weight)
-    with pytest.raises(FileNotFoundError, match="init_from"):
+    with pytest.raises(LfoInputError, match="model.init_from=.*missing.ckpt: no such checkpoint file"):
         init_from_checkpoint(target, tmp_path / "missing.ckpt")
     torch.save({"state_dict": {"other.weight": torch.zeros(1)}}, tmp_path / "foreign.ckpt")
     with pytest.raises(ValueError, match="no 'backbone.' weights"):

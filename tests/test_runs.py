@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from lfo import runs
+from lfo.errors import LfoInputError
 
 
 class _TinyModule(L.LightningModule):
@@ -76,6 +77,29 @@ def test_wrong_kind_of_checkpoint_is_refused(tmp_path):
     path = _fit(tmp_path, _TinyModule())
     with pytest.raises(TypeError, match="expected _OtherModule"):
         runs.load_module(path, expected=_OtherModule)
+
+
+def test_a_misspelt_override_is_an_error_not_ignored(tmp_path):
+    path = _fit(tmp_path, _TinyModule(width=3))
+    assert runs.load_module(path, width=3).hparams.width == 3
+    with pytest.raises(LfoInputError, match=r"model_overrides.widht: _TinyModule .* no such setting; its settings: \['width'\]"):
+        runs.load_module(path, widht=3)
+
+
+def test_unreadable_checkpoints_are_input_errors_naming_the_setting(tmp_path):
+    path = _fit(tmp_path, _TinyModule())
+    truncated = tmp_path / "truncated.ckpt"
+    truncated.write_bytes(path.read_bytes()[:200])
+    with pytest.raises(LfoInputError, match=r"ckpt_path=.*truncated.ckpt: not a readable PyTorch checkpoint"):
+        runs.load_module(truncated)
+    with pytest.raises(LfoInputError, match=r"ckpt_path=.*gone.ckpt: no such checkpoint file"):
+        runs.load_module(tmp_path / "gone.ckpt")
+    # a plain state_dict given to resume from: its weights only fit model.init_from
+    weights = tmp_path / "weights.pt"
+    torch.save(_TinyModule().state_dict(), weights)
+    with pytest.raises(LfoInputError, match=r"ckpt_path=.*weights.pt: no 'global_step'.*model.init_from="):
+        runs.checkpoint_step(weights)
+    assert runs.checkpoint_step(path) == 2 and runs.checkpoint_step("last") is None
 
 
 def test_foreign_checkpoint_names_the_missing_key(tmp_path):

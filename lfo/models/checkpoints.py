@@ -14,6 +14,8 @@ from typing import NamedTuple, Sequence
 import torch
 from torch import nn
 
+from lfo.runs import read_checkpoint
+
 log = logging.getLogger(__name__)
 
 # where a checkpoint keeps the model.init_from path its weights started from (for the record)
@@ -52,9 +54,7 @@ def init_from_checkpoint(net: nn.Module, path: str | Path, exclude: Sequence[str
     """Copy the weights of ``path`` into ``net``, except keys starting with ``exclude`` (the head,
     whose size depends on the task). Reports (and logs) the loaded, missing and unexpected keys."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"model.init_from: no checkpoint at {path}")
-    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    checkpoint = read_checkpoint(path, "model.init_from")
     source = {k: v for k, v in _net_state_dict(checkpoint, path).items() if not k.startswith(tuple(exclude))}
     target = net.state_dict()
     mismatched = [k for k, v in source.items() if k in target and target[k].shape != v.shape]

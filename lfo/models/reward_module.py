@@ -37,6 +37,7 @@ from torch import nn
 from lfo.data.clips import spearman
 from lfo.models.checkpoints import forget_init_from
 from lfo.models.components.reward_net import LearnedReward, TimeOrderEnsemble, TimeOrderNet, frames_to_input
+from lfo.runs import read_checkpoint
 
 TASK_INFO_KEY = "lfo_reward_task"
 
@@ -127,7 +128,7 @@ class RewardPairwiseModule(L.LightningModule):
 
     def _load_weights(self, path: str) -> None:
         """``model.init_from``: weights only (fresh optimizer), from a reward checkpoint of the same shape."""
-        state = torch.load(Path(path), map_location="cpu", weights_only=True)
+        state = read_checkpoint(path, "model.init_from")
         state = state.get("state_dict", state)
         missing, unexpected = self.load_state_dict(state, strict=False)
         if missing or unexpected:
