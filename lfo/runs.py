@@ -181,6 +181,38 @@ class RecordModuleClass(L.Callback):
         checkpoint[MODULE_CLASS_KEY] = f"{cls.__module__}.{cls.__qualname__}"
 
 
+def _comparable(value):
+    value = OmegaConf.to_container(value, resolve=True) if OmegaConf.is_config(value) else value
+    if isinstance(value, (list, tuple)):
+        return [_comparable(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _comparable(v) for k, v in value.items()}
+    return value.lower() if isinstance(value, str) else value  # presets: "A" is "a"
+
+
+def check_evaluation_data(ckpt_path: str | Path, datamodule: L.LightningDataModule) -> None:
+    """``eval.py`` on the data the checkpoint was trained on: the settings that decide its held-out
+    split (the datamodule's ``split_settings``) must be the checkpoint's, or the test sets could
+    hold videos it trained on, or other tasks. Checkpoints without data settings are not checked."""
+    settings = getattr(datamodule, "split_settings", ())
+    trained = read_checkpoint(ckpt_path, "ckpt_path", mmap=True).get("datamodule_hyper_parameters")
+    if not settings or not trained:
+        return
+    if not any(key in trained for key in settings):
+        raise LfoInputError(
+            f"ckpt_path={ckpt_path}: trained on other data than {type(datamodule).__name__} (its data settings: "
+            f"{sorted(trained)}); evaluate it with the data config it was trained with (data=...)"
+        )
+    differ = [(key, trained[key], datamodule.hparams.get(key)) for key in settings
+              if key in trained and _comparable(trained[key]) != _comparable(datamodule.hparams.get(key))]
+    if differ:
+        listed = "; ".join(f"data.{key}={was!r} in training, {now!r} here" for key, was, now in differ)
+        raise LfoInputError(
+            f"ckpt_path={ckpt_path}: these data settings differ from its training run, so the held-out test "
+            f"videos would not be the ones it never saw: {listed}. Pass the training values (data.seed follows seed=)"
+        )
+
+
 def checkpoint_module_class(ckpt_path: str | Path) -> type[L.LightningModule]:
     path = Path(ckpt_path)
     checkpoint = read_checkpoint(path, "ckpt_path")

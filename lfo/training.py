@@ -77,6 +77,7 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
     _start_run(cfg)
 
     datamodule: L.LightningDataModule = hydra.utils.instantiate(cfg.data)
+    runs.check_evaluation_data(cfg.ckpt_path, datamodule)
     overrides = cfg.get("model_overrides")
     model = runs.load_module(cfg.ckpt_path, **(OmegaConf.to_container(overrides, resolve=True) if overrides else {}))
     loggers = runs.instantiate_group(cfg.get("logger"))

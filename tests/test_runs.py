@@ -160,3 +160,22 @@ def test_a_fine_tuned_checkpoint_loads_without_its_init_from_file(tmp_path, buil
     assert torch.load(path, weights_only=True)["lfo_initialized_from"] == str(source)
     for key, value in module.state_dict().items():
         assert torch.equal(loaded.state_dict()[key], value), key
+
+
+def test_evaluation_data_must_split_as_the_checkpoints_training_did(tmp_path):
+    from lfo.data.reacher_datamodule import ReacherDataModule
+
+    trained = ReacherDataModule(data_dir=str(tmp_path), preset="a", seed=2)
+    path = tmp_path / "trained.ckpt"
+    torch.save({"datamodule_hyper_parameters": dict(trained.hparams)}, path)  # as Lightning stores them
+    runs.check_evaluation_data(path, ReacherDataModule(data_dir=str(tmp_path / "elsewhere"), preset="A", seed=2,
+                                                       max_pairs_per_task=5))  # paths and budgets may differ
+    with pytest.raises(LfoInputError, match=r"trained.ckpt: .*data.seed=2 in training, 0 here.*seed="):
+        runs.check_evaluation_data(path, ReacherDataModule(data_dir=str(tmp_path), preset="a", seed=0))
+    with pytest.raises(LfoInputError, match=r"data.preset='a' in training, 'b' here"):
+        runs.check_evaluation_data(path, ReacherDataModule(data_dir=str(tmp_path), preset="b", seed=2))
+    torch.save({"datamodule_hyper_parameters": {"clip_source": "gt", "n_subtasks": 2}}, tmp_path / "reward.ckpt")
+    with pytest.raises(LfoInputError, match=r"reward.ckpt: trained on other data than ReacherDataModule"):
+        runs.check_evaluation_data(tmp_path / "reward.ckpt", trained)
+    torch.save({"state_dict": {}}, tmp_path / "bare.ckpt")
+    runs.check_evaluation_data(tmp_path / "bare.ckpt", trained)  # no data settings stored: nothing to compare

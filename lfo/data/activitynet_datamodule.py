@@ -42,6 +42,10 @@ TRAIN_SAMPLINGS = ("episodes", "snippets")
 
 
 class ActivityNetDataModule(L.LightningDataModule):
+    # the settings that decide the meta-train / meta-test classes and the episodes' shape: an
+    # evaluation must use the checkpoint's (runs.check_evaluation_data)
+    split_settings = ("synthetic_spec", "n_way", "feature_stride", "meta_train_fraction", "split_seed", "n_classes")
+
     def __init__(
         self,
         features_path: str | None = None,

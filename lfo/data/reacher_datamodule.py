@@ -179,6 +179,11 @@ def _check_fraction(key: str, value: Any, meaning: str) -> None:
 
 
 class ReacherDataModule(L.LightningDataModule):
+    # the settings that decide the videos and which of them are held out for testing (and the
+    # snippets the net reads): an evaluation must use the checkpoint's (runs.check_evaluation_data)
+    split_settings = ("preset", "videos_per_task", "dataset_overrides", "seed", "heldout_fraction",
+                      "min_heldout_per_task", "snippet_length", "snippet_stride")
+
     def __init__(
         self,
         data_dir: str = "data",
