@@ -164,26 +164,27 @@ def test_fit_with_the_papers_cnn_and_reload_the_checkpoint(tmp_path, algorithm):
         assert torch.equal(a, b)
 
 
-def test_a_training_step_changes_every_weight_and_meta_training_lowers_the_query_loss():
+@pytest.mark.parametrize("algorithm", ["maml", "reptile"])
+def test_a_training_step_changes_every_weight_and_meta_training_lowers_the_query_loss(algorithm):
     torch.manual_seed(0)
-    model = MetaLocalizer(net=GRU_SPEC, algorithm="maml", inner_lr=0.1, inner_steps=2, lr=3e-3)
-    model.log = lambda *args, **kwargs: None
+    model = MetaLocalizer(net=GRU_SPEC, algorithm=algorithm, inner_lr=0.1, inner_steps=2, lr=3e-3)
+    logged = {}
+    model.log = lambda name, value, **kwargs: logged.__setitem__(name, float(value))
     batch = _batch(feature_sequences(), n=2)
     optimizer = model.configure_optimizers()
-    losses = []
+    query_losses = []  # the adapted copies' target loss (MAML: the loss itself; Reptile: in-sample)
     for _ in range(15):
         optimizer.zero_grad()
-        loss = model.training_step(batch, 0)
-        loss.backward()
-        if not losses:
+        model.training_step(batch, 0).backward()
+        if not query_losses:
             assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.net.parameters())
-            with torch.no_grad():  # the loss is the adapted copies', not the meta-net's own
+            with torch.no_grad():  # the adapted copies', not the meta-net's own
                 unadapted = np.mean([masked_cross_entropy(model.net(qx), qy).item()
                                      for _, _, qx, qy in model._episodes(batch)])
-            assert abs(loss.item() - unadapted) > 1e-3
+            assert abs(logged["train/query_loss"] - unadapted) > 1e-3
         optimizer.step()
-        losses.append(loss.item())
-    assert losses[-1] < losses[0] - 0.1
+        query_losses.append(logged["train/query_loss"])
+    assert query_losses[-1] < query_losses[0] - 0.1
 
 
 def test_head_only_inner_loop_adapts_the_head_and_meta_trains_every_weight():
