@@ -10,6 +10,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
+from lfo.data.episodes import CHANNEL_ORDERS
 from lfo.data.reacher_datamodule import ReacherDataModule, split_heldout, split_validation
 from lfo.models.classifier_module import ClassifierLocalizer
 
@@ -206,6 +207,16 @@ def test_channel_permuted_classifier_learns_the_colours_its_training_colours_bec
     assert len(set(labels[:, 0].tolist())) == len(dm.train_classes)
     batch = next(iter(dm.train_dataloader()))
     assert int(batch["y"].max()) < dm.n_train_classes
+    # what the loader gives: the plain item with its channels in some order, labelled by the colour it then shows
+    permuted, unpermuted = dm.train_dataloader().dataset, plain.train_dataloader().dataset
+    orders_seen = set()
+    for i in range(0, len(permuted), max(1, len(permuted) // 40)):
+        (item, label), (plain_item, plain_label) = permuted[i], unpermuted[i]
+        matches = [o for o, order in enumerate(CHANNEL_ORDERS) if torch.equal(item, plain_item[list(order)])]
+        assert matches, i
+        assert label in {int(labels[plain_label, o]) for o in matches}, i
+        orders_seen.update(matches)
+    assert len(orders_seen) >= 2
 
 
 def test_table1_data_config_keeps_plain_hyperparameters(tmp_path):
