@@ -210,6 +210,27 @@ def test_render_is_a_64_pixel_rgb_top_down_view(make_env):
     assert not np.array_equal(frame[32, 32], frame[0, 0])
 
 
+def test_each_target_is_drawn_in_its_colour_at_its_own_position(make_env):
+    """Colour k's pixels lie where target k is: one top-down scale maps every target's (x, y) onto
+    the centroid of its colour's pixels (x to the right, y up), within 2 pixels."""
+    colours = [color_rgb(c) for c in META_TRAIN_COLORS]
+    env = make_env(colors=colours)
+    world, pixels = [], []
+    for seed in range(3):
+        env.reset(seed=seed)
+        frame = env.render().astype(np.int64)
+        centre = (np.array(frame.shape[1::-1]) - 1) / 2
+        for k, rgb in enumerate(colours):
+            ys, xs = np.nonzero(np.abs(frame - np.asarray(rgb) * 255).max(axis=-1) < 40)
+            assert len(xs) > 5, (seed, k)  # the disc shows, in its own colour
+            x, y = env.target_positions[k]
+            world.append((x, -y))
+            pixels.append((xs.mean() - centre[0], ys.mean() - centre[1]))
+    world, pixels = np.ravel(world), np.ravel(pixels)
+    scale = float(world @ pixels / (world @ world))  # pixels per metre, fitted
+    assert scale > 0 and np.abs(pixels - scale * world).max() < 2.0
+
+
 def test_bad_arguments_fail_clearly():
     with pytest.raises(ValueError, match="n_joints"):
         MultiReacherEnv(n_joints=4)
