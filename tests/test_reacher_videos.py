@@ -76,6 +76,18 @@ def test_frames_show_the_goal_colours(tiny_store):
         assert np.min(np.linalg.norm(frame - target, axis=1)) < 60, colour_id
 
 
+def test_each_label_run_ends_with_the_fingertip_at_the_target_of_that_colour(tiny_store):
+    # states: joint angles (2), joint speeds (2), fingertip x, y, then each target's x, y
+    for video in tiny_store.load("train") + tiny_store.load("test_unseen"):
+        ends = np.flatnonzero(np.diff(np.append(video.labels, -1)))
+        for end in ends:
+            state = video.states[end]
+            fingertip, targets = state[4:6], state[6:].reshape(-1, 2)
+            distances = np.linalg.norm(targets - fingertip, axis=1)
+            goal = list(video.colors).index(int(video.labels[end]))
+            assert distances.argmin() == goal and distances[goal] < 0.05, (video.labels[end], distances)
+
+
 def test_generation_does_not_depend_on_the_number_of_workers(tmp_path):
     config = {"preset": "A", "n_tasks": 1, "videos_per_task": 3, "unseen_videos_per_task": 0}
     one = generate_dataset(config, tmp_path / "one.h5", n_workers=1, progress=False)
