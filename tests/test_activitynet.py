@@ -279,6 +279,61 @@ def test_episodes_concatenate_the_segments_in_demo_order(synthetic):
     )
 
 
+@pytest.fixture(scope="module")
+def traceable(tmp_path_factory):
+    """6 classes x 3 videos, one segment each (rows 10..30 of 40); feature column 0 is the row
+    index and column 1 the video's number, so every episode row says where it was read."""
+    videos, features, class_of = {}, {}, {}
+    for c in range(6):
+        for v in range(3):
+            number = 3 * c + v
+            videos[f"vid{number}"] = entry(duration=20.0, annotations=((f"C{c}", 5.0, 15.0),))
+            rows = indexed_rows(40)
+            rows[:, 1] = number
+            features[f"vid{number}"], class_of[number] = rows, f"C{c}"
+    anet = ActivityNetFeatures(*write_pair(tmp_path_factory.mktemp("traceable"), videos, features))
+    return anet, SegmentPool(anet.segments, anet.class_names(), ("training",)), class_of
+
+
+def _origins(x: torch.Tensor, y: torch.Tensor, class_of: dict) -> dict[int, tuple[int, str]]:
+    """label -> (the one video its rows come from, that video's class); its rows read in order."""
+    origins = {}
+    for label in y.unique().tolist():
+        rows = x[y == label]
+        (video,) = rows[:, 1].unique().int().tolist()
+        assert (rows[1:, 0] - rows[:-1, 0] == 1).all(), "a segment's rows in time order"
+        assert 10 <= rows[0, 0] and rows[-1, 0] <= 30, "inside the annotated segment"
+        origins[label] = video, class_of[video]
+    return origins
+
+
+def test_episode_rows_come_from_a_segment_of_their_labels_class(traceable):
+    anet, pool, class_of = traceable
+    dataset = PseudoTaskDataset(anet, pool, n_episodes=6, n_way=5, seed=3, n_repeats=2)
+    for i in range(len(dataset)):
+        item = dataset[i]
+        demo = _origins(item["support_x"], item["support_y"], class_of)
+        target = _origins(item["query_x"], item["query_y"], class_of)
+        assert sorted(demo) == sorted(target) == list(range(5))
+        assert len({cls for _, cls in demo.values()}) == 5  # five activities, one per local label
+        for label in range(5):
+            (demo_video, demo_class), (target_video, target_class) = demo[label], target[label]
+            assert demo_class == target_class and demo_video != target_video, (i, label)
+
+
+def test_classifier_sequences_are_labelled_by_the_class_of_the_rows(traceable):
+    from lfo.data.activitynet import LabelledSequenceDataset
+
+    anet, pool, class_of = traceable
+    classes = anet.class_names()
+    dataset = LabelledSequenceDataset(anet, pool, classes, n_items=5, segments_per_item=4, seed=1)
+    for i in range(len(dataset)):
+        item = dataset[i]
+        videos = item["x"][:, 1].int()
+        expected = torch.tensor([classes.index(class_of[int(v)]) for v in videos])
+        assert torch.equal(item["y"], expected), i
+
+
 # -- the synthetic pair ----------------------------------------------------------------------------
 def test_synthetic_pair_has_exactly_the_official_layout(tmp_path):
     features, annotations = write_synthetic_activitynet(tmp_path, TINY_SPEC)
