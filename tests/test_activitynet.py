@@ -152,6 +152,12 @@ def test_paths_fall_back_to_the_environment_variables(tmp_path, monkeypatch):
     assert resolve_paths(None, None) == (features, annotations)
 
 
+def test_features_given_as_the_annotations_are_named(tmp_path):
+    features, _ = write_pair(tmp_path, {"a": entry()})
+    with pytest.raises(ActivityNetDataError, match=rf"{FEATURES_FILENAME}: not a valid JSON file"):
+        ActivityNetFeatures(features, features)
+
+
 def test_a_file_that_is_not_hdf5_is_named(tmp_path):
     features, annotations = write_pair(tmp_path, {"a": entry()})
     features.write_text("not hdf5")
@@ -167,6 +173,8 @@ def test_a_file_that_is_not_hdf5_is_named(tmp_path):
         (json.dumps({"database": {"a": entry(duration=0)}}), r"database\['a'\]\['duration'\]"),
         (json.dumps({"database": {"a": entry(subset="train")}}), r"database\['a'\]\['subset'\]"),
         (json.dumps({"database": {"a": {**entry(), "annotations": [{"segment": [1.0]}]}}}), r"\['annotations'\]\[0\]"),
+        (json.dumps({"database": {"a": {k: v for k, v in entry().items() if k != "annotations"}}}),
+         r"database\['a'\]\['annotations'\]: missing"),
     ],
 )
 def test_bad_annotations_name_the_file_and_the_key(tmp_path, text, expected):

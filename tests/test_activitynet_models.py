@@ -157,6 +157,16 @@ def test_workers_read_with_their_own_handle_and_give_the_same_episodes(fixture_p
     assert all(torch.equal(a, b) for a, b in zip(*loaders))
 
 
+@pytest.mark.parametrize(("setting", "value", "expected"), [
+    ("test_subsets", "validation", r"data.test_subsets: expected a non-empty list of \('training', 'validation'\)"),
+    ("test_subsets", ["testing"], "data.test_subsets"),
+    ("max_segment_len", 0, r"data.max_segment_len: expected null \(whole segments\) or an integer >= 1, got 0"),
+])
+def test_bad_settings_are_refused_before_any_work(setting, value, expected):
+    with pytest.raises(ActivityNetDataError, match=expected):
+        ActivityNetDataModule(**{setting: value})
+
+
 def test_a_missing_file_is_a_clear_data_error(tmp_path, monkeypatch):
     monkeypatch.delenv(FEATURES_ENV, raising=False)
     monkeypatch.delenv(ANNOTATIONS_ENV, raising=False)

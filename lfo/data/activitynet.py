@@ -44,6 +44,8 @@ ANNOTATIONS_ENV = "LFO_ACTIVITYNET_ANNOTATIONS"
 FEATURES_KEY = "c3d_features"
 FEATURE_DIM = 500
 SUBSETS = ("training", "validation", "testing")
+# the subsets whose segments are read (the "testing" videos have no annotations)
+INDEXED_SUBSETS = ("training", "validation")
 
 _WHERE_TO_GET = {
     "features": (
@@ -124,7 +126,7 @@ def _load_annotations(path: Path) -> dict:
     try:
         with open(path) as f:
             data = json.load(f)
-    except json.JSONDecodeError as err:
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:  # the latter: a binary file, e.g. the features
         raise ActivityNetDataError(
             f"{path}: not a valid JSON file ({err}); expected the official {ANNOTATIONS_FILENAME}."
         ) from None
@@ -149,7 +151,12 @@ def _parse_entry(path: Path, video_id: str, entry: dict) -> tuple[str, float, li
         raise ActivityNetDataError(
             f"{where}['duration']: expected a positive number of seconds, got {duration!r}."
         )
-    # "testing" entries carry no (or an empty) annotation list.
+    # "testing" entries carry no (or an empty) annotation list; the others must have the key
+    if subset != "testing" and "annotations" not in entry:
+        raise ActivityNetDataError(
+            f"{where}['annotations']: missing; expected a list of {{'segment': [start_s, end_s], 'label': <class name>}} "
+            f"for a {subset!r} video."
+        )
     annotations = entry.get("annotations") or []
     parsed = []
     for i, ann in enumerate(annotations):
@@ -190,7 +197,7 @@ class ActivityNetFeatures:
         features_path: str | os.PathLike,
         annotations_path: str | os.PathLike,
         feature_stride: int = 1,
-        subsets: tuple[str, ...] = ("training", "validation"),
+        subsets: tuple[str, ...] = INDEXED_SUBSETS,
     ):
         if feature_stride not in (1, 2):
             raise ValueError(f"feature_stride: expected 1 or 2, got {feature_stride!r}")

@@ -25,6 +25,8 @@ from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader
 
 from lfo.data.activitynet import (
+    INDEXED_SUBSETS,
+    ActivityNetDataError,
     ActivityNetFeatures,
     LabelledSequenceDataset,
     PseudoTaskDataset,
@@ -78,7 +80,14 @@ class ActivityNetDataModule(L.LightningDataModule):
         # primitive hyper-parameters only: checkpoints load with weights_only=True
         if isinstance(synthetic_spec, DictConfig):
             synthetic_spec = OmegaConf.to_container(synthetic_spec)
+        if isinstance(test_subsets, str) or not set(test_subsets) <= set(INDEXED_SUBSETS) or not test_subsets:
+            raise ActivityNetDataError(f"data.test_subsets: expected a non-empty list of {INDEXED_SUBSETS}, "
+                                       f"got {test_subsets!r}")
         test_subsets = [str(s) for s in test_subsets]
+        if max_segment_len is not None and (isinstance(max_segment_len, bool) or not isinstance(max_segment_len, int)
+                                            or max_segment_len < 1):
+            raise ActivityNetDataError(f"data.max_segment_len: expected null (whole segments) or an integer >= 1, "
+                                       f"got {max_segment_len!r}")
         self.save_hyperparameters(logger=False)
         self.features: ActivityNetFeatures | None = None
         self.class_split: dict | None = None
