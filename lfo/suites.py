@@ -40,6 +40,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from lfo import paper, runs
+from lfo.errors import LfoInputError
 from lfo.training import train
 
 
@@ -50,6 +51,27 @@ def _command_line() -> str:
 def _present(mapping) -> dict:
     """The entries a variant experiment did not drop (set to null)."""
     return {name: value for name, value in (mapping or {}).items() if value is not None}
+
+
+SUITE_KINDS = ("table1", "table2")
+
+
+def check_suite(suite: DictConfig) -> None:
+    """The suite's own settings, checked before any column trains (a typo found hours later
+    would cost the run): its kind, panel, and every column the table reads."""
+    if suite.kind not in SUITE_KINDS:
+        raise LfoInputError(f"suite.kind: expected one of {SUITE_KINDS}, got {suite.kind!r}")
+    columns = list(_present(suite.columns))
+    if suite.kind == "table1":
+        if suite.get("panel") not in paper.TABLE1:
+            raise LfoInputError(f"suite.panel: expected one of {list(paper.TABLE1)}, got {suite.get('panel')!r}")
+        return
+    named = {f"suite.sources.{source}.column": spec.column for source, spec in _present(suite.sources).items()}
+    named["suite.whole_task_column"] = suite.whole_task_column
+    named.update({f"suite.report.{column}": column for column in _present(suite.get("report"))})
+    for key, column in named.items():
+        if column not in columns:
+            raise LfoInputError(f"{key}: no column {column!r} in experiment {suite.name}; it has {columns}")
 
 
 def shared_columns(suite: DictConfig) -> list[str]:
@@ -327,6 +349,7 @@ def run_suite(cfg: DictConfig) -> dict:
     seeds = [int(s) for s in suite.get("seeds") or []]
     if len(set(seeds)) < len(seeds):
         raise ValueError(f"suite.seeds: each seed once, got {seeds}")
+    check_suite(suite)
     shared = shared_columns(suite)
     bodies, extras, walls = [], [], {}
     for i, seed in enumerate(seeds or [None]):

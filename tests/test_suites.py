@@ -12,7 +12,9 @@ from omegaconf import OmegaConf
 
 from cli import ROOT, TINY_REACHER, run_script
 from lfo import paper
-from lfo.suites import column_configs, mean_over_seeds, ppo_steps, table1_extra, table2_body, table2_markdown
+from lfo.errors import LfoInputError
+from lfo.suites import (check_suite, column_configs, mean_over_seeds, ppo_steps, table1_extra, table2_body,
+                         table2_markdown)
 
 
 
@@ -360,3 +362,29 @@ def test_table1_lists_what_the_meta_learning_column_chose_on_validation():
             "test/val_miou_symmetries_1": 0.76, "test/val_miou_symmetries_8": 0.80, "test/miou_same_task": 0.8}
     extra = table1_extra({"meta_learning": meta, "classifier": {"test/eval_symmetries": 1.0}})
     assert extra == {f"meta_learning: {key}": value for key, value in meta.items() if key != "test/miou_same_task"}
+
+
+EXPERIMENTS = sorted(p.stem for p in (ROOT / "configs" / "experiment").glob("*.yaml"))
+
+
+def _suite(experiment, *overrides):
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        return compose(config_name="train", overrides=[f"experiment={experiment}", *overrides]).get("suite")
+
+
+@pytest.mark.parametrize("experiment", EXPERIMENTS)
+def test_every_experiments_suite_passes_its_own_check(experiment):
+    suite = _suite(experiment)
+    if suite is not None:
+        check_suite(suite)
+
+
+@pytest.mark.parametrize(("experiment", "override", "expected"), [
+    ("table1_a", "suite.kind=tabel1", r"suite.kind: expected one of \('table1', 'table2'\), got 'tabel1'"),
+    ("table1_a", "suite.panel=A", r"suite.panel: expected one of \['a', 'b', 'c'"),
+    ("table2", "suite.whole_task_column=localiser_clips", r"suite.whole_task_column: no column 'localiser_clips'"),
+    ("table2", "suite.sources.gt_segmentation.column=gt_clip", r"suite.sources.gt_segmentation.column: no column 'gt_clip'"),
+])
+def test_suite_typos_are_found_before_any_column_trains(experiment, override, expected):
+    with pytest.raises(LfoInputError, match=expected):
+        check_suite(_suite(experiment, override))
