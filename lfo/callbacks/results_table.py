@@ -25,7 +25,7 @@ import torch
 from lightning.pytorch.loggers import WandbLogger
 
 from lfo.metrics import pair_metrics
-from lfo.runs import loader_name
+from lfo.runs import atomic_file, loader_name
 
 SET_COLUMNS = ["test_set", "miou", "miou_std", "acc", "acc_std"]
 TASK_COLUMNS = ["test_set", "task_id", "pairs", "miou", "acc", "miou_smoothed"]
@@ -34,8 +34,7 @@ PENALTY_COLUMNS = ["switch_penalty", "val_miou_smoothed", "chosen"]
 
 
 def _write_csv(path: Path, columns: list[str], rows: list[list]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as f:
+    with atomic_file(path) as temporary, open(temporary, "w", newline="") as f:  # never half a table
         writer = csv.writer(f)
         writer.writerow(columns)
         writer.writerows(rows)
