@@ -653,6 +653,11 @@ def test_behavior_cloning_fits_the_demo_actions(expert_videos):
             "demo_actions": video.actions, "demo_labels": video.labels}
     observations, actions = demo_subtask_pairs(task, 0)
     assert len(observations) == int((video.labels == video.goal_sequence[0]).sum())
+    # the observations name the subtask's own goal: each subtask's demo ends with the fingertip on it
+    # (observation columns: goal x, y, then fingertip - goal)
+    for k in range(len(video.goal_sequence)):
+        last = demo_subtask_pairs(task, k)[0][-1]
+        assert np.linalg.norm(last[2:4]) < 0.05, (k, last[:4])
     model = PPO("MlpPolicy", DummyVecEnv([lambda: _subtask_env()]), seed=0, device="cpu")
 
     def error() -> float:
