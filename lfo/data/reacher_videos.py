@@ -40,6 +40,7 @@ name and renamed when complete).
 import hashlib
 import itertools
 import json
+import logging
 import math
 import multiprocessing
 import os
@@ -50,7 +51,10 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+
 from lfo.errors import LfoInputError
+
+log = logging.getLogger(__name__)
 
 GENERATOR_VERSION = 1
 MAX_ATTEMPTS = 100  # per video, before generation gives up
@@ -508,6 +512,8 @@ def ensure_dataset(preset_cfg: dict, data_dir, n_workers: int | None = None, pro
                 f"{path}: holds a dataset generated from another config than its name says; delete it to regenerate"
             )
         return path
+    # a mistyped data_dir generates a new copy: say where, so that it is seen
+    log.info("no dataset for this config in %s: generating %s", Path(data_dir).resolve(), path.name)
     generate_dataset(config, path, n_workers=n_workers, progress=progress)
     return path
 
