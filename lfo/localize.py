@@ -205,19 +205,18 @@ def check_within(segments: Segments, video: VideoFrames) -> None:
             )
 
 
-def load_localizer(ckpt_path: str | Path, device: torch.device):
+def load_localizer(ckpt_path: str | Path, device: torch.device, setting: str = "ckpt_path"):
     """The localizer of ``ckpt_path`` (a meta-trained MetaLocalizer, or a ClassifierLocalizer that
-    labels by the nearest demo snippet), with its snippet length and frame size."""
+    labels by the nearest demo snippet), with its snippet length and frame size; ``setting`` names
+    where the path came from, for errors."""
     from lfo.models.classifier_module import ClassifierLocalizer
     from lfo.models.components.cnn3d import SNIPPET_SHAPE
     from lfo.models.meta_localizer_module import MetaLocalizer
 
     try:
-        module = runs.load_module(ckpt_path, expected=(MetaLocalizer, ClassifierLocalizer))
-    except (TypeError, ValueError) as error:
-        raise LocalizeError(
-            f"ckpt_path: {error} (this needs a localizer: model=maml_cnn3d, reptile_cnn3d or classifier)"
-        ) from None
+        module = runs.load_module(ckpt_path, expected=(MetaLocalizer, ClassifierLocalizer), setting=setting)
+    except LfoInputError as error:  # already names the setting and the file
+        raise LocalizeError(f"{error} (this needs a localizer: model=maml_cnn3d, reptile_cnn3d or classifier)") from None
     net_name = module.hparams.net.get("name")
     if net_name != "cnn3d":
         raise LocalizeError(

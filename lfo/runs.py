@@ -27,6 +27,7 @@ from omegaconf import DictConfig, OmegaConf
 from lfo.errors import LfoInputError
 
 MODULE_CLASS_KEY = "lfo_module_class"
+DATAMODULE_CLASS_KEY = "lfo_datamodule_class"
 
 
 def instantiate_group(cfg: DictConfig | None) -> list[Any]:
@@ -174,62 +175,77 @@ def keep_best_checkpoint(trainer: L.Trainer, path: Path, final: Path) -> None:
 
 class RecordModuleClass(L.Callback):
     """Stores the LightningModule's import path in each checkpoint, so ``eval.py`` and the reward
-    pipeline can rebuild the right module (and refuse a checkpoint of the wrong kind)."""
+    pipeline can rebuild the right module (and refuse a checkpoint of the wrong kind), and the
+    DataModule's, so ``eval.py`` can refuse data of another kind (:func:`check_evaluation_data`)."""
 
     def on_save_checkpoint(self, trainer, pl_module, checkpoint):
-        cls = type(pl_module)
-        checkpoint[MODULE_CLASS_KEY] = f"{cls.__module__}.{cls.__qualname__}"
+        checkpoint[MODULE_CLASS_KEY] = _class_path(pl_module)
+        if trainer.datamodule is not None:  # and its data's, which eval.py checks against
+            checkpoint[DATAMODULE_CLASS_KEY] = _class_path(trainer.datamodule)
 
 
-def _comparable(value):
-    value = OmegaConf.to_container(value, resolve=True) if OmegaConf.is_config(value) else value
-    if isinstance(value, (list, tuple)):
-        return [_comparable(v) for v in value]
-    if isinstance(value, dict):
-        return {k: _comparable(v) for k, v in value.items()}
-    return value.lower() if isinstance(value, str) else value  # presets: "A" is "a"
+def _class_path(obj) -> str:
+    cls = type(obj)
+    return f"{cls.__module__}.{cls.__qualname__}"
 
 
 def check_evaluation_data(ckpt_path: str | Path, datamodule: L.LightningDataModule) -> None:
-    """``eval.py`` on the data the checkpoint was trained on: the settings that decide its held-out
-    split (the datamodule's ``split_settings``) must be the checkpoint's, or the test sets could
-    hold videos it trained on, or other tasks. Checkpoints without data settings are not checked."""
-    settings = getattr(datamodule, "split_settings", ())
-    trained = read_checkpoint(ckpt_path, "ckpt_path", mmap=True).get("datamodule_hyper_parameters")
-    if not settings or not trained:
+    """``eval.py`` on the data the checkpoint was trained on: the same kind of datamodule, and the
+    same :meth:`split_signature` (what decides the held-out videos and the net's input), or the
+    test sets could hold videos it trained on, or other tasks. Paths and test budgets may differ.
+    Checkpoints without their data settings are not checked."""
+    checkpoint = read_checkpoint(ckpt_path, "ckpt_path", mmap=True)
+    trained_class, trained = checkpoint.get(DATAMODULE_CLASS_KEY), checkpoint.get("datamodule_hyper_parameters")
+    if trained_class and trained_class != _class_path(datamodule):
+        raise LfoInputError(f"ckpt_path={ckpt_path}: trained on {trained_class.rpartition('.')[2]} data, this evaluation "
+                            f"has {type(datamodule).__name__}: evaluate it with the data config it was trained with (data=...)")
+    if not trained or not hasattr(datamodule, "split_signature"):
         return
-    if not any(key in trained for key in settings):
-        raise LfoInputError(
-            f"ckpt_path={ckpt_path}: trained on other data than {type(datamodule).__name__} (its data settings: "
-            f"{sorted(trained)}); evaluate it with the data config it was trained with (data=...)"
-        )
-    differ = [(key, trained[key], datamodule.hparams.get(key)) for key in settings
-              if key in trained and _comparable(trained[key]) != _comparable(datamodule.hparams.get(key))]
+    accepted = inspect.signature(type(datamodule).__init__).parameters  # settings since removed are dropped
+    try:
+        as_trained = type(datamodule)(**{k: v for k, v in trained.items() if k in accepted}).split_signature()
+    except (TypeError, ValueError) as err:  # settings of another kind of data, or of an older version
+        raise LfoInputError(f"ckpt_path={ckpt_path}: its data settings do not make a {type(datamodule).__name__} "
+                            f"({err}); evaluate it with the data config it was trained with (data=...)") from err
+    here = datamodule.split_signature()
+    differ = []
+    for name, was in as_trained.items():
+        now = here.get(name)
+        if was == now:
+            continue
+        if isinstance(was, dict) and isinstance(now, dict):
+            keys = sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k))
+            was, now = {k: was.get(k) for k in keys}, {k: now.get(k) for k in keys}
+        differ.append(f"{name}: {was!r} in training, {now!r} here")
     if differ:
-        listed = "; ".join(f"data.{key}={was!r} in training, {now!r} here" for key, was, now in differ)
         raise LfoInputError(
-            f"ckpt_path={ckpt_path}: these data settings differ from its training run, so the held-out test "
-            f"videos would not be the ones it never saw: {listed}. Pass the training values (data.seed follows seed=)"
+            f"ckpt_path={ckpt_path}: the evaluation data differ from its training run's in what decides the held-out "
+            f"videos or the net's input: {'; '.join(differ)}. Pass the training values (data.seed follows seed=)"
         )
 
 
-def checkpoint_module_class(ckpt_path: str | Path) -> type[L.LightningModule]:
+def checkpoint_module_class(ckpt_path: str | Path, setting: str = "ckpt_path") -> type[L.LightningModule]:
+    """The module class a checkpoint records; ``setting`` names where the path came from, for errors."""
     path = Path(ckpt_path)
-    checkpoint = read_checkpoint(path, "ckpt_path")
+    checkpoint = read_checkpoint(path, setting)
     if MODULE_CLASS_KEY not in checkpoint:
-        raise ValueError(
-            f"{path}: no '{MODULE_CLASS_KEY}' entry; expected a checkpoint written by lfo's train.py"
+        raise LfoInputError(
+            f"{setting}={path}: no '{MODULE_CLASS_KEY}' entry; expected a checkpoint written by lfo's train.py"
         )
     module_path, _, name = checkpoint[MODULE_CLASS_KEY].rpartition(".")
     return getattr(importlib.import_module(module_path), name)
 
 
-def load_module(ckpt_path: str | Path, expected: type | tuple[type, ...] | None = None, **overrides):
-    """Rebuild the module a checkpoint was trained as (weights_only loading)."""
-    cls = checkpoint_module_class(ckpt_path)
+def load_module(ckpt_path: str | Path, expected: type | tuple[type, ...] | None = None, setting: str = "ckpt_path",
+                **overrides):
+    """Rebuild the module a checkpoint was trained as (weights_only loading); ``setting`` names
+    where the path came from, for errors. Its weights are the checkpoint's own: a fine-tuned
+    module does not read its ``init_from`` file again (checkpoints written before
+    ``forget_init_from`` still name one)."""
+    cls = checkpoint_module_class(ckpt_path, setting)
     if expected is not None and not issubclass(cls, expected):
         names = expected.__name__ if isinstance(expected, type) else " or ".join(e.__name__ for e in expected)
-        raise TypeError(f"{ckpt_path}: a {cls.__name__} checkpoint, expected {names}")
+        raise LfoInputError(f"{setting}={ckpt_path}: a {cls.__name__} checkpoint, expected {names}")
     # Lightning drops keywords the module does not take: a misspelt override would go unnoticed
     parameters = inspect.signature(cls.__init__).parameters
     settings = [name for name in parameters if name != "self"]
@@ -237,6 +253,8 @@ def load_module(ckpt_path: str | Path, expected: type | tuple[type, ...] | None 
     if unknown and not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
         raise LfoInputError(f"model_overrides.{unknown[0]}: {cls.__name__} ({ckpt_path}) has no such setting; "
                             f"its settings: {settings}")
+    if "init_from" in settings:
+        overrides.setdefault("init_from", None)
     return cls.load_from_checkpoint(ckpt_path, map_location="cpu", weights_only=True, **overrides)
 
 

@@ -298,18 +298,17 @@ def update_results_doc(doc: Path, name: str, markdown: str) -> None:
 
 
 def _tabulate(cfg: DictConfig, results: dict, configs: dict[str, DictConfig]) -> tuple[dict, dict]:
-    """One seed's record body (Table I rows or Table II cells) and the metrics printed under it."""
+    """One seed's record body (Table I rows or Table II cells) and the metrics printed under it
+    (``suite.kind`` was checked by :func:`check_suite`)."""
     suite = cfg.suite
     if suite.kind == "table1":
         return table1_rows(suite.panel, results), table1_extra(results)
-    if suite.kind == "table2":
-        # a column read back reports the budget it was run with (its saved config), not today's
-        steps = {name: ppo_steps(_saved_config(Path(column_cfg.paths.output_dir)) or column_cfg)
-                 for name, column_cfg in configs.items()}
-        extra = {f"{column}: {key}": results.get(column, {}).get(key)
-                 for column, keys in _present(suite.get("report")).items() for key in keys}
-        return table2_body(suite, results, steps), extra
-    raise ValueError(f"suite.kind: unknown kind '{suite.kind}' (expected: table1 or table2)")
+    # table2: a column read back reports the budget it was run with (its saved config), not today's
+    steps = {name: ppo_steps(_saved_config(Path(column_cfg.paths.output_dir)) or column_cfg)
+             for name, column_cfg in configs.items()}
+    extra = {f"{column}: {key}": results.get(column, {}).get(key)
+             for column, keys in _present(suite.get("report")).items() for key in keys}
+    return table2_body(suite, results, steps), extra
 
 
 def _is_measured(values: list) -> bool:

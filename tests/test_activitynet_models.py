@@ -160,6 +160,7 @@ def test_workers_read_with_their_own_handle_and_give_the_same_episodes(fixture_p
 @pytest.mark.parametrize(("setting", "value", "expected"), [
     ("test_subsets", "validation", r"data.test_subsets: expected a non-empty list of \('training', 'validation'\)"),
     ("test_subsets", ["testing"], "data.test_subsets"),
+    ("test_subsets", None, "data.test_subsets: expected a non-empty list"),
     ("max_segment_len", 0, r"data.max_segment_len: expected null \(whole segments\) or an integer >= 1, got 0"),
 ])
 def test_bad_settings_are_refused_before_any_work(setting, value, expected):
@@ -196,3 +197,15 @@ def test_train_py_reptile_gru_on_activitynet_writes_the_test_metrics(fixture_pai
     metrics = json.loads(metrics_path.read_text())
     assert 0.0 <= metrics["test/miou"] <= 1.0 and 0.0 <= metrics["test/acc"] <= 1.0
     assert (metrics_path.parent / "class_split.json").is_file()
+
+
+def test_train_py_prints_a_setting_refused_by_the_datamodule_as_a_plain_error(fixture_pair, tmp_path):
+    features, annotations = fixture_pair
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "LFO_ROOT": str(tmp_path),
+           FEATURES_ENV: str(features), ANNOTATIONS_ENV: str(annotations)}
+    command = [sys.executable, "train.py", "model=reptile_gru", "data=activitynet", "logger=none",
+               "data.max_segment_len=0"]
+    result = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode != 0
+    assert "error: data.max_segment_len: expected null (whole segments) or an integer >= 1, got 0" in result.stderr
+    assert "Traceback" not in result.stderr and "InstantiationException" not in result.stderr

@@ -110,12 +110,12 @@ def test_init_from_loads_backbone_and_leaves_head_fresh(tmp_path):
     # a wider classifier: the error names the shapes and the checkpoint's net spec
     wide = ClassifierLocalizer({"name": "cnn3d", "n_way": 4, "channels": [16, 16, 16]})
     torch.save({"state_dict": wide.state_dict(), "hyper_parameters": dict(wide.hparams)}, tmp_path / "wide.ckpt")
-    with pytest.raises(ValueError, match=r"another shape.*'channels': \[16, 16, 16\].*model.net.channels"):
+    with pytest.raises(LfoInputError, match=r"another shape.*'channels': \[16, 16, 16\].*model.net.channels"):
         init_from_checkpoint(target, tmp_path / "wide.ckpt")
     # another architecture: its backbone keys barely overlap, so nothing is loaded in silence
     gru = ClassifierLocalizer({"name": "gru", "input_dim": 8, "n_way": 4})
     torch.save({"state_dict": gru.state_dict(), "hyper_parameters": dict(gru.hparams)}, tmp_path / "gru.ckpt")
-    with pytest.raises(ValueError, match=r"init_from=.*gru.ckpt: \d+ of the net's backbone weights are not in it.*'gru'"):
+    with pytest.raises(LfoInputError, match=r"init_from=.*gru.ckpt: \d+ of the net's backbone weights are not in it.*'gru'"):
         init_from_checkpoint(target, tmp_path / "gru.ckpt")
 
 

@@ -12,6 +12,7 @@ import torch
 
 from lfo.data import clips as C
 from lfo.data.reward_datamodule import RewardClipDataModule
+from lfo.errors import LfoInputError
 from lfo.models.components.reward_net import (EMBEDDERS, KeypointEmbedder, LearnedReward, TimeOrderEnsemble,
                                               TimeOrderNet, frames_to_input)
 from lfo.models.reward_module import RewardPairwiseModule
@@ -513,9 +514,10 @@ def test_wrong_localizer_checkpoints_are_clear_errors_before_training(tmp_path):
                           "lfo.models.reward_module.RewardPairwiseModule")
     with pytest.raises(ValueError, match="a localizer for 3-step tasks, but the task has 2 subtasks"):
         _datamodule(videos, clip_source="localizer", localizer_ckpt=str(three_steps)).setup()
-    with pytest.raises(ValueError, match="RewardPairwiseModule checkpoint, expected MetaLocalizer or ClassifierLocalizer"):
+    with pytest.raises(LfoInputError, match=r"data.localizer_ckpt=.*reward.ckpt: a RewardPairwiseModule checkpoint, "
+                                            r"expected MetaLocalizer or ClassifierLocalizer"):
         _datamodule(videos, clip_source="localizer", localizer_ckpt=str(reward)).setup()
-    with pytest.raises((ValueError, FileNotFoundError), match="missing.ckpt"):
+    with pytest.raises(LfoInputError, match=r"^data.localizer_ckpt=.*missing.ckpt: no such checkpoint file"):
         _datamodule(videos, clip_source="localizer", localizer_ckpt=str(tmp_path / "missing.ckpt")).setup()
 
 

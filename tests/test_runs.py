@@ -75,7 +75,7 @@ def test_checkpoint_records_module_class_and_loads_weights_only(tmp_path):
 
 def test_wrong_kind_of_checkpoint_is_refused(tmp_path):
     path = _fit(tmp_path, _TinyModule())
-    with pytest.raises(TypeError, match="expected _OtherModule"):
+    with pytest.raises(LfoInputError, match=r"ckpt_path=.*: a _TinyModule checkpoint, expected _OtherModule"):
         runs.load_module(path, expected=_OtherModule)
 
 
@@ -163,19 +163,31 @@ def test_a_fine_tuned_checkpoint_loads_without_its_init_from_file(tmp_path, buil
 
 
 def test_evaluation_data_must_split_as_the_checkpoints_training_did(tmp_path):
+    from lfo.data.activitynet_datamodule import ActivityNetDataModule
     from lfo.data.reacher_datamodule import ReacherDataModule
 
     trained = ReacherDataModule(data_dir=str(tmp_path), preset="a", seed=2)
     path = tmp_path / "trained.ckpt"
-    torch.save({"datamodule_hyper_parameters": dict(trained.hparams)}, path)  # as Lightning stores them
+    # as train.py stores them: Lightning the settings, RecordModuleClass the class
+    torch.save({"datamodule_hyper_parameters": dict(trained.hparams),
+                runs.DATAMODULE_CLASS_KEY: "lfo.data.reacher_datamodule.ReacherDataModule"}, path)
+    # other paths, test budgets and spellings of the same videos may differ
     runs.check_evaluation_data(path, ReacherDataModule(data_dir=str(tmp_path / "elsewhere"), preset="A", seed=2,
-                                                       max_pairs_per_task=5))  # paths and budgets may differ
-    with pytest.raises(LfoInputError, match=r"trained.ckpt: .*data.seed=2 in training, 0 here.*seed="):
+                                                       videos_per_task=100, max_pairs_per_task=5,
+                                                       dataset_overrides={"unseen_videos_per_task": 3}))
+    with pytest.raises(LfoInputError, match=r"trained.ckpt: .*data.seed: 2 in training, 0 here.*seed="):
         runs.check_evaluation_data(path, ReacherDataModule(data_dir=str(tmp_path), preset="a", seed=0))
-    with pytest.raises(LfoInputError, match=r"data.preset='a' in training, 'b' here"):
+    with pytest.raises(LfoInputError, match=r"the training videos .*'preset': 'A'.* in training, .*'preset': 'B'"):
         runs.check_evaluation_data(path, ReacherDataModule(data_dir=str(tmp_path), preset="b", seed=2))
-    torch.save({"datamodule_hyper_parameters": {"clip_source": "gt", "n_subtasks": 2}}, tmp_path / "reward.ckpt")
-    with pytest.raises(LfoInputError, match=r"reward.ckpt: trained on other data than ReacherDataModule"):
-        runs.check_evaluation_data(tmp_path / "reward.ckpt", trained)
+    with pytest.raises(LfoInputError, match=r"data.snippet_stride: 8 in training, 4 here"):
+        runs.check_evaluation_data(path, ReacherDataModule(data_dir=str(tmp_path), seed=2, snippet_stride=4))
+    # another kind of data: named by the class the checkpoint records, or failing to make this kind
+    activitynet = ActivityNetDataModule(seed=2)
+    torch.save({"datamodule_hyper_parameters": dict(activitynet.hparams),
+                runs.DATAMODULE_CLASS_KEY: "lfo.data.activitynet_datamodule.ActivityNetDataModule"}, path)
+    with pytest.raises(LfoInputError, match=r"trained on ActivityNetDataModule data, this evaluation has ReacherDataModule"):
+        runs.check_evaluation_data(path, trained)
+    with pytest.raises(LfoInputError, match=r"data.split_seed: 0 in training, 1 here"):
+        runs.check_evaluation_data(path, ActivityNetDataModule(seed=2, split_seed=1))
     torch.save({"state_dict": {}}, tmp_path / "bare.ckpt")
     runs.check_evaluation_data(tmp_path / "bare.ckpt", trained)  # no data settings stored: nothing to compare

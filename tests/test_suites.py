@@ -388,3 +388,10 @@ def test_every_experiments_suite_passes_its_own_check(experiment):
 def test_suite_typos_are_found_before_any_column_trains(experiment, override, expected):
     with pytest.raises(LfoInputError, match=expected):
         check_suite(_suite(experiment, override))
+
+
+def test_a_suite_typo_stops_train_py_before_any_column_trains(tmp_path):
+    proc = run_script("train.py", ["experiment=table1_a", "suite.panel=A", f"paths.output_dir={tmp_path / 'out'}",
+                                   f"paths.data_dir={tmp_path / 'data'}"], tmp_path, timeout=120)
+    assert proc.returncode != 0 and "error: suite.panel: expected one of ['a', 'b', 'c'" in proc.stderr
+    assert not (tmp_path / "data").exists() and not (tmp_path / "out" / "classifier").exists()

@@ -66,6 +66,8 @@ def test_classifier_end_to_end_writes_metrics(trained_run):
         assert 0.0 <= metrics[key] <= 1.0, key
     assert (out / "config.yaml").is_file()
     assert (out / "checkpoints" / "last.ckpt").is_file()
+    checkpoint = torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert checkpoint["lfo_datamodule_class"] == "lfo.data.reacher_datamodule.ReacherDataModule"  # for eval.py's check
 
 
 def test_best_checkpoint_is_kept_under_a_fixed_name(trained_run):

@@ -44,10 +44,6 @@ TRAIN_SAMPLINGS = ("episodes", "snippets")
 
 
 class ActivityNetDataModule(L.LightningDataModule):
-    # the settings that decide the meta-train / meta-test classes and the episodes' shape: an
-    # evaluation must use the checkpoint's (runs.check_evaluation_data)
-    split_settings = ("synthetic_spec", "n_way", "feature_stride", "meta_train_fraction", "split_seed", "n_classes")
-
     def __init__(
         self,
         features_path: str | None = None,
@@ -80,7 +76,8 @@ class ActivityNetDataModule(L.LightningDataModule):
         # primitive hyper-parameters only: checkpoints load with weights_only=True
         if isinstance(synthetic_spec, DictConfig):
             synthetic_spec = OmegaConf.to_container(synthetic_spec)
-        if isinstance(test_subsets, str) or not set(test_subsets) <= set(INDEXED_SUBSETS) or not test_subsets:
+        if not OmegaConf.is_list(test_subsets) and not isinstance(test_subsets, (list, tuple)) \
+                or not test_subsets or not set(test_subsets) <= set(INDEXED_SUBSETS):
             raise ActivityNetDataError(f"data.test_subsets: expected a non-empty list of {INDEXED_SUBSETS}, "
                                        f"got {test_subsets!r}")
         test_subsets = [str(s) for s in test_subsets]
@@ -91,6 +88,12 @@ class ActivityNetDataModule(L.LightningDataModule):
         self.save_hyperparameters(logger=False)
         self.features: ActivityNetFeatures | None = None
         self.class_split: dict | None = None
+
+    def split_signature(self) -> dict:
+        """What decides the meta-train / meta-test classes and the episodes' shape: an evaluation
+        must match the checkpoint's (runs.check_evaluation_data)."""
+        keys = ("synthetic_spec", "n_way", "feature_stride", "meta_train_fraction", "split_seed", "n_classes")
+        return {f"data.{key}": self.hparams[key] for key in keys}
 
     @property
     def test_set_names(self) -> list[str]:

@@ -179,11 +179,6 @@ def _check_fraction(key: str, value: Any, meaning: str) -> None:
 
 
 class ReacherDataModule(L.LightningDataModule):
-    # the settings that decide the videos and which of them are held out for testing (and the
-    # snippets the net reads): an evaluation must use the checkpoint's (runs.check_evaluation_data)
-    split_settings = ("preset", "videos_per_task", "dataset_overrides", "seed", "heldout_fraction",
-                      "min_heldout_per_task", "snippet_length", "snippet_stride")
-
     def __init__(
         self,
         data_dir: str = "data",
@@ -254,6 +249,18 @@ class ReacherDataModule(L.LightningDataModule):
         self.test_set_names = [name for name, split in TEST_SPLITS.items() if split in self._split_names]
         if self.none_test:
             self.test_set_names.append(NONE_TEST_SET)
+
+    def split_signature(self) -> dict[str, Any]:
+        """What decides the training videos, which of them are held out for testing, and the
+        snippets the net reads: an evaluation must match the checkpoint's (runs.check_evaluation_data).
+        The training split's generating config, without the test-only splits' settings and storage."""
+        training_videos = {k: v for k, v in self.dataset_cfg.items()
+                           if not k.startswith(("unseen_", "extra_test")) and k != "compression"}
+        hp = self.hparams
+        return {"the training videos (data.preset, data.videos_per_task, data.dataset_overrides)": training_videos,
+                "data.seed": hp.seed, "data.heldout_fraction": hp.heldout_fraction,
+                "data.min_heldout_per_task": hp.min_heldout_per_task, "data.snippet_length": hp.snippet_length,
+                "data.snippet_stride": hp.snippet_stride}
 
     @classmethod
     def from_checkpoint(cls, checkpoint: dict, **overrides) -> "ReacherDataModule":

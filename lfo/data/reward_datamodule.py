@@ -79,10 +79,7 @@ def load_localizer(ckpt_path: str | Path, n_subtasks: int, device: torch.device)
     another kind, or a meta-trained one for another number of steps than the task has."""
     from lfo.localize import load_localizer as load_video_localizer
 
-    try:
-        localizer, _, _ = load_video_localizer(ckpt_path, device)
-    except (FileNotFoundError, ValueError) as error:
-        raise ValueError(f"data.localizer_ckpt: {error}") from error
+    localizer, _, _ = load_video_localizer(ckpt_path, device, setting="data.localizer_ckpt")
     steps = localizer.max_demo_steps
     if steps is not None and steps != n_subtasks:
         raise ValueError(

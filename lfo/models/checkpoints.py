@@ -14,6 +14,7 @@ from typing import NamedTuple, Sequence
 import torch
 from torch import nn
 
+from lfo.errors import LfoInputError
 from lfo.runs import read_checkpoint
 
 log = logging.getLogger(__name__)
@@ -57,22 +58,23 @@ def init_from_checkpoint(net: nn.Module, path: str | Path, exclude: Sequence[str
     checkpoint = read_checkpoint(path, "model.init_from")
     source = {k: v for k, v in _net_state_dict(checkpoint, path).items() if not k.startswith(tuple(exclude))}
     target = net.state_dict()
+    spec = (checkpoint.get("hyper_parameters") or {}).get("net")
+    was = f"; the checkpoint's model.net was {spec}" if spec else ""
     mismatched = [k for k, v in source.items() if k in target and target[k].shape != v.shape]
     if mismatched:
         shapes = {k: (tuple(source[k].shape), tuple(target[k].shape)) for k in mismatched}
-        spec = (checkpoint.get("hyper_parameters") or {}).get("net")
-        hint = f"; the checkpoint's model.net was {spec}: match its sizes (e.g. model.net.channels)" if spec else ""
-        raise ValueError(f"{path}: weights of another shape than the net's (checkpoint, net): {shapes}{hint}")
+        hint = f"{was}: match its sizes (e.g. model.net.channels)" if spec else ""
+        raise LfoInputError(f"model.init_from={path}: weights of another shape than the net's (checkpoint, net): "
+                            f"{shapes}{hint}")
     result = net.load_state_dict(source, strict=False)
     report = LoadReport(sorted(set(source) & set(target)), sorted(result.missing_keys), sorted(result.unexpected_keys))
-    missing_backbone = [k for k in report.missing if k.startswith("backbone.")]
+    # another architecture: loading what little matches would fine-tune from scratch unnoticed
+    # (learned weights only: running statistics of another normalisation may start fresh)
+    missing_backbone = [k for k in report.missing if k.startswith("backbone.") and k in dict(net.named_parameters())]
     if missing_backbone:
-        # another architecture: loading what little matches would fine-tune from scratch unnoticed
-        spec = (checkpoint.get("hyper_parameters") or {}).get("net")
-        raise ValueError(
+        raise LfoInputError(
             f"model.init_from={path}: {len(missing_backbone)} of the net's backbone weights are not in it "
-            f"(first: {missing_backbone[:3]}; it has {len(report.loaded)} of them)"
-            + (f"; the checkpoint's model.net was {spec}" if spec else "")
+            f"(first: {missing_backbone[:3]}){was}"
         )
     log.info(
         "init_from %s: loaded %d tensors; missing (left fresh): %s; unexpected (ignored): %s",
