@@ -215,17 +215,18 @@ def load_localizer(ckpt_path: str | Path, device: torch.device, setting: str = "
 
     try:
         module = runs.load_module(ckpt_path, expected=(MetaLocalizer, ClassifierLocalizer), setting=setting)
-    except LfoInputError as error:  # already names the setting and the file
-        raise LocalizeError(f"{error} (this needs a localizer: model=maml_cnn3d, reptile_cnn3d or classifier)") from None
+    except (TypeError, ValueError) as error:
+        named = str(error) if isinstance(error, LfoInputError) else f"{setting}={ckpt_path}: {error}"  # name it once
+        raise LocalizeError(f"{named} (this needs a localizer: model=maml_cnn3d, reptile_cnn3d or classifier)") from None
     net_name = module.hparams.net.get("name")
     if net_name != "cnn3d":
         raise LocalizeError(
-            f"ckpt_path: {ckpt_path} holds a {net_name!r} network on precomputed features; "
+            f"{setting}={ckpt_path}: holds a {net_name!r} network on precomputed features; "
             "lfo.localize needs a video network (net.name=cnn3d)"
         )
     channels = module.hparams.net.get("in_channels", SNIPPET_SHAPE[0])
     if channels != 3:
-        raise LocalizeError(f"ckpt_path: {ckpt_path} expects {channels}-channel frames; videos give 3 (RGB)")
+        raise LocalizeError(f"{setting}={ckpt_path}: expects {channels}-channel frames; videos give 3 (RGB)")
     module.to(device).eval()
     return module, SNIPPET_SHAPE[1], tuple(SNIPPET_SHAPE[2:])
 

@@ -193,7 +193,8 @@ def check_evaluation_data(ckpt_path: str | Path, datamodule: L.LightningDataModu
     """``eval.py`` on the data the checkpoint was trained on: the same kind of datamodule, and the
     same :meth:`split_signature` (what decides the held-out videos and the net's input), or the
     test sets could hold videos it trained on, or other tasks. Paths and test budgets may differ.
-    Checkpoints without their data settings are not checked."""
+    The checkpoint's signature is rebuilt from its ``split_settings`` alone, so that its other
+    (training-only) settings are not validated again. Checkpoints without data settings are not checked."""
     checkpoint = read_checkpoint(ckpt_path, "ckpt_path", mmap=True)
     trained_class, trained = checkpoint.get(DATAMODULE_CLASS_KEY), checkpoint.get("datamodule_hyper_parameters")
     if trained_class and trained_class != _class_path(datamodule):
@@ -201,12 +202,16 @@ def check_evaluation_data(ckpt_path: str | Path, datamodule: L.LightningDataModu
                             f"has {type(datamodule).__name__}: evaluate it with the data config it was trained with (data=...)")
     if not trained or not hasattr(datamodule, "split_signature"):
         return
-    accepted = inspect.signature(type(datamodule).__init__).parameters  # settings since removed are dropped
+    foreign = sorted(set(trained) - set(inspect.signature(type(datamodule).__init__).parameters))
+    if not trained_class and foreign:  # written before the class was recorded: tell the kind by the settings
+        raise LfoInputError(f"ckpt_path={ckpt_path}: trained on other data than {type(datamodule).__name__} (settings "
+                            f"it does not have: {foreign[:5]}); evaluate it with the data config it was trained with (data=...)")
     try:
-        as_trained = type(datamodule)(**{k: v for k, v in trained.items() if k in accepted}).split_signature()
-    except (TypeError, ValueError) as err:  # settings of another kind of data, or of an older version
+        as_trained = type(datamodule)(**{k: trained[k] for k in datamodule.split_settings if k in trained})
+    except (TypeError, ValueError) as err:
         raise LfoInputError(f"ckpt_path={ckpt_path}: its data settings do not make a {type(datamodule).__name__} "
                             f"({err}); evaluate it with the data config it was trained with (data=...)") from err
+    as_trained = as_trained.split_signature()
     here = datamodule.split_signature()
     differ = []
     for name, was in as_trained.items():

@@ -160,6 +160,14 @@ def test_a_fine_tuned_checkpoint_loads_without_its_init_from_file(tmp_path, buil
     assert torch.load(path, weights_only=True)["lfo_initialized_from"] == str(source)
     for key, value in module.state_dict().items():
         assert torch.equal(loaded.state_dict()[key], value), key
+    # a checkpoint saved before forget_init_from still names the file: runs.load_module does not read it
+    old_style = torch.load(path, weights_only=True)
+    old_style["hyper_parameters"]["init_from"] = str(source)
+    old_style[runs.MODULE_CLASS_KEY] = f"{type(module).__module__}.{type(module).__qualname__}"
+    torch.save(old_style, tmp_path / "old.ckpt")
+    reloaded = runs.load_module(tmp_path / "old.ckpt").state_dict()
+    for key, value in module.state_dict().items():
+        assert torch.equal(reloaded[key], value), key
 
 
 def test_evaluation_data_must_split_as_the_checkpoints_training_did(tmp_path):
@@ -189,5 +197,12 @@ def test_evaluation_data_must_split_as_the_checkpoints_training_did(tmp_path):
         runs.check_evaluation_data(path, trained)
     with pytest.raises(LfoInputError, match=r"data.split_seed: 0 in training, 1 here"):
         runs.check_evaluation_data(path, ActivityNetDataModule(seed=2, split_seed=1))
+    # written before the class was recorded: the kind told by settings the datamodule does not have
+    torch.save({"datamodule_hyper_parameters": dict(activitynet.hparams)}, path)
+    with pytest.raises(LfoInputError, match=r"trained on other data than ReacherDataModule \(settings it does not have"):
+        runs.check_evaluation_data(path, trained)
+    # training-only settings are not validated again: only those the signature reads are rebuilt
+    torch.save({"datamodule_hyper_parameters": {**dict(trained.hparams), "color_mix": -1.0}}, path)
+    runs.check_evaluation_data(path, ReacherDataModule(data_dir=str(tmp_path), seed=2))
     torch.save({"state_dict": {}}, tmp_path / "bare.ckpt")
     runs.check_evaluation_data(tmp_path / "bare.ckpt", trained)  # no data settings stored: nothing to compare

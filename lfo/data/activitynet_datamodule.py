@@ -89,11 +89,12 @@ class ActivityNetDataModule(L.LightningDataModule):
         self.features: ActivityNetFeatures | None = None
         self.class_split: dict | None = None
 
+    # what decides the meta-train / meta-test classes and the episodes' shape
+    split_settings = ("synthetic_spec", "n_way", "feature_stride", "meta_train_fraction", "split_seed", "n_classes")
+
     def split_signature(self) -> dict:
-        """What decides the meta-train / meta-test classes and the episodes' shape: an evaluation
-        must match the checkpoint's (runs.check_evaluation_data)."""
-        keys = ("synthetic_spec", "n_way", "feature_stride", "meta_train_fraction", "split_seed", "n_classes")
-        return {f"data.{key}": self.hparams[key] for key in keys}
+        """The split settings' values: an evaluation must match the checkpoint's (runs.check_evaluation_data)."""
+        return {f"data.{key}": self.hparams[key] for key in self.split_settings}
 
     @property
     def test_set_names(self) -> list[str]:

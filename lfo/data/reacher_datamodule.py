@@ -250,6 +250,10 @@ class ReacherDataModule(L.LightningDataModule):
         if self.none_test:
             self.test_set_names.append(NONE_TEST_SET)
 
+    # the settings split_signature() reads
+    split_settings = ("preset", "videos_per_task", "dataset_overrides", "seed", "heldout_fraction",
+                      "min_heldout_per_task", "snippet_length", "snippet_stride", "drop_mixed_windows")
+
     def split_signature(self) -> dict[str, Any]:
         """What decides the training videos, which of them are held out for testing, and the
         snippets the net reads: an evaluation must match the checkpoint's (runs.check_evaluation_data).

@@ -33,10 +33,10 @@ def _net_state_dict(checkpoint: dict, path: Path) -> dict[str, torch.Tensor]:
     """The net's own keys: the Lightning ``state_dict`` with the prefix before ``backbone.`` removed."""
     state = checkpoint.get("state_dict", checkpoint)
     if not isinstance(state, dict):
-        raise ValueError(f"{path}: expected a Lightning checkpoint or a state_dict, got {type(state).__name__}")
+        raise LfoInputError(f"model.init_from={path}: expected a Lightning checkpoint or a state_dict, got {type(state).__name__}")
     backbone_keys = [k for k in state if k.startswith("backbone.") or ".backbone." in k]
     if not backbone_keys:
-        raise ValueError(f"{path}: no 'backbone.' weights in the checkpoint (first keys: {list(state)[:5]})")
+        raise LfoInputError(f"model.init_from={path}: no 'backbone.' weights in the checkpoint (first keys: {list(state)[:5]})")
     prefix = backbone_keys[0][: backbone_keys[0].index("backbone.")]  # e.g. "net." or ""
     return {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
 
