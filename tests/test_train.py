@@ -46,7 +46,9 @@ def test_impossible_value_fails_before_any_work(tmp_path):
     proc = run_script("train.py", ["data.videos_per_task=-2", f"paths.data_dir={tmp_path}/data",
                              f"paths.output_dir={tmp_path}/out"], tmp_path)
     assert proc.returncode != 0
-    assert "videos_per_task" in proc.stderr + proc.stdout
+    # one plain line naming the setting, not Hydra's traceback
+    assert "error: data.videos_per_task: expected null or an integer >= 2, got -2" in proc.stderr
+    assert "Traceback" not in proc.stderr
     assert not (tmp_path / "data").exists() or not any((tmp_path / "data").iterdir())
 
 

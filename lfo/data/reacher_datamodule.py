@@ -56,6 +56,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader
 
 from lfo.data import reacher_videos
+from lfo.errors import LfoInputError
 from lfo.data.episodes import (
     CHANNEL_ORDERS,
     EpisodeDataset,
@@ -175,7 +176,7 @@ def unseen_goal_pairs(
 def _check_fraction(key: str, value: Any, meaning: str) -> None:
     """``data.<key>`` is a number in [0, 1] (0: off)."""
     if not isinstance(value, (int, float)) or isinstance(value, bool) or not 0.0 <= value <= 1.0:
-        raise ValueError(f"data.{key}: expected {meaning}, a number in [0, 1] (0: off), got {value!r}")
+        raise LfoInputError(f"data.{key}: expected {meaning}, a number in [0, 1] (0: off), got {value!r}")
 
 
 class ReacherDataModule(L.LightningDataModule):
@@ -271,7 +272,7 @@ class ReacherDataModule(L.LightningDataModule):
         """The datamodule a Lightning checkpoint (loaded dict) was trained with, so the same dataset
         files and splits, with ``overrides`` (e.g. ``data_dir`` on another machine) on top."""
         if "datamodule_hyper_parameters" not in checkpoint:
-            raise ValueError("this checkpoint holds no datamodule_hyper_parameters: it was not trained by train.py "
+            raise LfoInputError("this checkpoint holds no datamodule_hyper_parameters: it was not trained by train.py "
                              "with a ReacherDataModule")
         return cls(**{**checkpoint["datamodule_hyper_parameters"], **overrides})
 
@@ -281,7 +282,7 @@ class ReacherDataModule(L.LightningDataModule):
     def _check_arguments(self) -> None:
         hp = self.hparams
         if hp.train_sampling not in TRAIN_SAMPLINGS:
-            raise ValueError(f"data.train_sampling: expected one of {TRAIN_SAMPLINGS}, got {hp.train_sampling!r}")
+            raise LfoInputError(f"data.train_sampling: expected one of {TRAIN_SAMPLINGS}, got {hp.train_sampling!r}")
         at_least = {
             "meta_batch_size": 1, "episodes_per_epoch": 1, "snippet_batch_size": 1, "eval_batch_size": 1,
             "snippet_length": 1, "snippet_stride": 1, "eval_repeats": 1, "max_pairs_per_task": 1,
@@ -291,32 +292,32 @@ class ReacherDataModule(L.LightningDataModule):
         for key, minimum in at_least.items():
             value = hp[key]
             if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-                raise ValueError(f"data.{key}: expected an integer >= {minimum}, got {value!r}")
+                raise LfoInputError(f"data.{key}: expected an integer >= {minimum}, got {value!r}")
         if hp.videos_per_task is not None and (not isinstance(hp.videos_per_task, int) or hp.videos_per_task < 2):
-            raise ValueError(f"data.videos_per_task: expected null or an integer >= 2, got {hp.videos_per_task!r}")
+            raise LfoInputError(f"data.videos_per_task: expected null or an integer >= 2, got {hp.videos_per_task!r}")
         if hp.none_test is not None and not isinstance(hp.none_test, bool):
-            raise ValueError(f"data.none_test: expected true, false or null (on for preset b), got {hp.none_test!r}")
+            raise LfoInputError(f"data.none_test: expected true, false or null (on for preset b), got {hp.none_test!r}")
         if hp.hue_augment and hp.train_sampling != "episodes":
-            raise ValueError("data.hue_augment: turns the colours of whole episodes, which keeps the demo's step labels "
+            raise LfoInputError("data.hue_augment: turns the colours of whole episodes, which keeps the demo's step labels "
                              "but not a classifier's colour labels; it needs data.train_sampling=episodes, got "
                              f"{hp.train_sampling!r}")
         if not isinstance(hp.color_mix, (int, float)) or isinstance(hp.color_mix, bool) or not 0.0 <= hp.color_mix < 1.0:
-            raise ValueError(f"data.color_mix: expected a number in [0, 1) (0: off), got {hp.color_mix!r}")
+            raise LfoInputError(f"data.color_mix: expected a number in [0, 1) (0: off), got {hp.color_mix!r}")
         _check_fraction("recolor_targets", hp.recolor_targets, "the fraction of episodes recoloured")
         if hp.recolor_targets > 0 and hp.train_sampling != "episodes":
-            raise ValueError("data.recolor_targets: repaints the targets of whole episodes, which keeps the demo's step "
+            raise LfoInputError("data.recolor_targets: repaints the targets of whole episodes, which keeps the demo's step "
                              "labels but not a classifier's colour labels; it needs data.train_sampling=episodes, got "
                              f"{hp.train_sampling!r}")
         _check_fraction("recolor_close_goals", hp.recolor_close_goals, "the fraction of recoloured episodes given close goal hues")
         saturation = hp.recolor_min_saturation
         if not isinstance(saturation, (int, float)) or isinstance(saturation, bool) or not 0.0 < saturation <= 1.0:
-            raise ValueError(f"data.recolor_min_saturation: expected the lowest saturation factor, a number in (0, 1] "
+            raise LfoInputError(f"data.recolor_min_saturation: expected the lowest saturation factor, a number in (0, 1] "
                              f"(1: off), got {saturation!r}")
         for key, on in (("recolor_close_goals", hp.recolor_close_goals > 0), ("recolor_min_saturation", saturation < 1.0)):
             if on and hp.recolor_targets <= 0:
-                raise ValueError(f"data.{key}={hp[key]} acts on recoloured episodes only; set data.recolor_targets above 0 too")
+                raise LfoInputError(f"data.{key}={hp[key]} acts on recoloured episodes only; set data.recolor_targets above 0 too")
         if not 0.0 <= hp.heldout_fraction < 1.0:
-            raise ValueError(f"data.heldout_fraction: expected a number in [0, 1), got {hp.heldout_fraction!r}")
+            raise LfoInputError(f"data.heldout_fraction: expected a number in [0, 1), got {hp.heldout_fraction!r}")
 
     def _preset_cfg(self) -> dict[str, Any]:
         """The generating config (validated by ``reacher_videos.resolve_config``: colours vs
@@ -325,7 +326,7 @@ class ReacherDataModule(L.LightningDataModule):
         preset = str(hp.preset).upper()
         if preset not in reacher_videos.PRESETS:
             known = sorted(p.lower() for p in reacher_videos.PRESETS)
-            raise ValueError(f"data.preset: expected one of {known}, got {hp.preset!r}")
+            raise LfoInputError(f"data.preset: expected one of {known}, got {hp.preset!r}")
         preset_cfg = {"preset": preset}
         if hp.videos_per_task is not None:  # both splits; dataset_overrides can still tell them apart
             preset_cfg.update(videos_per_task=hp.videos_per_task, unseen_videos_per_task=hp.videos_per_task)
@@ -333,17 +334,17 @@ class ReacherDataModule(L.LightningDataModule):
         try:
             config = reacher_videos.resolve_config(preset_cfg)
         except ValueError as error:
-            raise ValueError(f"data (preset {hp.preset!r}, dataset_overrides): {error}") from error
+            raise LfoInputError(f"data (preset {hp.preset!r}, dataset_overrides): {error}") from error
         # a demo is rejected when a subtask lasts short_subtask_frames or fewer
         shortest_subtask = config["short_subtask_frames"] + 1
         shortest_video = config["task_length"] * shortest_subtask
         if hp.snippet_length > shortest_video:
-            raise ValueError(
+            raise LfoInputError(
                 f"data.snippet_length={hp.snippet_length} is longer than the shortest video of preset "
                 f"{hp.preset!r} ({shortest_video} frames)"
             )
         if hp.drop_mixed_windows and hp.snippet_length + hp.snippet_stride - 1 > shortest_subtask:
-            raise ValueError(
+            raise LfoInputError(
                 f"data.snippet_length + data.snippet_stride - 1 = {hp.snippet_length + hp.snippet_stride - 1} exceeds "
                 f"the shortest subtask ({shortest_subtask} frames): with drop_mixed_windows it could get no snippet"
             )
@@ -358,13 +359,13 @@ class ReacherDataModule(L.LightningDataModule):
             return None
         colors = list(hp.unseen_val_colors)
         if any(isinstance(c, bool) or not isinstance(c, int) for c in colors):
-            raise ValueError(f"data.unseen_val_colors: expected a list of colour ids, got {colors!r}")
+            raise LfoInputError(f"data.unseen_val_colors: expected a list of colour ids, got {colors!r}")
         config = self.dataset_cfg
         used = {"colors": config["colors"], **self._test_colors()}
         for key, ids in used.items():
             overlap = sorted(set(colors) & set(ids))
             if overlap:
-                raise ValueError(
+                raise LfoInputError(
                     f"data.unseen_val_colors: {overlap} are in preset {hp.preset!r}'s {key} {list(ids)}; a validation "
                     "set over unseen colours must use colours that no training or test split uses"
                 )
@@ -381,7 +382,7 @@ class ReacherDataModule(L.LightningDataModule):
         try:
             reacher_videos.resolve_config(unseen_val_cfg)
         except ValueError as error:
-            raise ValueError(f"data.unseen_val_colors={colors}: {error}") from error
+            raise LfoInputError(f"data.unseen_val_colors={colors}: {error}") from error
         if hp.hue_augment or hp.channel_permute:
             log.warning(
                 "data.unseen_val_colors with data.%s: the augmented training episodes show colours beyond the "
