@@ -207,12 +207,11 @@ def check_evaluation_data(ckpt_path: str | Path, datamodule: L.LightningDataModu
         raise LfoInputError(f"ckpt_path={ckpt_path}: trained on other data than {type(datamodule).__name__} (settings "
                             f"it does not have: {foreign[:5]}); evaluate it with the data config it was trained with (data=...)")
     try:
-        as_trained = type(datamodule)(**{k: trained[k] for k in datamodule.split_settings if k in trained})
+        trained_data = type(datamodule)(**{k: trained[k] for k in datamodule.split_settings if k in trained})
     except (TypeError, ValueError) as err:
         raise LfoInputError(f"ckpt_path={ckpt_path}: its data settings do not make a {type(datamodule).__name__} "
                             f"({err}); evaluate it with the data config it was trained with (data=...)") from err
-    as_trained = as_trained.split_signature()
-    here = datamodule.split_signature()
+    as_trained, here = trained_data.split_signature(), datamodule.split_signature()
     differ = []
     for name, was in as_trained.items():
         now = here.get(name)
@@ -232,7 +231,7 @@ def check_evaluation_data(ckpt_path: str | Path, datamodule: L.LightningDataModu
 def checkpoint_module_class(ckpt_path: str | Path, setting: str = "ckpt_path") -> type[L.LightningModule]:
     """The module class a checkpoint records; ``setting`` names where the path came from, for errors."""
     path = Path(ckpt_path)
-    checkpoint = read_checkpoint(path, setting)
+    checkpoint = read_checkpoint(path, setting, mmap=True)  # one key: the weights stay on disk
     if MODULE_CLASS_KEY not in checkpoint:
         raise LfoInputError(
             f"{setting}={path}: no '{MODULE_CLASS_KEY}' entry; expected a checkpoint written by lfo's train.py"

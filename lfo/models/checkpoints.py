@@ -70,7 +70,8 @@ def init_from_checkpoint(net: nn.Module, path: str | Path, exclude: Sequence[str
     report = LoadReport(sorted(set(source) & set(target)), sorted(result.missing_keys), sorted(result.unexpected_keys))
     # another architecture: loading what little matches would fine-tune from scratch unnoticed
     # (learned weights only: running statistics of another normalisation may start fresh)
-    missing_backbone = [k for k in report.missing if k.startswith("backbone.") and k in dict(net.named_parameters())]
+    learned = {name for name, _ in net.named_parameters()}
+    missing_backbone = [k for k in report.missing if k.startswith("backbone.") and k in learned]
     if missing_backbone:
         raise LfoInputError(
             f"model.init_from={path}: {len(missing_backbone)} of the net's backbone weights are not in it "
