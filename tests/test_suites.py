@@ -318,7 +318,7 @@ def test_seeds_read_back_give_the_mean_and_spread_in_json_and_markdown(tmp_path)
     assert not (out / "seed_0" / "classifier").exists() and not (tmp_path / "no_data").exists()
 
 
-@pytest.mark.parametrize("experiment", ["demo", "table1_a", "table1_b", "table1_c"])
+@pytest.mark.parametrize("experiment", ["demo", "table1_a", "table1_a_recolored", "table1_b", "table1_b_recolored", "table1_c"])
 def test_table1_experiments_compose_both_columns(experiment, tmp_path):
     cfg, columns = _columns([f"experiment={experiment}"], tmp_path)
     assert cfg.suite.kind == "table1" and set(cfg.suite.panel) <= set(paper.TABLE1)
@@ -332,18 +332,23 @@ def test_table1_experiments_compose_both_columns(experiment, tmp_path):
         assert meta.model.decoding == "auto"
 
 
-def test_table1_a_recolored_recolours_only_the_meta_learning_column(tmp_path):
-    _, plain = _columns(["experiment=table1_a"], tmp_path)
-    cfg, recolored = _columns(["experiment=table1_a_recolored"], tmp_path)
-    assert cfg.suite.name == "table1_a_recolored" and cfg.suite.panel == "a"
+@pytest.mark.parametrize("panel, max_steps", [("a", 1200), ("b", 600)])
+def test_table1_recolored_recolours_only_the_meta_learning_column(panel, max_steps, tmp_path):
+    _, plain = _columns([f"experiment=table1_{panel}"], tmp_path)
+    cfg, recolored = _columns([f"experiment=table1_{panel}_recolored"], tmp_path)
+    assert cfg.suite.name == f"table1_{panel}_recolored" and cfg.suite.panel == panel
     assert recolored["meta_learning"][1].data.recolor_targets == 0.5
     assert plain["meta_learning"][1].data.recolor_targets == 0.0
-    # the classifier's labels are colours: its column stays table1_a's
-    assert recolored["classifier"][1].data == plain["classifier"][1].data
+    # panel b drops its validation set over unused colours: those hues would leave recolouring
+    # only narrow windows around the training hues
+    dropped = {"unseen_val_colors": None} if panel == "b" else {}
+    # the classifier's labels are colours: its column stays the plain panel's (but for dropped)
+    assert OmegaConf.to_container(recolored["classifier"][1].data) == \
+        {**OmegaConf.to_container(plain["classifier"][1].data), **dropped}
     same = OmegaConf.to_container(recolored["meta_learning"][1].data)
-    assert {**same, "recolor_targets": 0.0} == OmegaConf.to_container(plain["meta_learning"][1].data)
+    assert {**same, "recolor_targets": 0.0} == {**OmegaConf.to_container(plain["meta_learning"][1].data), **dropped}
     assert recolored["meta_learning"][1].trainer == plain["meta_learning"][1].trainer
-    assert plain["meta_learning"][1].trainer.max_steps == 1200
+    assert plain["meta_learning"][1].trainer.max_steps == max_steps
 
 
 def test_head_only_maml_is_maml_cnn3d_with_the_head_recipe():
