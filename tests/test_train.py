@@ -42,12 +42,17 @@ def test_unknown_group_or_key_fails_in_hydra(override):
         _compose([override])
 
 
-def test_impossible_value_fails_before_any_work(tmp_path):
-    proc = run_script("train.py", ["data.videos_per_task=-2", f"paths.data_dir={tmp_path}/data",
-                             f"paths.output_dir={tmp_path}/out"], tmp_path)
+@pytest.mark.parametrize("overrides, message", [
+    (["data.videos_per_task=-2"], "error: data.videos_per_task: expected null or an integer >= 2, got -2"),
+    # refused by the LightningModule's constructor, which Hydra instantiates
+    (["model=maml_cnn3d", "model.inner_params=neck"], "error: model.inner_params must be one of"),
+    (["model=classifier", "model.lr=-1"], "error: model.lr must be > 0"),
+])
+def test_impossible_value_fails_before_any_work(overrides, message, tmp_path):
+    proc = run_script("train.py", overrides + [f"paths.data_dir={tmp_path}/data", f"paths.output_dir={tmp_path}/out"], tmp_path)
     assert proc.returncode != 0
     # one plain line naming the setting, not Hydra's traceback
-    assert "error: data.videos_per_task: expected null or an integer >= 2, got -2" in proc.stderr
+    assert message in proc.stderr
     assert "Traceback" not in proc.stderr
     assert not (tmp_path / "data").exists() or not any((tmp_path / "data").iterdir())
 

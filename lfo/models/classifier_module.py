@@ -29,6 +29,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from lfo import decoding as temporal
 from lfo.data.episodes import local_labels
+from lfo.errors import LfoInputError
 from lfo.metrics import ProtocolAggregator, pair_metrics
 from lfo.models.checkpoints import NetFromSpec
 from lfo.runs import loader_name
@@ -114,9 +115,9 @@ class ClassifierLocalizer(NetFromSpec, L.LightningModule):
         super().__init__()
         net = dict(to_primitive(net))
         if lr <= 0 or weight_decay < 0:
-            raise ValueError(f"model.lr must be > 0 and model.weight_decay >= 0, got {lr} and {weight_decay}")
+            raise LfoInputError(f"model.lr must be > 0 and model.weight_decay >= 0, got {lr} and {weight_decay}")
         if decoding not in temporal.DECODING_METHODS:
-            raise ValueError(f"model.decoding: expected one of {temporal.DECODING_METHODS}, got {decoding!r}")
+            raise LfoInputError(f"model.decoding: expected one of {temporal.DECODING_METHODS}, got {decoding!r}")
         self.save_hyperparameters()
         self.net: torch.nn.Module | None = None
         if net.get("n_way") is not None:
@@ -135,7 +136,7 @@ class ClassifierLocalizer(NetFromSpec, L.LightningModule):
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         if "x" not in batch:
-            raise ValueError("ClassifierLocalizer trains on snippet batches {'x', 'y'}: set data.train_sampling=snippets")
+            raise LfoInputError("ClassifierLocalizer trains on snippet batches {'x', 'y'}: set data.train_sampling=snippets")
         logits = self.net(batch["x"])
         loss = F.cross_entropy(logits, batch["y"], ignore_index=-1)
         labelled = batch["y"] >= 0

@@ -51,6 +51,7 @@ from torch import nn
 
 from lfo import decoding as temporal
 from lfo.data.episodes import N_SYMMETRIES, dihedral
+from lfo.errors import LfoInputError
 from lfo.meta import REPTILE_INNER_OPTIMIZERS, maml_adapt, masked_cross_entropy, reptile_adapt, reptile_meta_loss
 from lfo.metrics import ProtocolAggregator, pair_metrics, snippet_miou
 from lfo.models.checkpoints import NetFromSpec
@@ -175,51 +176,51 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         decoding_grid = [str(m) for m in to_primitive(decoding_grid)]
         eval_symmetries_grid = list(to_primitive(eval_symmetries_grid))
         if algorithm not in ALGORITHMS:
-            raise ValueError(f"model.algorithm must be one of {ALGORITHMS}, got {algorithm!r}")
+            raise LfoInputError(f"model.algorithm must be one of {ALGORITHMS}, got {algorithm!r}")
         if reptile_inner_optimizer not in REPTILE_INNER_OPTIMIZERS:
-            raise ValueError(
+            raise LfoInputError(
                 f"model.reptile_inner_optimizer must be one of {REPTILE_INNER_OPTIMIZERS}, got {reptile_inner_optimizer!r}"
             )
         if inner_params not in INNER_PARAMS or (inner_params == "head" and algorithm != "maml"):
-            raise ValueError(f"model.inner_params must be one of {INNER_PARAMS} ('head' with MAML only), got {inner_params!r}")
+            raise LfoInputError(f"model.inner_params must be one of {INNER_PARAMS} ('head' with MAML only), got {inner_params!r}")
         if decoding not in (*temporal.DECODING_METHODS, AUTO):
-            raise ValueError(f"model.decoding must be one of {temporal.DECODING_METHODS} or 'auto', got {decoding!r}")
+            raise LfoInputError(f"model.decoding must be one of {temporal.DECODING_METHODS} or 'auto', got {decoding!r}")
         if not decoding_grid or not set(decoding_grid) <= set(temporal.DECODING_METHODS) or len(set(decoding_grid)) < len(decoding_grid):
-            raise ValueError(
+            raise LfoInputError(
                 f"model.decoding_grid must be a non-empty list of distinct methods of {temporal.DECODING_METHODS}, got {decoding_grid}"
             )
         if inner_steps < 1 or (eval_inner_steps is not None and eval_inner_steps < 1):
-            raise ValueError(f"model.inner_steps / eval_inner_steps must be >= 1, got {inner_steps} / {eval_inner_steps}")
+            raise LfoInputError(f"model.inner_steps / eval_inner_steps must be >= 1, got {inner_steps} / {eval_inner_steps}")
         if not (_is_view_count(eval_symmetries) or eval_symmetries == AUTO):
-            raise ValueError(f"model.eval_symmetries must be an integer in 1..{N_SYMMETRIES} or 'auto', got {eval_symmetries!r}")
+            raise LfoInputError(f"model.eval_symmetries must be an integer in 1..{N_SYMMETRIES} or 'auto', got {eval_symmetries!r}")
         if not eval_symmetries_grid or not all(_is_view_count(v) for v in eval_symmetries_grid) \
                 or len(set(eval_symmetries_grid)) != len(eval_symmetries_grid):
-            raise ValueError(f"model.eval_symmetries_grid must be a non-empty list of distinct integers in 1..{N_SYMMETRIES}, "
+            raise LfoInputError(f"model.eval_symmetries_grid must be a non-empty list of distinct integers in 1..{N_SYMMETRIES}, "
                              f"got {eval_symmetries_grid!r}")
         most_views = max(eval_symmetries_grid) if eval_symmetries == AUTO else eval_symmetries
         if most_views > 1 and net.get("name") not in IMAGE_NETS:
-            raise ValueError(
+            raise LfoInputError(
                 f"model.eval_symmetries={eval_symmetries} turns image snippets (up to {most_views} views); model.net.name="
                 f"{net.get('name')!r} is not an image network ({IMAGE_NETS}): set model.eval_symmetries=1"
             )
         if none_threshold is not None and none_threshold != AUTO and not (
             isinstance(none_threshold, (int, float)) and 0.0 < none_threshold < 1.0
         ):
-            raise ValueError(f"model.none_threshold must lie in (0, 1), be null (off) or 'auto', got {none_threshold!r}")
+            raise LfoInputError(f"model.none_threshold must lie in (0, 1), be null (off) or 'auto', got {none_threshold!r}")
         if switch_penalty != AUTO and not (isinstance(switch_penalty, (int, float)) and switch_penalty >= 0):
-            raise ValueError(f"model.switch_penalty must be a number >= 0 or 'auto', got {switch_penalty!r}")
+            raise LfoInputError(f"model.switch_penalty must be a number >= 0 or 'auto', got {switch_penalty!r}")
         # distinct in two decimals: the sweep's metric keys name a threshold by round(100 t)
         if (
             not none_threshold_grid
             or not all(0.0 < t < 1.0 for t in none_threshold_grid)
             or len({round(100 * t) for t in none_threshold_grid}) != len(none_threshold_grid)
         ):
-            raise ValueError(
+            raise LfoInputError(
                 f"model.none_threshold_grid must be a non-empty list of numbers in (0, 1) that differ in their first "
                 f"two decimals, got {none_threshold_grid}"
             )
         if not switch_penalty_grid or min(switch_penalty_grid) < 0:
-            raise ValueError(f"model.switch_penalty_grid must be a non-empty list of numbers >= 0, got {switch_penalty_grid}")
+            raise LfoInputError(f"model.switch_penalty_grid must be a non-empty list of numbers >= 0, got {switch_penalty_grid}")
         self.save_hyperparameters()
         self.net: nn.Module | None = None
         if net.get("n_way") is not None:
@@ -280,7 +281,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         """Yield (support_x, support_y, query_x, query_y) of each episode, padding removed."""
         n_way = int(batch["n_way"])
         if n_way != self.n_way:
-            raise ValueError(f"the batch has n_way={n_way} but model.net.n_way={self.n_way}: set them equal")
+            raise LfoInputError(f"the batch has n_way={n_way} but model.net.n_way={self.n_way}: set them equal")
         for i in range(batch["support_x"].shape[0]):
             s_mask, q_mask = batch["support_mask"][i], batch["query_mask"][i]
             yield (
@@ -313,7 +314,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         if views == 1:
             return self._adapt_one(support_x, support_y)
         if support_x.ndim != 5 or support_x.shape[-1] != support_x.shape[-2]:
-            raise ValueError(
+            raise LfoInputError(
                 f"model.eval_symmetries={views} turns square image snippets (N, C, T, H, W with H == W); these "
                 f"inputs have shape {tuple(support_x.shape)}: set model.eval_symmetries=1"
             )
@@ -356,7 +357,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         probability is zeroed, not renormalised, so mass on it pushes a snippet towards "none".
         """
         if n_way is not None and int(n_way) != self.n_way:
-            raise ValueError(f"the episode has n_way={int(n_way)} but model.net.n_way={self.n_way}: set them equal")
+            raise LfoInputError(f"the episode has n_way={int(n_way)} but model.net.n_way={self.n_way}: set them equal")
         support_x, support_y, query_x = (_autograd_ready(t) for t in (support_x, support_y, query_x))
         probs = self.class_probabilities(self.adapt(support_x, support_y), query_x)
         shown = torch.zeros(self.n_way, dtype=torch.bool, device=probs.device)
@@ -500,7 +501,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             self.chosen_eval_symmetries = views
             pairs_of[views] = self._validation_pairs(loader) if loader is not None else []
             if not pairs_of[views]:
-                raise ValueError("model.eval_symmetries=auto chooses on validation episodes (datamodule.val_dataloader()); "
+                raise LfoInputError("model.eval_symmetries=auto chooses on validation episodes (datamodule.val_dataloader()); "
                                  "this datamodule gives none: name a number for model.eval_symmetries")
             miou = float(np.mean([snippet_miou(probs.argmax(-1), labels) for probs, labels in pairs_of[views]]))
             self.eval_symmetries_scores.append({"eval_symmetries": views, "miou": miou})
@@ -519,7 +520,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             loader = getattr(datamodule, "none_val_dataloader", lambda: None)()
             pairs = self._validation_pairs(loader) if loader is not None else []
             if not pairs:
-                raise ValueError(
+                raise LfoInputError(
                     "model.none_threshold=auto chooses the threshold on validation episodes whose target shows a "
                     "goal the demo does not (datamodule.none_val_dataloader()); this datamodule gives none: "
                     "set data.none_test=true (reacher) or a number for model.none_threshold"
@@ -538,7 +539,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             loader = self._choice_loader(datamodule)
             pairs = self._validation_pairs(loader) if loader is not None else []
         if not pairs and choose_decoding:
-            raise ValueError("model.decoding=auto chooses the decoding on validation episodes (datamodule.val_dataloader()); "
+            raise LfoInputError("model.decoding=auto chooses the decoding on validation episodes (datamodule.val_dataloader()); "
                              f"this datamodule gives none: name one of {temporal.DECODING_METHODS} for model.decoding")
         if not pairs:
             log.warning("switch_penalty=auto: no validation episodes; the smoothed metrics use %s", self.switch_penalty)

@@ -35,6 +35,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from lfo.data.clips import spearman
+from lfo.errors import LfoInputError
 from lfo.models.checkpoints import forget_init_from
 from lfo.models.components.reward_net import LearnedReward, TimeOrderEnsemble, TimeOrderNet, frames_to_input
 from lfo.runs import read_checkpoint
@@ -61,14 +62,14 @@ class RewardPairwiseModule(L.LightningModule):
     ):
         super().__init__()
         if n_subtasks < 1:
-            raise ValueError(f"model.n_subtasks must be >= 1, got {n_subtasks}")
+            raise LfoInputError(f"model.n_subtasks must be >= 1, got {n_subtasks}")
         self.save_hyperparameters()
         if reward_form not in LearnedReward.FORMS:
-            raise ValueError(f"model.reward_form must be one of {LearnedReward.FORMS}, got {reward_form!r}")
+            raise LfoInputError(f"model.reward_form must be one of {LearnedReward.FORMS}, got {reward_form!r}")
         if reward_form == "potential" and order_head != "difference":
-            raise ValueError("model.reward_form=potential needs model.order_head=difference (a per-frame score h)")
+            raise LfoInputError("model.reward_form=potential needs model.order_head=difference (a per-frame score h)")
         if isinstance(ensemble, bool) or not isinstance(ensemble, int) or ensemble < 1:
-            raise ValueError(f"model.ensemble must be an integer >= 1 (g's per subtask), got {ensemble!r}")
+            raise LfoInputError(f"model.ensemble must be an integer >= 1 (g's per subtask), got {ensemble!r}")
 
         def subtask_net() -> TimeOrderNet | TimeOrderEnsemble:
             members = [TimeOrderNet(image_size, embed_dim, hidden_dim, order_head, embedder) for _ in range(ensemble)]
@@ -88,7 +89,7 @@ class RewardPairwiseModule(L.LightningModule):
         if info:
             n_data = len(info["subtask_colors"])
             if n_data != self.hparams.n_subtasks:
-                raise ValueError(
+                raise LfoInputError(
                     f"model.n_subtasks={self.hparams.n_subtasks} but the data's task has {n_data} subtasks "
                     f"(data.n_subtasks / the demo's goal sequence); set them equal"
                 )
@@ -97,7 +98,7 @@ class RewardPairwiseModule(L.LightningModule):
             monitor = getattr(self.trainer.checkpoint_callback, "monitor", None)
             # logged only from validation pairs (_log_epoch)
             if monitor in ("val/loss", "val/pair_acc"):
-                raise ValueError(
+                raise LfoInputError(
                     f"callbacks.model_checkpoint.monitor={monitor} is never logged: data.clip_source="
                     f"{datamodule.hparams.clip_source} leaves no held-out clips for validation pairs; set "
                     f"checkpoint_monitor=null (keep the final weights)"
@@ -114,7 +115,7 @@ class RewardPairwiseModule(L.LightningModule):
         if form == "potential":
             goals = self.task_info.get("demo_goal_frames")
             if goals is None:
-                raise ValueError("model.reward_form=potential needs the demo's goal frames in the checkpoint's task "
+                raise LfoInputError("model.reward_form=potential needs the demo's goal frames in the checkpoint's task "
                                  "(reward checkpoints written since they were added)")
             goal_frame = goals[subtask]
         return LearnedReward(copy.deepcopy(self.nets[subtask]), scale=scale, form=form, goal_frame=goal_frame)
@@ -132,7 +133,7 @@ class RewardPairwiseModule(L.LightningModule):
         state = state.get("state_dict", state)
         missing, unexpected = self.load_state_dict(state, strict=False)
         if missing or unexpected:
-            raise ValueError(
+            raise LfoInputError(
                 f"model.init_from={path}: not a reward_pairwise checkpoint with {self.hparams.n_subtasks} "
                 f"subtasks (missing {missing[:3]}, unexpected {unexpected[:3]})"
             )
