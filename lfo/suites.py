@@ -56,12 +56,26 @@ def _present(mapping) -> dict:
 SUITE_KINDS = ("table1", "table2")
 
 
+def _require_columns(suite: DictConfig, key: str, names, known=None) -> None:
+    """Every name under ``key`` is a column of the experiment (``known``: the names allowed, by
+    default the columns a variant did not drop)."""
+    columns = list(_present(suite.columns))
+    unknown = sorted(set(names) - set(columns if known is None else known))
+    if unknown:
+        raise LfoInputError(f"{key}: no column(s) {unknown} in experiment {suite.name}; it has {columns}")
+
+
 def check_suite(suite: DictConfig) -> None:
     """The suite's own settings, checked before any column trains (a typo found hours later
-    would cost the run): its kind, panel, and every column the table reads."""
+    would cost the run): its kind, panel, seeds, and every column name it gives."""
     if suite.kind not in SUITE_KINDS:
         raise LfoInputError(f"suite.kind: expected one of {SUITE_KINDS}, got {suite.kind!r}")
-    columns = list(_present(suite.columns))
+    seeds = list(suite.get("seeds") or [])
+    if len(set(seeds)) < len(seeds):
+        raise LfoInputError(f"suite.seeds: each seed once, got {seeds}")
+    shared_columns(suite)
+    _require_columns(suite, "suite.extra_overrides", _present(suite.get("extra_overrides")))
+    _require_columns(suite, "suite.only", suite.get("only") or [])
     if suite.kind == "table1":
         if suite.get("panel") not in paper.TABLE1:
             raise LfoInputError(f"suite.panel: expected one of {list(paper.TABLE1)}, got {suite.get('panel')!r}")
@@ -70,18 +84,14 @@ def check_suite(suite: DictConfig) -> None:
     named["suite.whole_task_column"] = suite.whole_task_column
     named.update({f"suite.report.{column}": column for column in _present(suite.get("report"))})
     for key, column in named.items():
-        if column not in columns:
-            raise LfoInputError(f"{key}: no column {column!r} in experiment {suite.name}; it has {columns}")
+        _require_columns(suite, key, [column])
 
 
 def shared_columns(suite: DictConfig) -> list[str]:
     """The columns that ``suite.seeds`` trains once for all seeds. A name must be a column of the
     experiment; one a variant dropped (set to null) is ignored."""
     shared = list(suite.get("shared_columns") or [])
-    unknown = sorted(set(shared) - set(suite.columns or {}))
-    if unknown:
-        raise ValueError(f"suite.shared_columns: no column(s) {unknown} in experiment {suite.name}; "
-                         f"it has {list(_present(suite.columns))}")
+    _require_columns(suite, "suite.shared_columns", shared, known=suite.columns or {})
     return [name for name in shared if name in _present(suite.columns)]
 
 
@@ -100,9 +110,7 @@ def column_configs(cfg: DictConfig, base_overrides: list[str], seed: int | None 
     per_seed = {name for name in columns if seed is not None and name not in shared}
     column_dirs = {name: out / f"seed_{seed}" / name if name in per_seed else out / name for name in columns}
     extras = _present(suite.get("extra_overrides"))
-    unknown = sorted(set(extras) - set(columns))
-    if unknown:
-        raise ValueError(f"suite.extra_overrides: no column(s) {unknown} in experiment {suite.name}; it has {list(columns)}")
+    _require_columns(suite, "suite.extra_overrides", extras)
     configs = {}
     for name, overrides in columns.items():
         overrides = list(overrides) + list(extras.get(name) or [])
@@ -137,9 +145,7 @@ def run_columns(cfg: DictConfig, seed: int | None = None, read_back: Collection[
     suite = cfg.suite
     columns = _present(suite.columns)
     only = list(suite.get("only") or columns)
-    unknown = sorted(set(only) - set(columns))
-    if unknown:
-        raise ValueError(f"suite.only: no column(s) {unknown} in experiment {suite.name}; it has {list(columns)}")
+    _require_columns(suite, "suite.only", only)
     results, walls = {}, {}
     configs = column_configs(cfg, list(HydraConfig.get().overrides.task), seed)
     for name, (column_dir, column_cfg) in configs.items():
@@ -345,10 +351,8 @@ def mean_over_seeds(records: list):
 def run_suite(cfg: DictConfig) -> dict:
     suite = cfg.suite
     started = time.time()
-    seeds = [int(s) for s in suite.get("seeds") or []]
-    if len(set(seeds)) < len(seeds):
-        raise ValueError(f"suite.seeds: each seed once, got {seeds}")
     check_suite(suite)
+    seeds = [int(s) for s in suite.get("seeds") or []]
     shared = shared_columns(suite)
     bodies, extras, walls = [], [], {}
     for i, seed in enumerate(seeds or [None]):

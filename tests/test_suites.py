@@ -387,8 +387,12 @@ def test_every_experiments_suite_passes_its_own_check(experiment):
 @pytest.mark.parametrize(("experiment", "override", "expected"), [
     ("table1_a", "suite.kind=tabel1", r"suite.kind: expected one of \('table1', 'table2'\), got 'tabel1'"),
     ("table1_a", "suite.panel=A", r"suite.panel: expected one of \['a', 'b', 'c'"),
-    ("table2", "suite.whole_task_column=localiser_clips", r"suite.whole_task_column: no column 'localiser_clips'"),
-    ("table2", "suite.sources.gt_segmentation.column=gt_clip", r"suite.sources.gt_segmentation.column: no column 'gt_clip'"),
+    ("table2", "suite.whole_task_column=localiser_clips", r"suite.whole_task_column: no column\(s\) \['localiser_clips'\]"),
+    ("table2", "suite.sources.gt_segmentation.column=gt_clip", r"suite.sources.gt_segmentation.column: no column\(s\) \['gt_clip'\]"),
+    ("table2", "suite.shared_columns=[localiser]", r"suite.shared_columns: no column\(s\) \['localiser'\]"),
+    ("table1_a", "suite.only=[clasifier]", r"suite.only: no column\(s\) \['clasifier'\] in experiment table1_a; it has \['classifier', 'meta_learning'\]"),
+    ("table1_a_recolored", "+suite.extra_overrides.meta='[data.augment=false]'", r"suite.extra_overrides: no column\(s\) \['meta'\]"),
+    ("table1_a", "suite.seeds=[0,1,0]", r"suite.seeds: each seed once, got \[0, 1, 0\]"),
 ])
 def test_suite_typos_are_found_before_any_column_trains(experiment, override, expected):
     with pytest.raises(LfoInputError, match=expected):
