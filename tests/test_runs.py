@@ -189,6 +189,8 @@ def test_evaluation_data_must_split_as_the_checkpoints_training_did(tmp_path):
         runs.check_evaluation_data(path, ReacherDataModule(data_dir=str(tmp_path), preset="b", seed=2))
     with pytest.raises(LfoInputError, match=r"data.snippet_stride: 8 in training, 4 here"):
         runs.check_evaluation_data(path, ReacherDataModule(data_dir=str(tmp_path), seed=2, snippet_stride=4))
+    with pytest.raises(LfoInputError, match=r"data.drop_mixed_windows: True in training, False here"):
+        runs.check_evaluation_data(path, ReacherDataModule(data_dir=str(tmp_path), seed=2, drop_mixed_windows=False))
     # another kind of data: named by the class the checkpoint records, or failing to make this kind
     activitynet = ActivityNetDataModule(seed=2)
     torch.save({"datamodule_hyper_parameters": dict(activitynet.hparams),

@@ -251,21 +251,21 @@ class ReacherDataModule(L.LightningDataModule):
         if self.none_test:
             self.test_set_names.append(NONE_TEST_SET)
 
-    # the settings split_signature() reads
-    split_settings = ("preset", "videos_per_task", "dataset_overrides", "seed", "heldout_fraction",
-                      "min_heldout_per_task", "snippet_length", "snippet_stride", "drop_mixed_windows")
+    # what decides the training videos (through the generating config), which of them are held out
+    # for testing, and the snippets the net reads: split_signature() reads these alone
+    _video_settings = ("preset", "videos_per_task", "dataset_overrides")
+    split_settings = _video_settings + ("seed", "heldout_fraction", "min_heldout_per_task", "snippet_length",
+                                        "snippet_stride", "drop_mixed_windows")
 
     def split_signature(self) -> dict[str, Any]:
-        """What decides the training videos, which of them are held out for testing, and the
-        snippets the net reads: an evaluation must match the checkpoint's (runs.check_evaluation_data).
-        The training split's generating config, without the test-only splits' settings and storage."""
+        """The split settings' values, an evaluation must match the checkpoint's (runs.check_evaluation_data);
+        the video settings as the training split's generating config, without the test-only splits'
+        settings and storage (so that spellings of the same videos compare equal)."""
         training_videos = {k: v for k, v in self.dataset_cfg.items()
                            if not k.startswith(("unseen_", "extra_test")) and k != "compression"}
-        hp = self.hparams
-        return {"the training videos (data.preset, data.videos_per_task, data.dataset_overrides)": training_videos,
-                "data.seed": hp.seed, "data.heldout_fraction": hp.heldout_fraction,
-                "data.min_heldout_per_task": hp.min_heldout_per_task, "data.snippet_length": hp.snippet_length,
-                "data.snippet_stride": hp.snippet_stride}
+        videos_key = f"the training videos ({', '.join(f'data.{k}' for k in self._video_settings)})"
+        return {videos_key: training_videos,
+                **{f"data.{k}": self.hparams[k] for k in self.split_settings if k not in self._video_settings}}
 
     @classmethod
     def from_checkpoint(cls, checkpoint: dict, **overrides) -> "ReacherDataModule":
