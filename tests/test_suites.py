@@ -330,6 +330,9 @@ def test_table1_experiments_compose_both_columns(experiment, tmp_path):
     if experiment != "demo":  # the panels' recipe: head-only second order, decoding chosen on validation
         assert meta.model.inner_params == "head" and meta.model.first_order is False
         assert meta.model.decoding == "auto"
+    # preset c validates on its test videos (no training video to spare): no checkpoint chosen there
+    monitors = {classifier.callbacks.model_checkpoint.monitor, meta.callbacks.model_checkpoint.monitor}
+    assert monitors == ({None} if experiment == "table1_c" else {"val/miou"})
 
 
 @pytest.mark.parametrize("panel, max_steps", [("a", 1200), ("b", 600)])

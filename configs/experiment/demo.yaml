@@ -34,7 +34,9 @@ suite:
       - model=maml_cnn3d
       - "model.init_from={classifier}/checkpoints/last.ckpt"
       # adapt only the head on the demo (second order, ~1/6 of full MAML's cost), so that the
-      # whole demo fits in minutes on 2 cores; the full MAML is experiment=table1_a
+      # whole demo fits in minutes on 2 cores (table1_a adapts only the head too, with 5 inner steps at
+      # 0.05 and 1 200 iterations: model=maml_cnn3d_head); the paper's MAML over every weight is this
+      # model without model.inner_params=head
       - model.inner_params=head
       - trainer.max_steps=150
       - trainer.val_check_interval=50

@@ -8,6 +8,11 @@ defaults:
   - override /data: reacher
 
 task_name: table1_c
+# preset c's 3 videos per task leave no training video for a validation split of its own, so
+# validation falls back to the held-out same-task test videos (as the original did): no checkpoint is
+# chosen on them, each column is tested on its last weights. The decoding that model.decoding=auto
+# chooses is still chosen on them: the same-task row's smoothed column is not a clean held-out number
+checkpoint_monitor: null
 data:
   # beyond the paper: random rotations/mirrors of the training videos (docs/results.md)
   augment: true
