@@ -21,6 +21,7 @@ from typing import Any
 import hydra
 import lightning as L
 import torch
+from hydra.errors import InstantiationException
 from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, OmegaConf
 
@@ -30,13 +31,24 @@ MODULE_CLASS_KEY = "lfo_module_class"
 DATAMODULE_CLASS_KEY = "lfo_datamodule_class"
 
 
+def instantiate(node: DictConfig, **kwargs):
+    """``hydra.utils.instantiate``, with bad input raised as itself: Hydra wraps what a constructor
+    raises, and the entry points print only an :class:`LfoInputError` as a plain message."""
+    try:
+        return hydra.utils.instantiate(node, **kwargs)
+    except InstantiationException as err:
+        if isinstance(err.__cause__, LfoInputError):
+            raise err.__cause__ from None
+        raise
+
+
 def instantiate_group(cfg: DictConfig | None) -> list[Any]:
     """Instantiate every entry with a ``_target_`` of a config group such as ``callbacks`` or ``logger``."""
     if not cfg:
         return []
     if not isinstance(cfg, DictConfig):
         raise TypeError(f"expected a mapping of configs, got {type(cfg).__name__}")
-    return [hydra.utils.instantiate(c) for c in cfg.values() if isinstance(c, DictConfig) and "_target_" in c]
+    return [instantiate(c) for c in cfg.values() if isinstance(c, DictConfig) and "_target_" in c]
 
 
 @contextmanager

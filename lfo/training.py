@@ -9,9 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import hydra
 import lightning as L
-from hydra.errors import InstantiationException
 from omegaconf import DictConfig, OmegaConf
 
 from lfo import runs
@@ -26,17 +24,6 @@ def _finish_wandb(loggers) -> None:
             logger.experiment.finish()
 
 
-def _instantiate(node: DictConfig, **kwargs):
-    """``hydra.utils.instantiate``, with bad input raised as itself: Hydra wraps what a constructor
-    raises, and the entry points print only an :class:`LfoInputError` as a plain message."""
-    try:
-        return hydra.utils.instantiate(node, **kwargs)
-    except InstantiationException as err:
-        if isinstance(err.__cause__, LfoInputError):
-            raise err.__cause__ from None
-        raise
-
-
 def _start_run(cfg: DictConfig) -> None:
     """Print and save the resolved config, then seed everything (workers included)."""
     if cfg.get("print_config", True):
@@ -48,13 +35,13 @@ def _start_run(cfg: DictConfig) -> None:
 def train(cfg: DictConfig) -> dict[str, float]:
     _start_run(cfg)
 
-    datamodule: L.LightningDataModule = _instantiate(cfg.data)
-    model: L.LightningModule = _instantiate(cfg.model)
+    datamodule: L.LightningDataModule = runs.instantiate(cfg.data)
+    model: L.LightningModule = runs.instantiate(cfg.model)
     # always on: the module class in every checkpoint; test tables as CSV (and wandb.Table)
     results_table = ResultsTable(Path(cfg.paths.output_dir) / "results")
     callbacks = runs.instantiate_group(cfg.get("callbacks")) + [runs.RecordModuleClass(), results_table]
     loggers = runs.instantiate_group(cfg.get("logger"))
-    trainer: L.Trainer = _instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+    trainer: L.Trainer = runs.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
     if cfg.get("train") and cfg.get("ckpt_path"):
         runs.keep_csv_history(loggers, resume_step=runs.checkpoint_step(cfg.ckpt_path))
     for logger in loggers:
@@ -88,13 +75,13 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
                             f"for choosing settings such as model_overrides), got {split!r}")
     _start_run(cfg)
 
-    datamodule: L.LightningDataModule = _instantiate(cfg.data)
+    datamodule: L.LightningDataModule = runs.instantiate(cfg.data)
     runs.check_evaluation_data(cfg.ckpt_path, datamodule)
     overrides = cfg.get("model_overrides")
     model = runs.load_module(cfg.ckpt_path, **(OmegaConf.to_container(overrides, resolve=True) if overrides else {}))
     loggers = runs.instantiate_group(cfg.get("logger"))
     results_table = ResultsTable(Path(cfg.paths.output_dir) / "results")
-    trainer: L.Trainer = _instantiate(cfg.trainer, callbacks=[results_table], logger=loggers or False)
+    trainer: L.Trainer = runs.instantiate(cfg.trainer, callbacks=[results_table], logger=loggers or False)
     try:
         (trainer.test if split == "test" else trainer.validate)(model, datamodule=datamodule)
     finally:

@@ -26,6 +26,7 @@ from cli import ROOT
 from lfo.callbacks.ppo_evaluation import PPOEvaluation
 from lfo.data.reward_datamodule import RewardClipDataModule
 from lfo.envs.colors import color_rgb
+from lfo.errors import LfoInputError
 from lfo.envs.experts import ReachingExpert
 from lfo.envs.reacher import MultiReacherEnv
 from lfo.models.components.reward_net import LearnedReward, TimeOrderNet
@@ -357,6 +358,19 @@ def test_subtask_not_in_task_and_bad_settings_are_clear_errors():
         PPOEvaluation(subtask_ppo={0: {"max_episode_steps": 50}})
     with pytest.raises(ValueError, match=r"subtask_ppo: subtask 3"):
         PPOEvaluation(subtask_ppo={3: {"n_envs": 2}}).on_fit_start(None, type("M", (), {"task_info": TASK})())
+    # settings whose failure would come only after the PPO training, or as a traceback
+    with pytest.raises(LfoInputError, match=r"ppo_evaluation.ppo.eval_episodes: expected >= 1"):
+        PPOEvaluation(ppo={"eval_episodes": 0})
+    with pytest.raises(LfoInputError, match=r"ppo_evaluation.subtask_ppo.1.eval_episodes: expected >= 1"):
+        PPOEvaluation(subtask_ppo={1: {"eval_episodes": 0}})
+    with pytest.raises(LfoInputError, match=r"ppo_evaluation.subtasks: expected null .* got \[\]"):
+        PPOEvaluation(subtasks=[])
+    with pytest.raises(LfoInputError, match=r"ppo_evaluation.subtasks: expected null .* got \[0, 0\]"):
+        PPOEvaluation(subtasks=[0, 0])
+    with pytest.raises(LfoInputError, match=r"ppo_evaluation: unknown PPO setting"):
+        PPOEvaluation(ppo={"n_step": 10})
+    with pytest.raises(LfoInputError, match=r"PPO runs in one process, and this run has 2"):
+        PPOEvaluation().on_fit_start(type("T", (), {"world_size": 2})(), type("M", (), {"task_info": TASK})())
 
 
 def test_previous_target_start_holds_for_auto_resets_and_leaves_subtask_0_random():

@@ -21,7 +21,9 @@ Metrics (into the loggers and ``trainer.callback_metrics``, hence ``metrics.json
 ``ppo/success_rate`` and ``ppo/true_return`` (means over subtasks), per subtask
 ``ppo/success_rate_subtask_<k>``, ``ppo/true_return_subtask_<k>``, ``ppo/steps_per_s``; with
 ``gt_reward`` the same under ``ppo_gt/``; with ``chain_trials`` ``ppo/whole_task_success``.
-Files: ``<output_dir>/ppo/<tag>/subtask_<k>/{progress.csv,curve.csv}``,
+Files: ``<output_dir>/ppo/<tag>/<prefix>_subtask_<k>/`` (prefix ``ppo`` or ``ppo_gt``) with the policy's
+``progress.csv``, ``curve.csv``, ``policy.zip`` and ``obs_rms.pkl`` (with restarts, ``restart_<i>/`` and
+``restarts.json``),
 ``<output_dir>/ppo/<tag>/results.json`` (tag = ``epoch_<e>`` or ``final``) and
 ``<output_dir>/ppo/<tag>/success_curves.png``: every policy's success against PPO steps (the kept
 restart's, with restarts), also to a WandbLogger as ``ppo_curves/<tag>``.
@@ -43,6 +45,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from lfo import runs
+from lfo.errors import LfoInputError
 from lfo.plots import log_images, save_figure, success_curve_figure
 from lfo.rl.chain import SubtaskPolicy, whole_task_trials
 from lfo.rl.ppo import (
@@ -75,18 +78,29 @@ class PPOEvaluation(L.Callback):
     ):
         super().__init__()
         # bad settings fail here, before any training
-        self.settings = PPOSettings.from_dict(dict(ppo) if ppo is not None else None)
+        try:
+            self.settings = PPOSettings.from_dict(dict(ppo) if ppo is not None else None)
+        except (TypeError, ValueError) as error:
+            raise LfoInputError(f"callbacks.ppo_evaluation: {error}") from None
         self.subtask_ppo = self._subtask_overrides(subtask_ppo)
         # each subtask's overrides on top of ppo, checked as ppo is
         self._subtask_settings = {k: self._checked_settings(k, {**dict(ppo or {}), **values})
                                   for k, values in self.subtask_ppo.items()}
+        for k, settings in [(None, self.settings), *self._subtask_settings.items()]:
+            if settings.eval_episodes < 1:  # the success rate reported is measured on them
+                where = "ppo" if k is None else f"subtask_ppo.{k}"
+                raise LfoInputError(f"callbacks.ppo_evaluation.{where}.eval_episodes: expected >= 1 (the episodes "
+                                    f"the success rate is measured on), got {settings.eval_episodes}")
+        if subtasks is not None and (not list(subtasks) or len(set(subtasks)) < len(subtasks)):
+            raise LfoInputError(f"callbacks.ppo_evaluation.subtasks: expected null (every subtask) or distinct "
+                                f"subtask ids, got {list(subtasks)}")
         if every_n_epochs < 0 or chain_trials < 0 or rollout_videos < 0:
-            raise ValueError(f"callbacks.ppo_evaluation: every_n_epochs, chain_trials and rollout_videos must be "
+            raise LfoInputError(f"callbacks.ppo_evaluation: every_n_epochs, chain_trials and rollout_videos must be "
                              f">= 0, got {every_n_epochs}, {chain_trials}, {rollout_videos}")
         if reward_weights not in ("best", "last"):
-            raise ValueError(f"callbacks.ppo_evaluation.reward_weights: expected 'best' or 'last', got {reward_weights!r}")
+            raise LfoInputError(f"callbacks.ppo_evaluation.reward_weights: expected 'best' or 'last', got {reward_weights!r}")
         if behavior_cloning and self.settings.bc_epochs < 1:
-            raise ValueError("callbacks.ppo_evaluation.behavior_cloning=true needs ppo.bc_epochs >= 1")
+            raise LfoInputError("callbacks.ppo_evaluation.behavior_cloning=true needs ppo.bc_epochs >= 1")
         self.every_n_epochs = int(every_n_epochs)
         self.at_train_end = bool(at_train_end)
         self.subtasks = None if subtasks is None else [int(k) for k in subtasks]
@@ -100,11 +114,20 @@ class PPOEvaluation(L.Callback):
 
     # ---- checks before training ----------------------------------------------------------------
     def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if getattr(trainer, "world_size", 1) > 1:
+            # PPO runs for hours in rank 0 alone: the other ranks would wait at the next collective
+            # past the process group's timeout
+            raise LfoInputError(f"callbacks.ppo_evaluation: PPO runs in one process, and this run has {trainer.world_size} "
+                                f"(trainer.devices / num_nodes): train the reward model on one device with the callback, "
+                                f"or without it (callbacks=default) on several")
         task = self._task(pl_module)
         for k in self._subtasks(task):
-            subtask_target(task, k)  # a subtask id not in the task fails now, not after training
+            try:
+                subtask_target(task, k)  # a subtask id not in the task fails now, not after training
+            except ValueError as error:
+                raise LfoInputError(f"callbacks.ppo_evaluation.subtasks: {error}") from None
         if self.chain_trials and self._subtasks(task) != list(range(len(task["subtask_colors"]))):
-            raise ValueError("callbacks.ppo_evaluation.chain_trials needs every subtask (subtasks: null)")
+            raise LfoInputError("callbacks.ppo_evaluation.chain_trials needs every subtask (subtasks: null)")
         if self.behavior_cloning:
             for k in self._subtasks(task):
                 demo_subtask_pairs(task, k)
@@ -112,7 +135,7 @@ class PPOEvaluation(L.Callback):
             try:
                 subtask_target(task, k)
             except ValueError as error:
-                raise ValueError(f"callbacks.ppo_evaluation.subtask_ppo: {error}") from None
+                raise LfoInputError(f"callbacks.ppo_evaluation.subtask_ppo: {error}") from None
 
     @staticmethod
     def _subtask_overrides(subtask_ppo: dict | None) -> dict[int, dict]:
@@ -123,13 +146,13 @@ class PPOEvaluation(L.Callback):
         for key, values in dict(subtask_ppo or {}).items():
             where = f"callbacks.ppo_evaluation.subtask_ppo.{key}"
             if isinstance(key, bool) or not (isinstance(key, int) or (isinstance(key, str) and key.isdigit())):
-                raise ValueError(f"{where}: expected a subtask id (an integer) as the key")
+                raise LfoInputError(f"{where}: expected a subtask id (an integer) as the key")
             if not isinstance(values, Mapping):
-                raise ValueError(f"{where}: expected a mapping of PPO settings, e.g. {{n_envs: 4}}, got {values!r}")
+                raise LfoInputError(f"{where}: expected a mapping of PPO settings, e.g. {{n_envs: 4}}, got {values!r}")
             k, values = int(key), dict(values)
             if "max_episode_steps" in values:
-                raise ValueError(f"{where}.max_episode_steps: the chained whole task shares one step limit per "
-                                 "subtask; set it in callbacks.ppo_evaluation.ppo")
+                raise LfoInputError(f"{where}.max_episode_steps: the chained whole task shares one step limit per "
+                                    "subtask; set it in callbacks.ppo_evaluation.ppo")
             overrides[k] = values
         return overrides
 
@@ -138,7 +161,7 @@ class PPOEvaluation(L.Callback):
         try:
             return PPOSettings.from_dict(values)
         except (TypeError, ValueError) as error:
-            raise ValueError(f"callbacks.ppo_evaluation.subtask_ppo.{subtask}: {error}") from None
+            raise LfoInputError(f"callbacks.ppo_evaluation.subtask_ppo.{subtask}: {error}") from None
 
     def _settings(self, subtask: int) -> PPOSettings:
         return self._subtask_settings.get(subtask, self.settings)
@@ -147,7 +170,7 @@ class PPOEvaluation(L.Callback):
     def _task(pl_module) -> dict:
         task = getattr(pl_module, "task_info", None)
         if not task:
-            raise ValueError("PPOEvaluation needs a reward model whose task_info was set by the reward DataModule")
+            raise LfoInputError("PPOEvaluation needs a reward model whose task_info was set by the reward DataModule")
         return task
 
     def _subtasks(self, task: dict) -> list[int]:
@@ -219,7 +242,8 @@ class PPOEvaluation(L.Callback):
                     policy = SubtaskPolicy(run.model, run.obs_rms)
                     if self.rollout_videos:
                         rollouts = record_episodes(policy, make_env, self.rollout_videos,
-                                                   seed=settings.seed + ROLLOUT_SEED_OFFSET)
+                                                   seed=settings.seed + ROLLOUT_SEED_OFFSET,
+                                                   max_steps=settings.max_episode_steps)
                         published = self._publish_rollouts(trainer, tag, name, root, rollouts)
                         results["subtasks"][name]["rollouts"] = published
                     if learned:
