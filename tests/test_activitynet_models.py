@@ -19,6 +19,7 @@ from hydra.utils import instantiate
 from lfo.data.activitynet import ANNOTATIONS_ENV, FEATURES_ENV, ActivityNetDataError
 from lfo.data.activitynet_datamodule import ActivityNetDataModule
 from lfo.data.activitynet_synthetic import SyntheticSpec, write_synthetic_activitynet
+from lfo.errors import LfoInputError
 from lfo.models.components.gru import GRUNet
 from lfo.models.components.registry import build_net
 
@@ -162,9 +163,13 @@ def test_workers_read_with_their_own_handle_and_give_the_same_episodes(fixture_p
     ("test_subsets", ["testing"], "data.test_subsets"),
     ("test_subsets", None, "data.test_subsets: expected a non-empty list"),
     ("max_segment_len", 0, r"data.max_segment_len: expected null \(whole segments\) or an integer >= 1, got 0"),
+    # -3 would keep all but 3 classes, 0 all of them
+    ("n_classes", -3, r"data.n_classes: expected null \(every class\) or an integer >= 2, got -3"),
+    ("n_classes", 0, r"data.n_classes: expected null \(every class\) or an integer >= 2, got 0"),
+    ("train_sampling", "snippet", r"data.train_sampling: expected one of"),
 ])
 def test_bad_settings_are_refused_before_any_work(setting, value, expected):
-    with pytest.raises(ActivityNetDataError, match=expected):
+    with pytest.raises(LfoInputError, match=expected):
         ActivityNetDataModule(**{setting: value})
 
 

@@ -434,7 +434,7 @@ def test_datamodule_sources_and_bad_config():
         _datamodule(videos, clip_source="oracle")
     with pytest.raises(ValueError, match="localizer_ckpt"):
         _datamodule(videos, clip_source="localizer")
-    with pytest.raises(ValueError, match="n_subtasks=3"):
+    with pytest.raises(LfoInputError, match="n_subtasks=3"):
         _datamodule(videos, n_subtasks=3).setup()
 
 
@@ -561,7 +561,7 @@ def test_localizer_source_uses_the_demo_segments_and_the_predicted_snippets(monk
     assert ends and all(56 <= e <= 72 for e in ends)
     legacy = _datamodule(videos, clip_source="localizer", localizer_ckpt="unused.ckpt", localizer_decoding=True)
     assert legacy.hparams.localizer_decoding == "model"  # the earlier boolean switch still reads
-    with pytest.raises(ValueError, match="localizer_keep_fraction"):
+    with pytest.raises(LfoInputError, match="localizer_keep_fraction"):
         _datamodule(videos, clip_source="localizer", localizer_ckpt="unused.ckpt", localizer_keep_fraction=0.0)
 
 

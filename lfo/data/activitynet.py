@@ -200,7 +200,7 @@ class ActivityNetFeatures:
         subsets: tuple[str, ...] = INDEXED_SUBSETS,
     ):
         if feature_stride not in (1, 2):
-            raise ValueError(f"feature_stride: expected 1 or 2, got {feature_stride!r}")
+            raise LfoInputError(f"feature_stride: expected 1 or 2, got {feature_stride!r}")
         self.features_path = Path(features_path)
         self.annotations_path = Path(annotations_path)
         self.feature_stride = feature_stride
@@ -336,7 +336,7 @@ def split_classes(
     chosen = [names[i] for i in order[: n_classes or len(names)]]
     n_train = round(meta_train_fraction * len(chosen))
     if not 0 < n_train < len(chosen):
-        raise ValueError(
+        raise LfoInputError(
             f"class split: {len(chosen)} classes with meta_train_fraction={meta_train_fraction} "
             "leaves one side empty"
         )

@@ -36,6 +36,7 @@ from lfo.data.activitynet import (
 )
 from lfo.data.activitynet_synthetic import SyntheticSpec, ensure_synthetic_activitynet
 from lfo.data.episodes import EpochSampler, collate_episodes
+from lfo.errors import LfoInputError
 from lfo.runs import atomic_write_text
 
 log = logging.getLogger(__name__)
@@ -72,7 +73,7 @@ class ActivityNetDataModule(L.LightningDataModule):
     ):
         super().__init__()
         if train_sampling not in TRAIN_SAMPLINGS:
-            raise ValueError(f"data.train_sampling: expected one of {TRAIN_SAMPLINGS}, got {train_sampling!r}")
+            raise LfoInputError(f"data.train_sampling: expected one of {TRAIN_SAMPLINGS}, got {train_sampling!r}")
         # primitive hyper-parameters only: checkpoints load with weights_only=True
         if isinstance(synthetic_spec, DictConfig):
             synthetic_spec = OmegaConf.to_container(synthetic_spec)
@@ -81,6 +82,8 @@ class ActivityNetDataModule(L.LightningDataModule):
             raise ActivityNetDataError(f"data.test_subsets: expected a non-empty list of {INDEXED_SUBSETS}, "
                                        f"got {test_subsets!r}")
         test_subsets = [str(s) for s in test_subsets]
+        if n_classes is not None and (isinstance(n_classes, bool) or not isinstance(n_classes, int) or n_classes < 2):
+            raise ActivityNetDataError(f"data.n_classes: expected null (every class) or an integer >= 2, got {n_classes!r}")
         if max_segment_len is not None and (isinstance(max_segment_len, bool) or not isinstance(max_segment_len, int)
                                             or max_segment_len < 1):
             raise ActivityNetDataError(f"data.max_segment_len: expected null (whole segments) or an integer >= 1, "

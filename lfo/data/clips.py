@@ -30,6 +30,7 @@ import torch
 from torch.utils.data import Dataset
 
 from lfo.data.episodes import SNIPPET_LENGTH, SNIPPET_STRIDE, dihedral
+from lfo.errors import LfoInputError
 
 CLIP_SOURCES = ("gt", "localizer", "single_demo", "unsegmented")
 # REFERENCE §4 drops clips of 32 frames or fewer
@@ -190,7 +191,7 @@ def split_videos(
     order = rng.permutation(len(candidates))
     n_val = max(1, round(val_fraction * len(video_indices)))
     if n_val >= len(candidates):
-        raise ValueError(
+        raise LfoInputError(
             f"{len(video_indices)} videos cannot be split {1 - val_fraction:.0%}/{val_fraction:.0%} "
             f"with {len(keep_in_train)} kept in training; give more videos"
         )
@@ -211,7 +212,7 @@ def check_enough_clips(grouped: Sequence[Sequence[Clip]], min_clips: int, where:
     counts = [len(c) for c in grouped]
     short = [k for k, n in enumerate(counts) if n < min_clips]
     if short:
-        raise ValueError(
+        raise LfoInputError(
             f"{where}: subtask(s) {short} have {[counts[k] for k in short]} usable clips "
             f"(longer than {DEFAULT_MIN_CLIP_LENGTH - 1} frames unless data.min_clip_length says otherwise); "
             f"expected at least data.min_clips={min_clips} per subtask"

@@ -48,6 +48,7 @@ from torch.utils.data import DataLoader, RandomSampler
 from lfo import decoding as temporal
 from lfo.data import clips as C
 from lfo.data.episodes import SNIPPET_LENGTH, SNIPPET_STRIDE, SnippetVideo, extract_snippets, to_unit_float
+from lfo.errors import LfoInputError
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +83,7 @@ def load_localizer(ckpt_path: str | Path, n_subtasks: int, device: torch.device)
     localizer, _, _ = load_video_localizer(ckpt_path, device, setting="data.localizer_ckpt")
     steps = localizer.max_demo_steps
     if steps is not None and steps != n_subtasks:
-        raise ValueError(
+        raise LfoInputError(
             f"data.localizer_ckpt={ckpt_path}: a localizer for {steps}-step tasks, but the task has "
             f"{n_subtasks} subtasks (data.n_subtasks); train one with model.net.n_way={n_subtasks}"
         )
@@ -109,7 +110,7 @@ def localize_videos(ckpt_path: str | Path, demo, targets: Sequence, subtask_colo
     a classifier keeps the demo's snippet features), then label every 16-frame snippet (stride 8)
     of each target video with ``decoding`` (:data:`LOCALIZER_DECODINGS`)."""
     if decoding not in LOCALIZER_DECODINGS:
-        raise ValueError(f"data.localizer_decoding: expected one of {LOCALIZER_DECODINGS}, got {decoding!r}")
+        raise LfoInputError(f"data.localizer_decoding: expected one of {LOCALIZER_DECODINGS}, got {decoding!r}")
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     localizer = load_localizer(ckpt_path, len(subtask_colors), device)
     if decoding == "model":
@@ -141,7 +142,7 @@ def demo_goal_frames(demo, subtask_colors: Sequence[int]) -> np.ndarray:
     for k, color in enumerate(subtask_colors):
         where = np.flatnonzero(labels == color)
         if where.size == 0:
-            raise ValueError(f"the demo has no frame of subtask {k} (colour {color})")
+            raise LfoInputError(f"the demo has no frame of subtask {k} (colour {color})")
         frames.append(np.asarray(demo.frames[where[-1]]))
     return np.stack(frames)
 
@@ -198,15 +199,15 @@ class RewardClipDataModule(L.LightningDataModule):
     ):
         super().__init__()
         if clip_source not in C.CLIP_SOURCES:
-            raise ValueError(f"data.clip_source: expected one of {C.CLIP_SOURCES}, got {clip_source!r}")
+            raise LfoInputError(f"data.clip_source: expected one of {C.CLIP_SOURCES}, got {clip_source!r}")
         if clip_source == "localizer" and not localizer_ckpt:
-            raise ValueError("data.clip_source=localizer needs data.localizer_ckpt=<a MetaLocalizer or classifier checkpoint>")
+            raise LfoInputError("data.clip_source=localizer needs data.localizer_ckpt=<a MetaLocalizer or classifier checkpoint>")
         if isinstance(localizer_decoding, bool):  # the earlier switch: false = argmax, true = the model's decoding
             localizer_decoding = "model" if localizer_decoding else "argmax"
         if localizer_decoding not in LOCALIZER_DECODINGS:
-            raise ValueError(f"data.localizer_decoding: expected one of {LOCALIZER_DECODINGS}, got {localizer_decoding!r}")
+            raise LfoInputError(f"data.localizer_decoding: expected one of {LOCALIZER_DECODINGS}, got {localizer_decoding!r}")
         if not 0.0 < localizer_keep_fraction <= 1.0:
-            raise ValueError(f"data.localizer_keep_fraction: expected a number in (0, 1], got {localizer_keep_fraction!r}")
+            raise LfoInputError(f"data.localizer_keep_fraction: expected a number in (0, 1], got {localizer_keep_fraction!r}")
         for key, value, minimum in [("n_subtasks", n_subtasks, 1), ("min_clip_length", min_clip_length, 2),
                                     ("min_clips", min_clips, 1), ("batch_size", batch_size, 1),
                                     ("train_pairs_per_epoch", train_pairs_per_epoch, 1), ("val_pairs", val_pairs, 0),
@@ -214,7 +215,7 @@ class RewardClipDataModule(L.LightningDataModule):
                                     ("localizer_boundary_trim", localizer_boundary_trim, 0),
                                     ("localizer_boundary_snap", localizer_boundary_snap, 0)]:
             if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-                raise ValueError(f"data.{key}: expected an integer >= {minimum}, got {value!r}")
+                raise LfoInputError(f"data.{key}: expected an integer >= {minimum}, got {value!r}")
         # plain containers (not Hydra's DictConfig/ListConfig): checkpoints load with weights_only
         dataset = _plain(dataset)
         task = _plain(task)
@@ -238,12 +239,12 @@ class RewardClipDataModule(L.LightningDataModule):
         path = reacher_videos.ensure_dataset(dataset, hp.data_dir)
         store = reacher_videos.VideoStore(path)
         if hp.split not in store.splits:
-            raise ValueError(f"{path}: data.split={hp.split!r} not in the store (it has {sorted(store.splits)})")
+            raise LfoInputError(f"{path}: data.split={hp.split!r} not in the store (it has {sorted(store.splits)})")
         tasks = {int(t): tuple(sorted(int(c) for c in colors)) for t, colors in store.tasks(hp.split).items()}
         wanted = tuple(sorted(int(c) for c in hp.task)) if hp.task is not None else None
         matches = [t for t, colors in sorted(tasks.items()) if wanted is None or colors == wanted]
         if not matches:
-            raise ValueError(
+            raise LfoInputError(
                 f"{path}: data.task={list(wanted)} is not a task of split {hp.split!r} (its tasks: {sorted(tasks.values())})"
             )
         task_id = matches[0]
@@ -261,12 +262,12 @@ class RewardClipDataModule(L.LightningDataModule):
         if hp.max_videos is not None:
             videos = videos[: hp.max_videos]
         if not 0 <= hp.demo_index < len(videos):
-            raise ValueError(f"data.demo_index={hp.demo_index} but the task has {len(videos)} videos")
+            raise LfoInputError(f"data.demo_index={hp.demo_index} but the task has {len(videos)} videos")
         self.videos = videos
         demo = videos[hp.demo_index]
         subtask_colors = [int(c) for c in demo.goal_sequence]
         if len(subtask_colors) != hp.n_subtasks:
-            raise ValueError(
+            raise LfoInputError(
                 f"data.n_subtasks={hp.n_subtasks} but the demo (video {hp.demo_index}) has "
                 f"{len(subtask_colors)} subtasks (goal colours {subtask_colors})"
             )
