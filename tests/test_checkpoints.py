@@ -15,7 +15,7 @@ from hydra import compose, initialize_config_dir
 
 from cli import ROOT, TINY_REACHER, train_ok
 from lfo import runs
-from lfo.data.episodes import EpochSampler, ShuffledEpochSampler, SnippetDataset
+from lfo.data.episodes import EpochSampler, ShuffledEpochSampler, SnippetDataset, batches_done_this_epoch
 from lfo.data.reacher_datamodule import ReacherDataModule
 
 TINY = TINY_REACHER + ["+print_config=false", "trainer.limit_val_batches=1"]
@@ -205,16 +205,35 @@ def test_resumed_epoch_sampler_continues_the_stream():
     assert list(sampler) == list(range(6, 12))  # only the resumed epoch skips
 
 
-@pytest.mark.parametrize(("completed", "world_size", "expected"), [(0, 1, 0), (1, 1, 2), (1, 2, 4), (3, 1, 0)])
-def test_datamodule_skips_the_episodes_of_the_interrupted_epoch(completed, world_size, expected):
-    datamodule = ReacherDataModule(meta_batch_size=2, episodes_per_epoch=6)
-    assert datamodule._episodes_done_this_epoch() == 0  # no trainer attached
+def _attach_trainer(datamodule, completed: int, world_size: int = 1) -> None:
+    """A stand-in for the trainer of a run resumed ``completed`` steps into its epoch."""
     progress = SimpleNamespace(current=SimpleNamespace(completed=completed))
     datamodule.trainer = SimpleNamespace(
         fit_loop=SimpleNamespace(epoch_loop=SimpleNamespace(batch_progress=progress)), world_size=world_size
     )
+
+
+@pytest.mark.parametrize(("completed", "world_size", "expected"), [(0, 1, 0), (1, 1, 2), (1, 2, 4), (3, 1, 0)])
+def test_datamodule_skips_the_episodes_of_the_interrupted_epoch(completed, world_size, expected):
+    datamodule = ReacherDataModule(meta_batch_size=2, episodes_per_epoch=6)
+    assert batches_done_this_epoch(datamodule.trainer) == 0  # no trainer attached
+    _attach_trainer(datamodule, completed, world_size)
+    assert batches_done_this_epoch(datamodule.trainer) == completed
     # 3 batches of 2 make the epoch: a checkpoint after the last one resumes at the next epoch's start
-    assert datamodule._episodes_done_this_epoch() == expected
+    sampler = EpochSampler(6, rank=0, world_size=world_size).skip_batches(completed, 2, drop_last=False)
+    assert sampler.start == expected
+
+
+def test_activitynet_training_resumes_mid_epoch_where_it_stopped():
+    from lfo.data.activitynet_datamodule import ActivityNetDataModule
+
+    datamodule = ActivityNetDataModule(batch_size=4)
+    assert list(datamodule._loader(range(20), 4, train=True).sampler)[:2] == [0, 1]
+    _attach_trainer(datamodule, completed=2)  # 2 of the epoch's 5 steps taken
+    resumed = datamodule._loader(range(20), 4, train=True).sampler
+    assert list(resumed)[:2] == [8, 9] and len(resumed) == 20
+    _attach_trainer(datamodule, completed=3)  # one item a step (train_sampling=snippets)
+    assert list(datamodule._loader(range(20), None, train=True).sampler)[0] == 3
 
 
 def test_shuffled_sampler_orders_each_epoch_from_the_seed_and_resumes_in_that_order():

@@ -35,7 +35,7 @@ from lfo.data.activitynet import (
     split_classes,
 )
 from lfo.data.activitynet_synthetic import SyntheticSpec, ensure_synthetic_activitynet
-from lfo.data.episodes import EpochSampler, collate_episodes
+from lfo.data.episodes import EpochSampler, batches_done_this_epoch, collate_episodes
 from lfo.errors import LfoInputError
 from lfo.runs import atomic_write_text
 
@@ -177,8 +177,10 @@ class ActivityNetDataModule(L.LightningDataModule):
         return DataLoader(
             dataset,
             batch_size=batch_size,
-            # training: new episodes every epoch (Lightning calls set_epoch); evaluation: fixed order
-            sampler=EpochSampler(len(dataset)) if train else None,
+            # training: new episodes every epoch (Lightning calls set_epoch), resumed mid-epoch where
+            # the epoch stopped; evaluation: fixed order
+            sampler=EpochSampler(len(dataset)).skip_batches(batches_done_this_epoch(self.trainer), batch_size or 1,
+                                                            drop_last=False) if train else None,
             num_workers=workers,
             collate_fn=collate_episodes if batch_size is not None else None,
             persistent_workers=workers > 0,

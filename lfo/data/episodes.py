@@ -354,6 +354,23 @@ class EpochSampler(DistributedSampler):
         self.start = 0  # only the resumed epoch skips
         return iter(range(first, first + len(self) * self.num_replicas, self.num_replicas))
 
+    def skip_batches(self, batches: int, batch_size: int, drop_last: bool) -> "EpochSampler":
+        """Resume after ``batches`` steps of ``batch_size`` items per process into the epoch (a
+        checkpoint of the epoch's last step resumes at the next epoch's start: nothing skipped)."""
+        per_epoch = len(self) // batch_size if drop_last else math.ceil(len(self) / batch_size)
+        self.start = int(batches) * batch_size * self.num_replicas if batches < per_epoch else 0
+        return self
+
+
+def batches_done_this_epoch(trainer) -> int:
+    """Training steps a run already took in its current epoch (0 without a trainer): non-zero only
+    when resuming mid-epoch (``ckpt_path=``), where Lightning restores its loop counters before it
+    asks for the train loader. :meth:`EpochSampler.skip_batches` them, so that the stream of training
+    items is a function of (seed, step) whether or not the run was interrupted."""
+    if trainer is None:
+        return 0
+    return int(trainer.fit_loop.epoch_loop.batch_progress.current.completed)
+
 
 class ShuffledEpochSampler(EpochSampler):
     """:class:`EpochSampler` over a finite dataset, in a fresh order each epoch: stream position
@@ -374,12 +391,6 @@ class ShuffledEpochSampler(EpochSampler):
         order = np.random.default_rng((self.seed, _SHUFFLE_STREAM, self.epoch)).permutation(self.n)
         return iter([offset + int(order[(position - offset) % self.n]) for position in super().__iter__()])
 
-    def skip_batches(self, batches: int, batch_size: int, drop_last: bool) -> "ShuffledEpochSampler":
-        """Resume after ``batches`` steps of ``batch_size`` items per process into the epoch (a
-        checkpoint of the epoch's last step resumes at the next epoch's start: nothing skipped)."""
-        per_epoch = len(self) // batch_size if drop_last else math.ceil(len(self) / batch_size)
-        self.start = int(batches) * batch_size * self.num_replicas if batches < per_epoch else 0
-        return self
 
 
 @dataclass(frozen=True)

@@ -66,6 +66,7 @@ from lfo.data.episodes import (
     ShuffledEpochSampler,
     SnippetDataset,
     SnippetVideo,
+    batches_done_this_epoch,
     collate_episodes,
     collate_snippets,
     evaluation_pairs,
@@ -554,10 +555,8 @@ class ReacherDataModule(L.LightningDataModule):
             drop_last = len(dataset) >= hp.snippet_batch_size
             # each epoch's order from (seed, epoch); resumed mid-epoch (ckpt_path=, Lightning has
             # restored its loop counters), it skips the snippets its epoch already used
-            sampler = ShuffledEpochSampler(len(dataset), hp.seed)
-            if self.trainer is not None:
-                batches_done = self.trainer.fit_loop.epoch_loop.batch_progress.current.completed
-                sampler.skip_batches(batches_done, hp.snippet_batch_size, drop_last)
+            sampler = ShuffledEpochSampler(len(dataset), hp.seed).skip_batches(
+                batches_done_this_epoch(self.trainer), hp.snippet_batch_size, drop_last)
             return self._loader(
                 dataset, batch_size=hp.snippet_batch_size, sampler=sampler, drop_last=drop_last,
                 collate_fn=partial(collate_snippets, as_float=False),
@@ -567,7 +566,9 @@ class ReacherDataModule(L.LightningDataModule):
             hue_shift=hp.hue_augment, channel_permute=hp.channel_permute, color_mix=hp.color_mix,
             recolor=self.target_recoloring(),
         )
-        sampler = EpochSampler(len(dataset), start=self._episodes_done_this_epoch())
+        # resumed mid-epoch, the episodes its epoch already used are skipped
+        sampler = EpochSampler(len(dataset)).skip_batches(batches_done_this_epoch(self.trainer), hp.meta_batch_size,
+                                                          drop_last=False)
         return self._loader(dataset, batch_size=hp.meta_batch_size, sampler=sampler, collate_fn=partial(collate_episodes, as_float=False))
 
     def _test_colors(self) -> dict[str, list[int]]:
@@ -609,18 +610,6 @@ class ReacherDataModule(L.LightningDataModule):
                  "circle may be drawn (held-out hues %s)", hp.recolor_targets, hp.recolor_close_goals,
                  hp.recolor_min_saturation, 100 * recoloring.allowed_fraction, recoloring.held_out_hues.round(0).tolist())
         return recoloring
-
-    def _episodes_done_this_epoch(self) -> int:
-        """Episodes the run already consumed in its current epoch, over all processes: non-zero only
-        when resuming mid-epoch (``ckpt_path=``), where Lightning restores its loop counters before
-        asking for this loader. Skipping them makes the stream a function of (seed, step)."""
-        trainer = self.trainer
-        if trainer is None:
-            return 0
-        batches = trainer.fit_loop.epoch_loop.batch_progress.current.completed
-        done = batches * self.hparams.meta_batch_size * trainer.world_size
-        # a checkpoint of an epoch's last batch resumes at the start of the next epoch
-        return done if done < self.hparams.episodes_per_epoch else 0
 
     def _evaluation_loader(self, videos, task_classes, repeats: int, max_pairs: int) -> DataLoader:
         pairs = evaluation_pairs(videos, repeats, max_pairs, self.hparams.seed, task_classes)
