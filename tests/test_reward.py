@@ -162,6 +162,28 @@ def _datamodule(videos, **kwargs) -> RewardClipDataModule:
     return RewardClipDataModule(**{**defaults, **kwargs})
 
 
+def test_training_pairs_are_fresh_each_epoch_and_resume_mid_epoch_where_they_stopped():
+    from types import SimpleNamespace
+
+    from torch.utils.data import DistributedSampler
+
+    rng = np.random.default_rng(0)
+    datamodule = _datamodule([moving_square_video(rng) for _ in range(10)], train_pairs_per_epoch=96)
+    datamodule.setup("fit")
+    sampler = datamodule.train_dataloader().sampler
+    # a DistributedSampler of the epoch's pairs, which Lightning does not replace under DDP (it would
+    # shuffle the whole dataset in one), and whose length is the epoch's
+    assert isinstance(sampler, DistributedSampler) and len(sampler) == len(datamodule.train_dataloader().dataset) == 96
+    epoch0 = list(sampler)
+    sampler.set_epoch(1)
+    assert set(list(sampler)).isdisjoint(epoch0)
+    # resumed after 2 of the epoch's 3 steps of 32: the epoch's last 32 pairs
+    progress = SimpleNamespace(current=SimpleNamespace(completed=2))
+    datamodule.trainer = SimpleNamespace(fit_loop=SimpleNamespace(epoch_loop=SimpleNamespace(batch_progress=progress)),
+                                         world_size=1)
+    assert list(datamodule.train_dataloader().sampler)[:32] == epoch0[64:]
+
+
 @pytest.mark.parametrize("order_head, embedder", [("concat", "paper"), ("difference", "paper"),
                                                   ("difference", "keypoints")])
 def test_g_learns_the_order_of_a_synthetic_monotone_sequence(tmp_path, order_head, embedder):

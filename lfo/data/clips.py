@@ -232,8 +232,9 @@ def spearman(values: torch.Tensor) -> torch.Tensor:
 
 class FramePairDataset(Dataset):
     """Item i: for every subtask, one frame pair from one of its clips, drawn with a generator
-    seeded by ``(seed, i)``; so an index is a reproducible random draw. Train with a sampler that
-    draws fresh indices each epoch (see the DataModule), validate on the fixed indices 0..n-1.
+    seeded by ``(seed, i)``; so an index is a reproducible random draw, and any index >= 0 may be
+    asked for. Train on indices that go on from epoch to epoch (``EpochSampler``, see the
+    DataModule), validate on the fixed indices 0..n-1.
 
     Returns ``{"frames": (K, 2, H, W, 3) uint8, "label": (K,) float32}``, label = 1(t < t').
 

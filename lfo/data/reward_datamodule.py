@@ -43,17 +43,15 @@ from pathlib import Path
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, RandomSampler
+from torch.utils.data import DataLoader
 
 from lfo import decoding as temporal
 from lfo.data import clips as C
-from lfo.data.episodes import SNIPPET_LENGTH, SNIPPET_STRIDE, SnippetVideo, extract_snippets, to_unit_float
+from lfo.data.episodes import (SNIPPET_LENGTH, SNIPPET_STRIDE, EpochSampler, SnippetVideo, batches_done_this_epoch,
+                               extract_snippets, to_unit_float)
 from lfo.errors import LfoInputError
 
 log = logging.getLogger(__name__)
-
-# pair indices are seeds (FramePairDataset); training draws them from this range
-_INDEX_RANGE = 2**31 - 1
 
 
 def _plain(value):
@@ -62,16 +60,6 @@ def _plain(value):
     if hasattr(value, "items"):
         return {str(k): _plain(v) for k, v in value.items()}
     return [_plain(v) for v in value]
-
-
-class _IndexRange(torch.utils.data.Dataset):
-    """Only its length matters: lets a RandomSampler draw pair indices from a huge range."""
-
-    def __init__(self, n: int):
-        self.n = n
-
-    def __len__(self) -> int:
-        return self.n
 
 
 def load_localizer(ckpt_path: str | Path, n_subtasks: int, device: torch.device):
@@ -338,12 +326,14 @@ class RewardClipDataModule(L.LightningDataModule):
 
     def train_dataloader(self) -> DataLoader:
         hp = self.hparams
-        dataset = C.FramePairDataset(self._frames, self.train_clips, _INDEX_RANGE, seed=hp.seed, augment=hp.augment,
+        dataset = C.FramePairDataset(self._frames, self.train_clips, hp.train_pairs_per_epoch, seed=hp.seed, augment=hp.augment,
                                      off_demo_frames=self.off_demo,
                                      off_demo_fraction=hp.off_demo_fraction if self.off_demo is not None else 0.0,
                                      near_pair_fraction=hp.near_pair_fraction, near_pair_gap=hp.near_pair_gap)
-        # fresh pair indices every epoch, drawn from the torch generator seeded by seed_everything
-        sampler = RandomSampler(_IndexRange(_INDEX_RANGE), replacement=True, num_samples=hp.train_pairs_per_epoch)
+        # pair i is drawn from (seed, i) and epoch e takes i = e * n .. (e + 1) * n - 1: fresh pairs every
+        # epoch, shared out among DDP processes, and a run resumed mid-epoch goes on where it stopped
+        sampler = EpochSampler(hp.train_pairs_per_epoch).skip_batches(batches_done_this_epoch(self.trainer),
+                                                                      hp.batch_size, drop_last=False)
         return DataLoader(dataset, batch_size=hp.batch_size, sampler=sampler, num_workers=hp.num_workers,
                           persistent_workers=hp.num_workers > 0)
 
