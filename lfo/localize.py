@@ -156,7 +156,11 @@ def read_boundaries(path: str | Path) -> Segments:
     path = Path(path)
     if not path.is_file():
         raise LocalizeError(f"{path}: boundaries file not found")
-    text = path.read_text()
+    try:
+        # utf-8-sig: spreadsheets save "CSV UTF-8" with a byte-order mark, which would prefix the first key
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as error:
+        raise LocalizeError(f"{path}: not UTF-8 text ({error}); save the boundaries as UTF-8") from None
     if path.suffix.lower() == ".json":
         try:
             data = json.loads(text)

@@ -215,6 +215,13 @@ def test_boundaries_from_csv_and_json_agree(tmp_path):
     assert (from_json.starts, from_json.ends, from_json.labels) == (from_csv.starts, from_csv.ends, from_csv.labels)
     labels = from_csv.frame_labels(100, from_csv.names)
     assert labels[:40].tolist() == [0] * 40 and labels[40:90].tolist() == [1] * 50 and labels[90:].tolist() == [-1] * 10
+    # a spreadsheet's "CSV UTF-8" starts with a byte-order mark
+    (tmp_path / "bom.csv").write_text("start,end,label\n40,90,green\n0,40,orange\n", encoding="utf-8-sig")
+    from_bom = loc.read_boundaries(tmp_path / "bom.csv")
+    assert (from_bom.starts, from_bom.ends, from_bom.labels) == (from_csv.starts, from_csv.ends, from_csv.labels)
+    (tmp_path / "utf16.csv").write_text("start,end,label\n0,40,orange\n", encoding="utf-16")
+    with pytest.raises(loc.LocalizeError, match=r"utf16.csv: not UTF-8 text"):
+        loc.read_boundaries(tmp_path / "utf16.csv")
 
 
 @pytest.mark.parametrize(

@@ -405,6 +405,10 @@ def test_task_keeps_the_demo_goal_frames_and_the_module_builds_potential_rewards
 def test_spearman():
     assert C.spearman(torch.arange(10.0)).item() == pytest.approx(1.0)
     assert C.spearman(-torch.arange(10.0) ** 2).item() == pytest.approx(-1.0)
+    # ties share their average rank: a constant series scores 0, not +1 by time order
+    assert C.spearman(torch.zeros(10)).item() == 0.0
+    tied = C.spearman(torch.tensor([0.0, 1.0, 1.0, 2.0])).item()  # ranks 0, 1.5, 1.5, 3 against 0..3
+    assert tied == pytest.approx(np.corrcoef([0, 1.5, 1.5, 3], [0, 1, 2, 3])[0, 1]) and tied < 1.0
 
 
 def test_too_few_clips_is_a_clear_error_before_training():

@@ -220,13 +220,21 @@ def check_enough_clips(grouped: Sequence[Sequence[Clip]], min_clips: int, where:
 
 
 def spearman(values: torch.Tensor) -> torch.Tensor:
-    """Spearman rank correlation between a 1-d series and its time index 0..T-1 (ties broken by order)."""
+    """Spearman rank correlation between a 1-d series and its time index 0..T-1. Tied values share
+    their average rank, so a series that does not change scores 0 (breaking ties by time order
+    would score a constant, dead reward at +1)."""
     t = values.shape[0]
     if t < 2:
         raise ValueError("spearman needs a series of at least 2 values")
-    ranks = values.argsort().argsort().to(torch.float64)
+    order = values.argsort(stable=True)
+    _, group, counts = torch.unique_consecutive(values[order], return_inverse=True, return_counts=True)
+    last = counts.cumsum(0).to(torch.float64) - 1  # 0-based rank of each group of equal values' last
+    ranks = torch.empty(t, dtype=torch.float64, device=values.device)
+    ranks[order] = (last - (counts - 1) / 2)[group]
     time = torch.arange(t, dtype=torch.float64, device=values.device)
     ranks, time = ranks - ranks.mean(), time - time.mean()
+    if ranks.norm() == 0:
+        return torch.zeros((), dtype=torch.float64, device=values.device)
     return (ranks * time).sum() / (ranks.norm() * time.norm())
 
 
