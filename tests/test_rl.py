@@ -7,6 +7,7 @@ import functools
 import json
 import multiprocessing
 import os
+import random
 import subprocess
 import sys
 import tempfile
@@ -323,6 +324,19 @@ def test_reward_threads_apply_to_g_on_the_rollout_only(tmp_path, monkeypatch):
     train_ppo(settings, subtask_env_factory(TASK, 0, 20), _random_reward(), output_dir=tmp_path)
     assert seen == [2, 2]  # one call per rollout, on reward_threads
     assert torch.get_num_threads() == before
+
+
+def test_train_ppo_leaves_the_callers_random_generators_as_they_were(tmp_path):
+    """SB3 reseeds every global generator: a training that runs PPO in between goes on as if it had not."""
+    settings = PPOSettings(total_timesteps=48, n_steps=48, n_minibatches=4, n_epochs=1, eval_episodes=0,
+                           max_episode_steps=20, progress_bar=False, seed=3)
+    reward = _random_reward()
+    torch.manual_seed(11), np.random.seed(11), random.seed(11)
+    untouched = (torch.rand(3), np.random.rand(3), random.random())
+    torch.manual_seed(11), np.random.seed(11), random.seed(11)
+    train_ppo(settings, subtask_env_factory(TASK, 0, 20), reward, output_dir=tmp_path)
+    assert torch.equal(torch.rand(3), untouched[0]) and np.array_equal(np.random.rand(3), untouched[1])
+    assert random.random() == untouched[2]
 
 
 # ---- PPO pieces ---------------------------------------------------------------------------------------

@@ -568,10 +568,39 @@ def train_ppo(settings: PPOSettings, make_env: Callable[[], gym.Env], reward: Le
     evaluated and saved in ``output_dir``, and ``restarts.json`` there lists them all. With
     ``settings.restart_select_at``, the restarts are compared at that many steps, and only the
     kept one trains on to ``total_timesteps``."""
-    with torch_threads(settings.torch_threads):
+    with torch_threads(settings.torch_threads), caller_random_state_kept():
         if settings.restarts == 1:
             return _train_ppo(settings, make_env, reward, output_dir, bc_pairs, evaluate)
         return _best_of_restarts(settings, make_env, reward, output_dir, bc_pairs, evaluate)
+
+
+def global_random_state() -> tuple:
+    """The global generators' states: torch's, CUDA's (every device), numpy's and Python's."""
+    cuda_states = torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []
+    return torch.get_rng_state(), cuda_states, np.random.get_state(), random.getstate()
+
+
+def set_global_random_state(state: tuple) -> None:
+    torch_state, cuda_states, numpy_state, python_state = state
+    torch.set_rng_state(torch_state)
+    if cuda_states:
+        torch.cuda.set_rng_state_all(cuda_states)
+    np.random.set_state(numpy_state)
+    random.setstate(python_state)
+
+
+@contextmanager
+def caller_random_state_kept():
+    """The global generators and cuDNN's flags as the block found them: SB3 reseeds every global
+    generator when it builds a PPO (and on CUDA makes cuDNN deterministic), which would change
+    the rest of a training that runs PPO in between (``PPOEvaluation(every_n_epochs=...)``)."""
+    state = global_random_state()
+    cudnn = (torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark)
+    try:
+        yield
+    finally:
+        set_global_random_state(state)
+        torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = cudnn
 
 
 @contextmanager
@@ -696,18 +725,12 @@ class _PPOTraining:
         if remaining <= 0:
             return
         if self._random_state is not None:
-            torch_state, cuda_states, numpy_state, python_state = self._random_state
-            torch.set_rng_state(torch_state)
-            if cuda_states:
-                torch.cuda.set_rng_state_all(cuda_states)
-            np.random.set_state(numpy_state)
-            random.setstate(python_state)
+            set_global_random_state(self._random_state)
         start = time.perf_counter()
         self.model.learn(total_timesteps=remaining, callback=CallbackList(self.callbacks), progress_bar=self.settings.progress_bar,
                          reset_num_timesteps=self.model.num_timesteps == 0)
         self.wall_s += time.perf_counter() - start
-        cuda_states = torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []
-        self._random_state = (torch.get_rng_state(), cuda_states, np.random.get_state(), random.getstate())
+        self._random_state = global_random_state()
 
     @property
     def training_return(self) -> float:
