@@ -383,3 +383,24 @@ def test_synthetic_pair_is_written_once_and_rewritten_when_the_spec_changes(tmp_
     ensure_synthetic_activitynet(tmp_path, SyntheticSpec(**{**TINY_SPEC.__dict__, "seed": 1}))
     assert features.stat().st_mtime_ns != written
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+
+def test_an_interrupted_rewrite_is_not_taken_for_the_old_spec(tmp_path, monkeypatch):
+    import lfo.data.activitynet_synthetic as synthetic
+
+    ensure_synthetic_activitynet(tmp_path, TINY_SPEC)
+    new_spec = SyntheticSpec(**{**TINY_SPEC.__dict__, "seed": 1})
+
+    def stopped(out_dir, spec):
+        raise KeyboardInterrupt  # halfway through writing the new spec's pair
+
+    monkeypatch.setattr(synthetic, "write_synthetic_activitynet", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        ensure_synthetic_activitynet(tmp_path, new_spec)
+    monkeypatch.undo()
+    # the old spec's stamp is gone with the old pair's claim: asked again, the old spec is rewritten
+    assert not (tmp_path / synthetic.STAMP_FILENAME).exists()
+    features, _ = ensure_synthetic_activitynet(tmp_path, TINY_SPEC)
+    assert (tmp_path / synthetic.STAMP_FILENAME).is_file() and features.is_file()
+    assert not list(tmp_path.glob(".*.tmp"))

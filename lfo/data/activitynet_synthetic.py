@@ -29,6 +29,7 @@ from lfo.data.activitynet import (
     FEATURES_KEY,
     segment_rows,
 )
+from lfo.runs import atomic_file, atomic_write_text
 
 _ID_CHARS = np.array(list(string.ascii_letters + string.digits + "-_"))
 # clips of 16 frames every 8 frames at ~30 fps: 30 / 8 feature vectors per second
@@ -122,9 +123,9 @@ def write_synthetic_activitynet(out_dir: str | os.PathLike, spec: SyntheticSpec 
     database: dict[str, dict] = {}
 
     features_path, annotations_path = out_dir / FEATURES_FILENAME, out_dir / ANNOTATIONS_FILENAME
-    tmp_features = out_dir / f".{FEATURES_FILENAME}.tmp"
-    tmp_annotations = out_dir / f".{ANNOTATIONS_FILENAME}.tmp"
-    try:
+    # temporary files of their own (two processes may write the same pair at once), renamed into
+    # place only once both are whole
+    with atomic_file(features_path) as tmp_features, atomic_file(annotations_path) as tmp_annotations:
         with h5py.File(tmp_features, "w") as h5:
             for i, video_id in enumerate(ids):
                 duration = round(float(rng.uniform(spec.min_duration_s, spec.max_duration_s)), 2)
@@ -155,11 +156,6 @@ def write_synthetic_activitynet(out_dir: str | os.PathLike, spec: SyntheticSpec 
                 h5.create_group(f"v_{video_id}").create_dataset(FEATURES_KEY, data=rows)
         annotations_doc = {"version": "VERSION 1.3", "taxonomy": _taxonomy(names), "database": database}
         tmp_annotations.write_text(json.dumps(annotations_doc))
-        os.replace(tmp_features, features_path)
-        os.replace(tmp_annotations, annotations_path)
-    finally:
-        tmp_features.unlink(missing_ok=True)
-        tmp_annotations.unlink(missing_ok=True)
     return features_path, annotations_path
 
 
@@ -173,8 +169,8 @@ def ensure_synthetic_activitynet(
     wanted = json.dumps(asdict(spec), sort_keys=True)
     if features_path.is_file() and annotations_path.is_file() and stamp.is_file() and stamp.read_text() == wanted:
         return features_path, annotations_path
+    # gone first: a rewrite stopped halfway (one file new, one old) must not pass for the old spec's pair
+    stamp.unlink(missing_ok=True)
     write_synthetic_activitynet(out_dir, spec)
-    tmp_stamp = out_dir / f".{STAMP_FILENAME}.tmp"
-    tmp_stamp.write_text(wanted)
-    os.replace(tmp_stamp, stamp)
+    atomic_write_text(stamp, wanted)
     return features_path, annotations_path
