@@ -47,8 +47,7 @@ from torch.utils.data import DataLoader
 
 from lfo import decoding as temporal
 from lfo.data import clips as C
-from lfo.data.episodes import (SNIPPET_LENGTH, SNIPPET_STRIDE, EpochSampler, SnippetVideo, batches_done_this_epoch,
-                               extract_snippets, to_unit_float)
+from lfo.data.episodes import SNIPPET_LENGTH, EpochSampler, SnippetVideo, batches_done_this_epoch, to_unit_float
 from lfo.errors import LfoInputError
 
 log = logging.getLogger(__name__)
@@ -97,6 +96,8 @@ def localize_videos(ckpt_path: str | Path, demo, targets: Sequence, subtask_colo
     """One-shot localization: adapt the checkpoint's localizer on the demo (labels = subtask index;
     a classifier keeps the demo's snippet features), then label every 16-frame snippet (stride 8)
     of each target video with ``decoding`` (:data:`LOCALIZER_DECODINGS`)."""
+    from lfo.localize import label_target  # the command-line localizer's own labelling (loads cv2 and plots)
+
     if decoding not in LOCALIZER_DECODINGS:
         raise LfoInputError(f"data.localizer_decoding: expected one of {LOCALIZER_DECODINGS}, got {decoding!r}")
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -108,18 +109,22 @@ def localize_videos(ckpt_path: str | Path, demo, targets: Sequence, subtask_colo
         local[np.asarray(demo.labels) == color] = k
     support = SnippetVideo.from_frames(np.asarray(demo.frames), local, task_id=0)
     keep = support.labels >= 0
+    missing = sorted(set(range(len(subtask_colors))) - set(support.labels[keep].tolist()))
+    if missing:  # the localizer would adapt without that class and never predict it
+        raise LfoInputError(
+            f"data.demo_index: the demo's subtask(s) {missing} (colours {[subtask_colors[k] for k in missing]}) are "
+            f"shorter than one {SNIPPET_LENGTH}-frame snippet, so the localizer cannot adapt to them: choose another demo"
+        )
     support_x = to_unit_float(support.items()[keep]).to(device)
     support_y = torch.as_tensor(support.labels[keep], device=device)
     adapted = localizer.adapt(support_x, support_y)
     predictions = []
     for video in targets:
-        starts = np.arange(0, len(video.frames) - SNIPPET_LENGTH + 1, SNIPPET_STRIDE)
-        query_x = to_unit_float(extract_snippets(np.asarray(video.frames), starts, SNIPPET_LENGTH)).to(device)
-        probs = localizer.class_probabilities(adapted, query_x)
-        labels = localizer.label(probs, method=decoding)
-        chosen = torch.where(labels >= 0, labels, probs.argmax(dim=1))
-        confidence = probs.gather(1, chosen[:, None]).clamp_min(1e-12).log().mean()
-        predictions.append(Localization(labels.cpu().numpy(), float(confidence)))
+        _, labels, probs = label_target(localizer, adapted, np.asarray(video.frames), len(subtask_colors),
+                                        SNIPPET_LENGTH, decoding, device)
+        chosen = np.where(labels >= 0, labels, probs.argmax(axis=1))
+        confidence = np.log(np.maximum(np.take_along_axis(probs, chosen[:, None], axis=1), 1e-12)).mean()
+        predictions.append(Localization(labels, float(confidence)))
     return predictions
 
 
