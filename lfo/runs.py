@@ -271,7 +271,11 @@ def load_module(ckpt_path: str | Path, expected: type | tuple[type, ...] | None 
                             f"its settings: {settings}")
     if "init_from" in settings:
         overrides.setdefault("init_from", None)
-    return cls.load_from_checkpoint(ckpt_path, map_location="cpu", weights_only=True, **overrides)
+    try:
+        return cls.load_from_checkpoint(ckpt_path, map_location="cpu", weights_only=True, **overrides)
+    except LfoInputError as error:  # a setting of the checkpoint's (or an override) the module refuses: say whose
+        named = str(error)
+        raise LfoInputError(named if named.startswith(f"{setting}=") else f"{setting}={ckpt_path}: {named}") from None
 
 
 def loader_name(trainer, dataloader_idx: int, names_attribute: str, default: str = "") -> str:

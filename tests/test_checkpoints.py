@@ -214,14 +214,26 @@ def _attach_trainer(datamodule, completed: int, world_size: int = 1) -> None:
 
 
 @pytest.mark.parametrize(("completed", "world_size", "expected"), [(0, 1, 0), (1, 1, 2), (1, 2, 4), (3, 1, 0)])
-def test_datamodule_skips_the_episodes_of_the_interrupted_epoch(completed, world_size, expected):
-    datamodule = ReacherDataModule(meta_batch_size=2, episodes_per_epoch=6)
-    assert batches_done_this_epoch(datamodule.trainer) == 0  # no trainer attached
-    _attach_trainer(datamodule, completed, world_size)
-    assert batches_done_this_epoch(datamodule.trainer) == completed
-    # 3 batches of 2 make the epoch: a checkpoint after the last one resumes at the next epoch's start
+def test_epoch_sampler_skips_the_batches_of_the_interrupted_epoch(completed, world_size, expected):
+    # 3 batches of 2 make the epoch: a checkpoint after the last one resumes at the next epoch's start;
+    # under DDP each step took a batch from every process
     sampler = EpochSampler(6, rank=0, world_size=world_size).skip_batches(completed, 2, drop_last=False)
     assert sampler.start == expected
+
+
+@pytest.mark.parametrize(("completed", "first"), [(0, 0), (1, 2), (3, 0)])
+def test_reacher_training_resumes_mid_epoch_where_it_stopped(completed, first, monkeypatch):
+    import lfo.data.reacher_datamodule as reacher
+
+    # the loader's wiring alone: an epoch of 6 episode indices, batches of meta_batch_size=2
+    monkeypatch.setattr(reacher, "EpisodeDataset", lambda videos, n, *args, **kwargs: list(range(n)))
+    datamodule = ReacherDataModule(meta_batch_size=2, episodes_per_epoch=6)
+    datamodule.train_videos, datamodule._tasks = [], {reacher.TRAIN_SPLIT: {}}
+    assert batches_done_this_epoch(datamodule.trainer) == 0  # no trainer attached
+    _attach_trainer(datamodule, completed)
+    assert batches_done_this_epoch(datamodule.trainer) == completed
+    # after 3 steps the epoch was done: nothing skipped (Lightning's set_epoch starts the next one)
+    assert next(iter(datamodule.train_dataloader().sampler)) == first
 
 
 def test_activitynet_training_resumes_mid_epoch_where_it_stopped():

@@ -502,7 +502,7 @@ def test_localizer_checkpoint_labels_every_target_snippet(tmp_path):
         localize_videos(ckpt, demo, [target], subtask_colors=[10, 11], decoding="beam")
     # a demo step shorter than one snippet leaves the adaptation without that class
     short = moving_square_video(rng, lengths=(12, 108))
-    with pytest.raises(LfoInputError, match=r"subtask\(s\) \[0\] \(colours \[10\]\) are shorter than one 16-frame snippet"):
+    with pytest.raises(LfoInputError, match=r"subtask\(s\) \[0\] \(colours \[10\]\) hold no whole 16-frame snippet at stride 8"):
         localize_videos(ckpt, short, [target], subtask_colors=[10, 11])
     # a decoding chosen at test time is not in the checkpoint: "model" cannot mean it, a named one can
     auto = _save_module(MetaLocalizer(net={"name": "cnn3d", "n_way": 2}, inner_steps=1, decoding="auto"),

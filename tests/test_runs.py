@@ -14,6 +14,8 @@ from lfo.errors import LfoInputError
 class _TinyModule(L.LightningModule):
     def __init__(self, width: int = 3):
         super().__init__()
+        if width < 1:
+            raise LfoInputError(f"model.width must be >= 1, got {width}")
         self.save_hyperparameters()
         self.layer = torch.nn.Linear(width, 1)
 
@@ -84,6 +86,9 @@ def test_a_misspelt_override_is_an_error_not_ignored(tmp_path):
     assert runs.load_module(path, width=3).hparams.width == 3
     with pytest.raises(LfoInputError, match=r"model_overrides.widht: _TinyModule .* no such setting; its settings: \['width'\]"):
         runs.load_module(path, widht=3)
+    # a value the module refuses names the checkpoint it was loaded from
+    with pytest.raises(LfoInputError, match=r"^ckpt_path=.*\.ckpt: model.width must be >= 1, got 0$"):
+        runs.load_module(path, width=0)
 
 
 def test_unreadable_checkpoints_are_input_errors_naming_the_setting(tmp_path):

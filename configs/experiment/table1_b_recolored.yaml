@@ -7,7 +7,8 @@
 # Without table1_b's validation set over unused colours: recolouring draws no hue within 10 degrees
 # of a held-out colour, and preset b's 6 test colours with those 6 would leave only windows narrower
 # than 20 degrees around the 6 training hues, a jittered reshuffle of the training colours. The
-# classifier column is table1_b's: its labels are colours, which a recolouring would change.
+# classifier column is table1_b's recipe (without that validation set, which it only reads): its
+# labels are colours, which a recolouring would change.
 defaults:
   - table1_b
   - _self_

@@ -178,7 +178,7 @@ class PPOEvaluation(L.Callback):
 
     # ---- when to run ---------------------------------------------------------------------------
     def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        # PPO runs on CPU in one process: with several devices only rank 0 does it
+        # PPO runs in one process (on_fit_start refuses several); kept for a trainer built without that check
         if not trainer.is_global_zero:
             return
         if self.every_n_epochs and (trainer.current_epoch + 1) % self.every_n_epochs == 0:

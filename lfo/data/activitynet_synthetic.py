@@ -29,7 +29,6 @@ from lfo.data.activitynet import (
     FEATURES_KEY,
     segment_rows,
 )
-from lfo.runs import atomic_file, atomic_write_text
 
 _ID_CHARS = np.array(list(string.ascii_letters + string.digits + "-_"))
 # clips of 16 frames every 8 frames at ~30 fps: 30 / 8 feature vectors per second
@@ -122,6 +121,8 @@ def write_synthetic_activitynet(out_dir: str | os.PathLike, spec: SyntheticSpec 
     missing = set(rng.choice(n_annotated, size=spec.n_missing_videos, replace=False).tolist())
     database: dict[str, dict] = {}
 
+    from lfo.runs import atomic_file  # hydra and lightning load with it; writing is rare
+
     features_path, annotations_path = out_dir / FEATURES_FILENAME, out_dir / ANNOTATIONS_FILENAME
     # temporary files of their own (two processes may write the same pair at once), renamed into
     # place only once both are whole
@@ -169,6 +170,8 @@ def ensure_synthetic_activitynet(
     wanted = json.dumps(asdict(spec), sort_keys=True)
     if features_path.is_file() and annotations_path.is_file() and stamp.is_file() and stamp.read_text() == wanted:
         return features_path, annotations_path
+    from lfo.runs import atomic_write_text
+
     # gone first: a rewrite stopped halfway (one file new, one old) must not pass for the old spec's pair
     stamp.unlink(missing_ok=True)
     write_synthetic_activitynet(out_dir, spec)

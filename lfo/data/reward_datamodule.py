@@ -47,7 +47,8 @@ from torch.utils.data import DataLoader
 
 from lfo import decoding as temporal
 from lfo.data import clips as C
-from lfo.data.episodes import SNIPPET_LENGTH, EpochSampler, SnippetVideo, batches_done_this_epoch, to_unit_float
+from lfo.data.episodes import (SNIPPET_LENGTH, SNIPPET_STRIDE, EpochSampler, SnippetVideo, batches_done_this_epoch,
+                               to_unit_float)
 from lfo.errors import LfoInputError
 
 log = logging.getLogger(__name__)
@@ -112,8 +113,9 @@ def localize_videos(ckpt_path: str | Path, demo, targets: Sequence, subtask_colo
     missing = sorted(set(range(len(subtask_colors))) - set(support.labels[keep].tolist()))
     if missing:  # the localizer would adapt without that class and never predict it
         raise LfoInputError(
-            f"data.demo_index: the demo's subtask(s) {missing} (colours {[subtask_colors[k] for k in missing]}) are "
-            f"shorter than one {SNIPPET_LENGTH}-frame snippet, so the localizer cannot adapt to them: choose another demo"
+            f"data.demo_index: the demo's subtask(s) {missing} (colours {[subtask_colors[k] for k in missing]}) hold no "
+            f"whole {SNIPPET_LENGTH}-frame snippet at stride {SNIPPET_STRIDE} (a step under {SNIPPET_LENGTH + SNIPPET_STRIDE - 1} "
+            f"frames may hold none), so the localizer cannot adapt to them: choose another demo"
         )
     support_x = to_unit_float(support.items()[keep]).to(device)
     support_y = torch.as_tensor(support.labels[keep], device=device)
