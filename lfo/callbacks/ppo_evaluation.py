@@ -78,13 +78,11 @@ class PPOEvaluation(L.Callback):
     ):
         super().__init__()
         # bad settings fail here, before any training
-        try:
-            self.settings = PPOSettings.from_dict(dict(ppo) if ppo is not None else None)
-        except (TypeError, ValueError) as error:
-            raise LfoInputError(f"callbacks.ppo_evaluation: {error}") from None
+        self.settings = self._checked_settings("callbacks.ppo_evaluation", dict(ppo) if ppo is not None else None)
         self.subtask_ppo = self._subtask_overrides(subtask_ppo)
         # each subtask's overrides on top of ppo, checked as ppo is
-        self._subtask_settings = {k: self._checked_settings(k, {**dict(ppo or {}), **values})
+        self._subtask_settings = {k: self._checked_settings(f"callbacks.ppo_evaluation.subtask_ppo.{k}",
+                                                            {**dict(ppo or {}), **values})
                                   for k, values in self.subtask_ppo.items()}
         for k, settings in [(None, self.settings), *self._subtask_settings.items()]:
             if settings.eval_episodes < 1:  # the success rate reported is measured on them
@@ -157,11 +155,12 @@ class PPOEvaluation(L.Callback):
         return overrides
 
     @staticmethod
-    def _checked_settings(subtask: int, values: dict) -> PPOSettings:
+    def _checked_settings(where: str, values: dict | None) -> PPOSettings:
+        """PPO settings, a bad one an input error prefixed with ``where`` (the config key they came from)."""
         try:
             return PPOSettings.from_dict(values)
         except (TypeError, ValueError) as error:
-            raise LfoInputError(f"callbacks.ppo_evaluation.subtask_ppo.{subtask}: {error}") from None
+            raise LfoInputError(f"{where}: {error}") from None
 
     def _settings(self, subtask: int) -> PPOSettings:
         return self._subtask_settings.get(subtask, self.settings)
