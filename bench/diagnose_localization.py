@@ -12,6 +12,14 @@ nearest-demo-snippet localization mIoU/accuracy over the validation pairs (the p
 pairs, one repeat). With batch statistics in BatchNorm (``model.net.norm=batch``) the two
 contexts differ; with a per-snippet norm (group/instance) or running statistics they must agree.
 
+Where the nearest-demo-snippet rule loses what the features know (per_video context only):
+
+- ``loc_cosine_*`` / ``loc_logits_*``: the same rule on L2-normalised features, or on the head's
+  logits, in place of the Euclidean feature distance;
+- ``head_in_task_miou``: the head's argmax among the episode task's own colours, per video;
+- ``head_in_task_acc_by_quarter`` / ``loc_acc_by_quarter``: the accuracy of that head and of the
+  rule by the quarter of its step a snippet lies in (0: the step's first quarter, when the arm sets off).
+
     .venv/bin/python bench/diagnose_localization.py --ckpt /tmp/lfo_cls_a2000/checkpoints/last.ckpt \
         --data-dir data
 
@@ -30,9 +38,10 @@ import json
 import numpy as np
 import torch
 
-from lfo.data.episodes import evaluation_pairs, to_unit_float
+from lfo.data.episodes import evaluation_pairs, local_labels, to_unit_float
 from lfo.data.reacher_datamodule import ReacherDataModule
-from lfo.models.classifier_module import ClassifierLocalizer, nearest_snippet_pair_metrics
+from lfo.metrics import pair_metrics
+from lfo.models.classifier_module import ClassifierLocalizer, nearest_snippet_labels, nearest_snippet_pair_metrics
 
 
 @torch.no_grad()
@@ -74,10 +83,60 @@ def head_accuracy(outputs, videos, class_of_colour: dict[int, int]) -> float:
     return correct / max(total, 1)
 
 
-def localization(outputs, videos, pairs) -> dict[str, float]:
-    features = [f for _, f in outputs]
-    records = [nearest_snippet_pair_metrics(pair, videos, features) for pair in pairs]
+EMBEDDINGS = {
+    "features": lambda logits, features: features,
+    "cosine": lambda logits, features: torch.nn.functional.normalize(features, dim=1),
+    "logits": lambda logits, features: logits,
+}
+
+
+def localization(outputs, videos, pairs, embedding: str = "features") -> dict[str, float]:
+    embedded = [EMBEDDINGS[embedding](logits, features) for logits, features in outputs]
+    records = [nearest_snippet_pair_metrics(pair, videos, embedded) for pair in pairs]
     return {key: float(np.nanmean([r[key] for r in records])) for key in ("miou", "acc")}
+
+
+def step_quarters(labels: np.ndarray) -> np.ndarray:
+    """Each snippet's quarter (0..3) of the run of equal labels (the step) it lies in."""
+    quarters = np.zeros(len(labels), dtype=np.int64)
+    start = 0
+    for end in range(1, len(labels) + 1):
+        if end == len(labels) or labels[end] != labels[start]:
+            quarters[start:end] = np.minimum(4 * (np.arange(end - start) + 0.5) / (end - start), 3).astype(np.int64)
+            start = end
+    return quarters
+
+
+def quarter_accuracies(hits: list[tuple[np.ndarray, np.ndarray]]) -> list[float]:
+    """(correct, quarter) arrays -> the accuracy in each quarter."""
+    correct, quarter = (np.concatenate(parts) for parts in zip(*hits))
+    return [float(correct[quarter == q].mean()) if (quarter == q).any() else float("nan") for q in range(4)]
+
+
+def head_in_task(outputs, videos, class_of_colour, task_classes) -> dict[str, object]:
+    """The head restricted to each video's task colours: mIoU per video, and accuracy by quarter of step."""
+    mious, hits = [], []
+    for (logits, _), video in zip(outputs, videos):
+        colours = task_classes[video.task_id]
+        local = logits[:, [class_of_colour[c] for c in colours]].argmax(1).cpu().numpy()
+        target = local_labels(video.labels, colours)
+        mious.append(pair_metrics(local, target)["miou"])
+        known = target >= 0
+        hits.append(((local == target)[known], step_quarters(video.labels)[known]))
+    return {"head_in_task_miou": float(np.mean(mious)), "head_in_task_acc_by_quarter": quarter_accuracies(hits)}
+
+
+def localization_by_quarter(outputs, videos, pairs) -> list[float]:
+    """Accuracy of the nearest-demo-snippet rule (Euclidean features) by quarter of step."""
+    hits = []
+    for pair in pairs:
+        support, query = outputs[pair.demo][1], outputs[pair.target][1]
+        support_y = torch.as_tensor(local_labels(videos[pair.demo].labels, pair.class_order), device=support.device)
+        pred, _ = nearest_snippet_labels(support, support_y, query, len(pair.class_order))
+        target = local_labels(videos[pair.target].labels, pair.class_order)
+        known = target >= 0
+        hits.append(((pred.cpu().numpy() == target)[known], step_quarters(videos[pair.target].labels)[known]))
+    return quarter_accuracies(hits)
 
 
 def main() -> None:
@@ -136,6 +195,13 @@ def main() -> None:
         result[f"{name}/head_acc"] = head_accuracy(outputs, videos, class_of_colour)
         for key, value in localization(outputs, videos, pairs).items():
             result[f"{name}/loc_{key}"] = value
+    per_video = contexts["per_video"]
+    for embedding in ("cosine", "logits"):
+        for key, value in localization(per_video, videos, pairs, embedding).items():
+            result[f"per_video/loc_{embedding}_{key}"] = value
+    result.update({f"per_video/{k}": v for k, v in
+                   head_in_task(per_video, videos, class_of_colour, datamodule.train_task_classes).items()})
+    result["per_video/loc_acc_by_quarter"] = localization_by_quarter(per_video, videos, pairs)
     print(json.dumps(result, indent=1))
     if args.json:
         with open(args.json, "w") as f:
