@@ -93,6 +93,19 @@ def viterbi_decode(probs, switch_penalty: float):
     return _like_input(labels, probs)
 
 
+def check_smoothing_settings(switch_penalty, median_window, auto: str | None = None) -> None:
+    """Refuse, naming the config key, a switch penalty or median window the decodings cannot use,
+    before any training (``auto``: the word that lets the module choose the penalty itself)."""
+    if not (switch_penalty == auto and auto is not None) and not (
+        isinstance(switch_penalty, (int, float)) and not isinstance(switch_penalty, bool) and switch_penalty >= 0
+    ):
+        allowed = f" or {auto!r}" if auto is not None else ""
+        raise LfoInputError(f"model.switch_penalty must be a number >= 0{allowed}, got {switch_penalty!r}")
+    if not (isinstance(median_window, int) and not isinstance(median_window, bool)
+            and median_window >= 1 and median_window % 2 == 1):
+        raise LfoInputError(f"model.median_window must be a positive odd number of snippets, got {median_window!r}")
+
+
 def median_filter_probs(probs, window: int):
     """Running median (odd `window`, edges padded by repetition) of each class track, then argmax."""
     values = _as_numpy(probs)
@@ -161,7 +174,12 @@ def decode(
     if method == "segments":
         # "none" cannot be one more run: runs of the K labels first, then the paper's rule on top
         values = _as_numpy(probs)
-        labels = np.asarray(segment_decode(values), dtype=np.int64)
+        # a class of probability 0 on every snippet (one the demo lacks: MetaLocalizer.localize) is
+        # no answer, so it gets no run; the other decodings never pick it either
+        shown = np.flatnonzero(values.max(axis=0) > 0) if len(values) else np.arange(values.shape[1])
+        if shown.size == 0:
+            shown = np.arange(values.shape[1])
+        labels = shown[np.asarray(segment_decode(values[:, shown]), dtype=np.int64)]
         if none_threshold is not None:
             labels = np.where(values.max(axis=1) < none_threshold, NONE_LABEL, labels)
         return _like_input(labels, probs)
@@ -329,6 +347,9 @@ def hold_out_class(episode: dict, held_out: int) -> dict:
         raise ValueError("holding this class out leaves the demo empty")
     out = dict(episode)
     out["support_x"], out["support_y"] = episode["support_x"][keep], episode["support_y"][keep]
+    if "support_video" in out:
+        # the demo is no longer its whole video: nothing may reuse work cached per video for it
+        out["support_video"] = -1
     query_y = episode["query_y"].clone()
     query_y[query_y == held_out] = NONE_LABEL
     out["query_y"] = query_y

@@ -334,6 +334,24 @@ def prepare_demo(cfg: LocalizeConfig, n_way: int | None, length: int, size: tupl
     return Demo(video, steps, names, starts, labels)
 
 
+def _switch_penalty(module) -> float:
+    """The Viterbi switch penalty ``module.label`` decodes with."""
+    return float(getattr(module, "switch_penalty", module.hparams.get("switch_penalty")))
+
+
+def _unstored_choice_notes(module, method: str) -> list[str]:
+    """What a checkpoint's "auto" settings fall back to here: they are chosen on validation
+    episodes when it is tested, and not stored in it (the test logs what was chosen)."""
+    notes = []
+    if module.hparams.get("none_threshold") == "auto":
+        notes.append("the checkpoint's none_threshold is 'auto', chosen when it is tested and not stored: "
+                     "no snippet is labelled none of the above here")
+    if method == "viterbi" and module.hparams.get("switch_penalty") == "auto":
+        notes.append(f"the checkpoint's switch_penalty is 'auto', chosen when it is tested and not stored: "
+                     f"the Viterbi decoding uses {_switch_penalty(module)}")
+    return notes
+
+
 def label_target(module, adapted, frames: np.ndarray, n_labels: int, length: int, method: str, device):
     """Snippet starts, labels (decoded with ``method``) and class probabilities over the demo's
     ``n_labels`` steps."""
@@ -368,7 +386,7 @@ def localize(cfg: LocalizeConfig) -> dict:
     n_way = module.max_demo_steps  # None: any number of steps (nearest demo snippet)
     demo = prepare_demo(cfg, n_way, length, size)
     names = demo.names
-    notes = _resize_notes(demo.video)
+    notes = _resize_notes(demo.video) + _unstored_choice_notes(module, method)
     if n_way is not None and len(names) < n_way:
         notes.append(f"the demo has {len(names)} steps, the checkpoint {n_way}-way episodes: "
                      f"only the demo's {len(names)} classes are predicted")
@@ -422,6 +440,7 @@ def localize(cfg: LocalizeConfig) -> dict:
         "labels": names,
         "smoothed": bool(cfg.smoothed),
         "decoding": method,
+        "switch_penalty": _switch_penalty(module) if method == "viterbi" else None,
         "snippet_length": length,
         "snippet_stride": SNIPPET_STRIDE,
         "notes": notes,

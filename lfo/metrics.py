@@ -107,7 +107,8 @@ def segment_f1_counts(pred, target, tau: float, ignore_labels: Sequence[int] = (
     tp = fp = 0
     for segment in predicted:
         candidates = [(segment_iou(segment, g), j) for j, g in enumerate(truth) if g.label == segment.label]
-        best_iou, best_j = max(candidates, default=(0.0, -1))
+        # ties go to the earliest ground-truth segment, as MS-TCN's argmax does
+        best_iou, best_j = max(candidates, key=lambda candidate: candidate[0], default=(0.0, -1))
         if best_iou >= tau and not matched[best_j]:
             matched[best_j] = True
             tp += 1

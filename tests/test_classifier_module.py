@@ -86,6 +86,15 @@ def test_build_net_errors():
         build_net({"name": "cnn3d", "n_way": 2, "depth": 3})
 
 
+@pytest.mark.parametrize("bad, key", [({"switch_penalty": -1.0}, "model.switch_penalty"),
+                                      ({"median_window": 4}, "model.median_window"),
+                                      ({"decoding": "crf"}, "model.decoding")])
+def test_bad_smoothing_settings_are_refused_before_training(bad, key):
+    # else a wrong median window would surface only at the first validation, after training steps
+    with pytest.raises(LfoInputError, match=key):
+        ClassifierLocalizer({"name": "cnn3d", "n_way": 2}, **bad)
+
+
 def test_init_from_loads_backbone_and_leaves_head_fresh(tmp_path):
     torch.manual_seed(0)
     source = ClassifierLocalizer({"name": "cnn3d", "n_way": 4})

@@ -90,6 +90,16 @@ def test_segment_decoding_keeps_every_label_once_where_viterbi_drops_or_repeats_
     assert len(_runs(viterbi_decode(noisy, switch_penalty=0.0))) > 3
 
 
+def test_segments_give_no_run_to_a_class_the_demo_lacks():
+    # MetaLocalizer.localize zeroes the column of a class the demo never shows
+    probs = _probs_from_labels([0] * 5 + [1] * 5, n_classes=3, confidence=0.8)
+    probs[:, 2] = 0.0
+    labels = decode(probs, "segments")
+    np.testing.assert_array_equal(labels, [0] * 5 + [1] * 5)
+    # fewer snippets than classes, but enough for the shown ones
+    assert decode(probs[[0, 9]], "segments").tolist() == [0, 1]
+
+
 def test_segments_through_decode_with_none_and_in_torch():
     probs = _probs_from_labels(CLEAN)
     probs[3] = [0.3, 0.3]  # below the threshold
@@ -185,9 +195,13 @@ def test_hold_out_class_removes_it_from_the_demo_and_marks_it_none_in_the_target
         "query_x": torch.arange(5.0)[:, None],
         "query_y": torch.tensor([2, 2, 0, 1, 1]),
         "n_way": 3,
+        "support_video": 7,
+        "query_video": 8,
     }
     held = hold_out_class(episode, held_out=2)
     assert held["support_y"].tolist() == [0, 0, 1, 1]
+    # part of video 7 only: the classifier's per-video feature cache must not serve it
+    assert (held["support_video"], held["query_video"]) == (-1, 8)
     assert held["support_x"][:, 0].tolist() == [0, 1, 2, 3]
     assert held["query_y"].tolist() == [-1, -1, 0, 1, 1]
     assert episode["query_y"].tolist() == [2, 2, 0, 1, 1]  # the input is left as it was

@@ -189,6 +189,22 @@ def test_smoothed_labels_need_a_named_decoding_for_a_checkpoint_chosen_at_test_t
         loc.localize(_config(workspace, tmp_path / "d", smoothed=True, decoding="mode", **one_target))
 
 
+def test_auto_settings_that_a_checkpoint_does_not_store_are_named_in_the_notes(workspace, tmp_path):
+    checkpoint = torch.load(workspace["ckpt"], weights_only=False)
+    checkpoint["hyper_parameters"]["none_threshold"] = "auto"  # switch_penalty is "auto" already (the default)
+    auto = tmp_path / "auto.ckpt"
+    torch.save(checkpoint, auto)
+    one_target = dict(targets=[str(workspace["target"])], target_boundaries=None)
+    summary = loc.localize(_config(workspace, tmp_path / "a", ckpt_path=str(auto), smoothed=True, decoding="viterbi",
+                                   **one_target))
+    assert summary["switch_penalty"] == 2.0
+    assert any("switch_penalty is 'auto'" in note and "uses 2.0" in note for note in summary["notes"])
+    assert any("none_threshold is 'auto'" in note for note in summary["notes"])
+    # a decoding without a penalty: no penalty recorded, no note on it
+    summary = loc.localize(_config(workspace, tmp_path / "b", smoothed=True, decoding="segments", **one_target))
+    assert summary["switch_penalty"] is None and not any("'auto'" in note for note in summary["notes"])
+
+
 def test_read_video_gives_rgb_frames_and_resizes(tmp_path):
     red = np.zeros((20, 48, 40, 3), dtype=np.uint8)
     red[..., 0] = 255

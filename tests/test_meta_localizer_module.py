@@ -405,6 +405,9 @@ def test_episode_of_another_width_is_a_clear_error():
         ({"eval_symmetries": "auto", "eval_symmetries_grid": [1, 1]}, "model.eval_symmetries_grid"),
         ({"eval_symmetries": "auto", "eval_symmetries_grid": []}, "model.eval_symmetries_grid"),
         ({"algorithm": "reptile", "inner_params": "head"}, "model.inner_params"),
+        ({"switch_penalty": -1.0}, "model.switch_penalty"),
+        ({"median_window": 4}, "model.median_window"),
+        ({"median_window": 0}, "model.median_window"),
     ],
 )
 def test_bad_hyperparameters_name_the_key(bad, match):

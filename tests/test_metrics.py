@@ -81,6 +81,14 @@ def test_f1_hand_case():
     assert segment_f1(gt, gt, 0.5) == 1.0
 
 
+def test_f1_breaks_an_iou_tie_towards_the_earliest_ground_truth_segment():
+    # pred's run of 0 on [2, 5) overlaps both runs of 0 in gt with IoU 0.2; the earlier one is
+    # already matched, so (as in MS-TCN) it is a false positive, not a match of the later one
+    gt = [0, 0, 0, 1, 0, 0, 0]
+    pred = [0, 1, 0, 0, 0, 1, 1]
+    assert segment_f1_counts(pred, gt, 0.1) == (1, 3, 2)
+
+
 def test_f1_ignores_none_segments():
     gt = [0, 0, 0, 0, -1, -1, 1, 1]
     pred = [0, 0, 0, 0, 1, 1, 1, 1]

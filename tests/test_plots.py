@@ -138,7 +138,8 @@ class _LocalizerStandIn(L.LightningModule):
         self.layer = torch.nn.Linear(4, 2)
         self.localized = []
 
-    def localize(self, support_x, support_y, query_x):
+    def localize(self, support_x, support_y, query_x, n_way=None):
+        assert n_way == 2  # the episode's, passed by the callback
         probs = self.layer(query_x).softmax(-1)
         self.localized.append(probs.detach().clone())  # what each call answered, in order
         return probs

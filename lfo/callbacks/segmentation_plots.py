@@ -71,7 +71,8 @@ class SegmentationPlots(L.Callback):
                 break
             support_mask, query_mask = batch["support_mask"][i], batch["query_mask"][i]
             support_y = batch["support_y"][i][support_mask]
-            probs = pl_module.localize(batch["support_x"][i][support_mask], support_y, batch["query_x"][i][query_mask])
+            probs = pl_module.localize(batch["support_x"][i][support_mask], support_y, batch["query_x"][i][query_mask],
+                                       n_way=int(batch["n_way"]))
             with torch.no_grad():
                 prediction = pl_module.label(probs)
             self._episodes.append({

@@ -118,6 +118,7 @@ class ClassifierLocalizer(NetFromSpec, L.LightningModule):
             raise LfoInputError(f"model.lr must be > 0 and model.weight_decay >= 0, got {lr} and {weight_decay}")
         if decoding not in temporal.DECODING_METHODS:
             raise LfoInputError(f"model.decoding: expected one of {temporal.DECODING_METHODS}, got {decoding!r}")
+        temporal.check_smoothing_settings(switch_penalty, median_window)
         self.save_hyperparameters()
         self.net: torch.nn.Module | None = None
         if net.get("n_way") is not None:

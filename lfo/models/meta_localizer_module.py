@@ -207,8 +207,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             isinstance(none_threshold, (int, float)) and 0.0 < none_threshold < 1.0
         ):
             raise LfoInputError(f"model.none_threshold must lie in (0, 1), be null (off) or 'auto', got {none_threshold!r}")
-        if switch_penalty != AUTO and not (isinstance(switch_penalty, (int, float)) and switch_penalty >= 0):
-            raise LfoInputError(f"model.switch_penalty must be a number >= 0 or 'auto', got {switch_penalty!r}")
+        temporal.check_smoothing_settings(switch_penalty, median_window, auto=AUTO)
         # distinct in two decimals: the sweep's metric keys name a threshold by round(100 t)
         if (
             not none_threshold_grid
