@@ -29,6 +29,7 @@ from lfo.data.episodes import (
     make_episode,
 )
 from lfo.decoding import HoldOutClassDataset
+from lfo.errors import LfoInputError
 from lfo.meta import masked_cross_entropy
 from lfo.models.meta_localizer_module import MetaLocalizer
 
@@ -413,6 +414,13 @@ def test_episode_of_another_width_is_a_clear_error():
 def test_bad_hyperparameters_name_the_key(bad, match):
     with pytest.raises(ValueError, match=match):
         MetaLocalizer(net=GRU_SPEC, **bad)
+
+
+def test_running_batchnorm_statistics_are_refused():
+    # adaptation uses each batch's statistics in every mode: running ones would only be overwritten
+    with pytest.raises(LfoInputError, match="model.net.norm=running"):
+        MetaLocalizer(net={"name": "cnn3d", "n_way": 2, "norm": "running"})
+    MetaLocalizer(net={"name": "cnn3d", "n_way": 2, "norm": "group"})
 
 
 @pytest.mark.slow

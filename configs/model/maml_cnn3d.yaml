@@ -7,7 +7,8 @@
 _target_: lfo.models.meta_localizer_module.MetaLocalizer
 net:
   name: cnn3d
-  # batch (the original: each video normalised by its own snippets) | running | group | instance
+  # batch (the original: each video normalised by its own snippets) | group | instance (running:
+  # refused, adaptation always normalises with the batch's statistics)
   norm: batch
   # output channels of the three conv blocks (the original: [8, 16, 16]; beyond it, wider first
   # blocks, lfo/models/components/cnn3d.py); a MAML run from init_from needs the classifier's

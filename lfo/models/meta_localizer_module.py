@@ -197,6 +197,11 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
                 or len(set(eval_symmetries_grid)) != len(eval_symmetries_grid):
             raise LfoInputError(f"model.eval_symmetries_grid must be a non-empty list of distinct integers in 1..{N_SYMMETRIES}, "
                              f"got {eval_symmetries_grid!r}")
+        if net.get("norm") == "running":
+            # adaptation normalises every demo and target by its own snippets (_batch_statistics), so
+            # running statistics would never be used, only overwritten by the evaluation videos
+            raise LfoInputError("model.net.norm=running: MetaLocalizer normalises with each batch's statistics in "
+                                "every mode; use batch (the original), group or instance")
         most_views = max(eval_symmetries_grid) if eval_symmetries == AUTO else eval_symmetries
         if most_views > 1 and net.get("name") not in IMAGE_NETS:
             raise LfoInputError(
