@@ -33,6 +33,10 @@ def _start_run(cfg: DictConfig) -> None:
 
 
 def train(cfg: DictConfig) -> dict[str, float]:
+    if not cfg.get("train") and cfg.get("ckpt_path"):
+        # ckpt_path resumes a fit; without one, trainer.test would test fresh weights
+        raise LfoInputError(f"train=false with ckpt_path={cfg.ckpt_path}: train.py's ckpt_path resumes training; "
+                            f"to test a checkpoint, run python eval.py ckpt_path={cfg.ckpt_path}")
     _start_run(cfg)
 
     datamodule: L.LightningDataModule = runs.instantiate(cfg.data)

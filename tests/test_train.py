@@ -47,6 +47,8 @@ def test_unknown_group_or_key_fails_in_hydra(override):
     # refused by the LightningModule's constructor, which Hydra instantiates
     (["model=maml_cnn3d", "model.inner_params=neck"], "error: model.inner_params must be one of"),
     (["model=classifier", "model.lr=-1"], "error: model.lr must be > 0"),
+    # would otherwise test fresh weights and ignore the checkpoint
+    (["train=false", "ckpt_path=/some/run/last.ckpt"], "error: train=false with ckpt_path=/some/run/last.ckpt"),
 ])
 def test_impossible_value_fails_before_any_work(overrides, message, tmp_path):
     proc = run_script("train.py", overrides + [f"paths.data_dir={tmp_path}/data", f"paths.output_dir={tmp_path}/out"], tmp_path)
