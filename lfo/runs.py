@@ -278,6 +278,16 @@ def load_module(ckpt_path: str | Path, expected: type | tuple[type, ...] | None 
         raise LfoInputError(named if named.startswith(f"{setting}=") else f"{setting}={ckpt_path}: {named}") from None
 
 
+def from_every_process(trainer, value) -> list:
+    """``[value]`` of each process under DDP (``all_gather_object``), so that every rank computes the
+    same protocol numbers from all the pairs; ``[value]`` in one process."""
+    if trainer.world_size <= 1 or not torch.distributed.is_initialized():
+        return [value]
+    gathered = [None] * trainer.world_size
+    torch.distributed.all_gather_object(gathered, value)
+    return gathered
+
+
 def loader_name(trainer, dataloader_idx: int, names_attribute: str, default: str = "") -> str:
     """The name of one of the trainer's evaluation loaders, from the datamodule's list
     (``test_set_names``, ``val_set_names``); without one: ``default`` for the first loader,

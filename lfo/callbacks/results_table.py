@@ -25,7 +25,7 @@ import torch
 from lightning.pytorch.loggers import WandbLogger
 
 from lfo.metrics import pair_metrics
-from lfo.runs import atomic_file, loader_name
+from lfo.runs import atomic_file, from_every_process, loader_name
 
 SET_COLUMNS = ["test_set", "miou", "miou_std", "acc", "acc_std"]
 TASK_COLUMNS = ["test_set", "task_id", "pairs", "miou", "acc", "miou_smoothed"]
@@ -101,17 +101,10 @@ class ResultsTable(L.Callback):
         scores = getattr(pl_module, "penalty_scores", None) or []
         return [[r["switch_penalty"], r["miou_smoothed"], r["switch_penalty"] == chosen] for r in scores]
 
-    def _from_every_process(self, trainer, rows: list[list]) -> list[list]:
-        if trainer.world_size <= 1 or not torch.distributed.is_initialized():
-            return rows
-        gathered = [None] * trainer.world_size
-        torch.distributed.all_gather_object(gathered, rows)
-        return [row for part in gathered for row in part]
-
     def on_test_end(self, trainer, pl_module) -> None:
         # on_test_end: after the module's on_test_epoch_end has logged the protocol metrics
         set_rows = self._set_rows(trainer)
-        task_rows = self._from_every_process(trainer, self._task_rows(pl_module))
+        task_rows = [row for part in from_every_process(trainer, self._task_rows(pl_module)) for row in part]
         if not trainer.is_global_zero:
             return
         _write_csv(self.dirpath / "test_sets.csv", SET_COLUMNS, set_rows)

@@ -32,7 +32,7 @@ from lfo.data.episodes import local_labels
 from lfo.errors import LfoInputError
 from lfo.metrics import ProtocolAggregator, pair_metrics
 from lfo.models.checkpoints import NetFromSpec
-from lfo.runs import loader_name
+from lfo.runs import from_every_process, loader_name
 
 
 def nearest_snippet_labels(
@@ -204,10 +204,7 @@ class ClassifierLocalizer(NetFromSpec, L.LightningModule):
 
     def _gathered(self, aggregator: ProtocolAggregator) -> ProtocolAggregator:
         """Every process's pairs (DDP), so that each rank logs the same protocol numbers."""
-        if self.trainer.world_size <= 1 or not torch.distributed.is_initialized():
-            return aggregator
-        rows = [None] * self.trainer.world_size
-        torch.distributed.all_gather_object(rows, aggregator.as_rows())
+        rows = from_every_process(self.trainer, aggregator.as_rows())
         return ProtocolAggregator.from_rows(np.concatenate(rows), aggregator.names())
 
     def on_validation_epoch_start(self) -> None:

@@ -56,7 +56,7 @@ from lfo.meta import REPTILE_INNER_OPTIMIZERS, maml_adapt, masked_cross_entropy,
 from lfo.metrics import ProtocolAggregator, pair_metrics, snippet_miou
 from lfo.models.checkpoints import NetFromSpec
 from lfo.models.classifier_module import to_primitive
-from lfo.runs import loader_name
+from lfo.runs import from_every_process, loader_name
 
 log = logging.getLogger(__name__)
 
@@ -579,7 +579,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
 
     def on_test_epoch_end(self) -> None:
         for name, aggregator in self._test_aggregators.items():
-            rows = np.concatenate(self._from_every_process(aggregator.as_rows()))
+            rows = np.concatenate(from_every_process(self.trainer, aggregator.as_rows()))
             aggregator = ProtocolAggregator.from_rows(rows, aggregator.names())
             for metric, (mean, std) in aggregator.compute().items():
                 key = f"test/{metric}_{name}" if name else f"test/{metric}"
@@ -587,7 +587,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
                 self.log(f"{key}_std", std, sync_dist=False)
             suffix = f"_{name}" if name else ""
             if self.none_threshold is not None:
-                precision, recall = temporal.precision_recall(*np.sum(self._from_every_process(self._none_counts[name]), axis=0))
+                precision, recall = temporal.precision_recall(*np.sum(from_every_process(self.trainer, self._none_counts[name]), axis=0))
                 self.log(f"test/none_precision{suffix}", precision, sync_dist=False)
                 self.log(f"test/none_recall{suffix}", recall, sync_dist=False)
                 self.log(f"test/none_f1{suffix}", temporal.none_f1(precision, recall), sync_dist=False)
@@ -612,7 +612,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         grid = self.hparams.none_threshold_grid
         pairs = self.test_predictions.get(name, [])
         totals = temporal.none_sweep_totals(pairs, grid) if pairs else np.zeros((len(grid), len(temporal.SWEEP_TOTALS)))
-        gathered = self._from_every_process((totals, len(pairs)))
+        gathered = from_every_process(self.trainer, (totals, len(pairs)))
         totals, n_pairs = sum(t for t, _ in gathered), sum(n for _, n in gathered)
         tp, fn = totals[0, 0], totals[0, 2]
         if n_pairs == 0 or tp + fn == 0:
@@ -623,14 +623,6 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             at = f"@{round(100 * row['threshold'])}"
             for metric in ("none_precision", "none_recall", "none_f1"):
                 self.log(f"test/{metric}{at}{suffix}", row[metric], sync_dist=False)
-
-    def _from_every_process(self, value) -> list:
-        """[value] of each process under DDP (so every rank logs the same protocol numbers)."""
-        if self.trainer.world_size <= 1 or not torch.distributed.is_initialized():
-            return [value]
-        gathered = [None] * self.trainer.world_size
-        torch.distributed.all_gather_object(gathered, value)
-        return gathered
 
     def none_threshold_sweep(self, set_name: str, thresholds) -> list[dict]:
         """Precision/recall of "none" and mIoU on the last test run's pairs of `set_name`, per threshold."""
