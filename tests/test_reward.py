@@ -689,3 +689,16 @@ def test_pair_augmentation_applies_one_symmetry_to_both_frames_and_keeps_the_ord
         assert matches, i  # both frames went through one and the same symmetry
         changed += matches[0] != 0
     assert changed > 32  # most pairs are transformed
+
+
+def test_validation_pair_metrics_weigh_each_batch_by_its_pairs(tmp_path):
+    # a short last batch counts by its pairs, not as much as a full one
+    module = RewardPairwiseModule(n_subtasks=1)
+    per_batch = {3: (1.0, 1.0), 1: (3.0, 0.0)}  # pairs -> (loss, accuracy)
+    module._pair_losses = lambda batch: tuple(torch.tensor([v]) for v in per_batch[len(batch["label"])])
+    batches = [{"label": torch.zeros(3, 1)}, {"label": torch.zeros(1, 1)}]
+    trainer = L.Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        enable_model_summary=False, default_root_dir=tmp_path)
+    trainer.validate(module, dataloaders=torch.utils.data.DataLoader(batches, batch_size=None))
+    assert float(trainer.callback_metrics["val/loss"]) == pytest.approx(1.5)  # (3 * 1 + 1 * 3) / 4
+    assert float(trainer.callback_metrics["val/pair_acc"]) == pytest.approx(0.75)

@@ -38,7 +38,7 @@ from lfo.data.clips import spearman
 from lfo.errors import LfoInputError
 from lfo.models.checkpoints import forget_init_from
 from lfo.models.components.reward_net import LearnedReward, TimeOrderEnsemble, TimeOrderNet, frames_to_input
-from lfo.runs import read_checkpoint
+from lfo.runs import from_every_process, read_checkpoint
 
 TASK_INFO_KEY = "lfo_reward_task"
 
@@ -78,7 +78,7 @@ class RewardPairwiseModule(L.LightningModule):
         self.nets = nn.ModuleList(subtask_net() for _ in range(n_subtasks))
         self.task_info: dict = {}
         self._quality: dict[str, list[list[float]]] = {}
-        self._pair_stats: list[torch.Tensor] = []
+        self._pair_stats: list[tuple[float, float, int]] = []  # (loss sum, accuracy sum, pairs) per batch
         if init_from:
             self._load_weights(init_from)
 
@@ -180,7 +180,9 @@ class RewardPairwiseModule(L.LightningModule):
     def validation_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
         if "label" in batch:
             losses, accuracies = self._pair_losses(batch)
-            self._pair_stats.append(torch.stack([losses.mean(), accuracies.mean()]).detach())
+            n = int(batch["label"].shape[0])
+            # sums over the batch's pairs: the epoch's means weigh a short last batch by its size
+            self._pair_stats.append((float(losses.mean()) * n, float(accuracies.mean()) * n, n))
         else:
             self._segment_quality(batch)
 
@@ -188,17 +190,25 @@ class RewardPairwiseModule(L.LightningModule):
         self.validation_step(batch, batch_idx, dataloader_idx)
 
     def _log_epoch(self, prefix: str) -> None:
-        if self._pair_stats:
-            loss, accuracy = torch.stack(self._pair_stats).mean(0)
-            self.log(f"{prefix}/loss", loss)
-            self.log(f"{prefix}/pair_acc", accuracy, prog_bar=True)
-        for key, per_subtask in self._quality.items():
+        # every process's pairs and segments (DDP), so that each rank logs (and monitors) the same numbers
+        stats = [row for part in from_every_process(self.trainer, self._pair_stats) for row in part]
+        quality: dict[str, list[list[float]]] = {}
+        for part in from_every_process(self.trainer, self._quality):
+            for key, per_subtask in part.items():
+                merged = quality.setdefault(key, [[] for _ in per_subtask])
+                for k, values in enumerate(per_subtask):
+                    merged[k].extend(values)
+        if stats:
+            pairs = sum(n for _, _, n in stats)
+            self.log(f"{prefix}/loss", sum(loss for loss, _, _ in stats) / pairs, sync_dist=False)
+            self.log(f"{prefix}/pair_acc", sum(acc for _, acc, _ in stats) / pairs, prog_bar=True, sync_dist=False)
+        for key, per_subtask in quality.items():
             means = [sum(v) / len(v) for v in per_subtask if v]
             if means:
-                self.log(f"{prefix}/spearman_{key}", sum(means) / len(means), prog_bar=key == "own")
+                self.log(f"{prefix}/spearman_{key}", sum(means) / len(means), prog_bar=key == "own", sync_dist=False)
             for k, values in enumerate(per_subtask):
                 if values:
-                    self.log(f"{prefix}/spearman_{key}_subtask_{k}", sum(values) / len(values))
+                    self.log(f"{prefix}/spearman_{key}_subtask_{k}", sum(values) / len(values), sync_dist=False)
         self._pair_stats, self._quality = [], {}
 
     def on_fit_end(self) -> None:
