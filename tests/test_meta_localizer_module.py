@@ -268,6 +268,15 @@ def test_auto_settings_are_chosen_on_the_first_validation_set_only(tmp_path):
     assert scores["both"] != pytest.approx(scores["unseen"])
 
 
+def test_auto_settings_with_no_validation_batches_name_the_limit(tmp_path):
+    model = MetaLocalizer(net=GRU_SPEC, decoding="auto")
+    trainer = L.Trainer(accelerator="cpu", limit_val_batches=0, limit_test_batches=1, logger=False,
+                        enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+                        default_root_dir=tmp_path)
+    with pytest.raises(LfoInputError, match="trainer.limit_val_batches=0"):
+        trainer.test(model, datamodule=EpisodeDataModule(feature_sequences()))
+
+
 def test_eval_symmetries_auto_chooses_the_views_of_best_validation_miou(tmp_path):
     torch.manual_seed(0)
     settings = dict(net=CNN_SPEC, algorithm="maml", inner_params="head", inner_steps=5, inner_lr=0.5, decoding="viterbi",

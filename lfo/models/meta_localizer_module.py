@@ -476,6 +476,9 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         """(query probabilities, query labels) of the episodes of a validation loader, at most
         `trainer.limit_val_batches` batches (the same episodes on every process)."""
         limit = self.trainer.limit_val_batches
+        if limit == 0:
+            raise LfoInputError("trainer.limit_val_batches=0 leaves no validation episodes, on which the model's 'auto' "
+                                "settings are chosen before testing: allow some, or name each setting's value")
         pairs = []
         for one_loader in loader if isinstance(loader, (list, tuple)) else [loader]:
             n_batches = len(one_loader)
