@@ -236,7 +236,7 @@ def check_evaluation_data(ckpt_path: str | Path, datamodule: L.LightningDataModu
     if differ:
         raise LfoInputError(
             f"ckpt_path={ckpt_path}: the evaluation data differ from its training run's in what decides the held-out "
-            f"videos or the net's input: {'; '.join(differ)}. Pass the training values (data.seed follows seed=)"
+            f"or validation videos or the net's input: {'; '.join(differ)}. Pass the training values (data.seed follows seed=)"
         )
 
 

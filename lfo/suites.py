@@ -27,12 +27,13 @@ with ``<cell>_seed_std`` and ``<cell>_per_seed`` beside it, and the markdown sho
 from __future__ import annotations
 
 import json
+import logging
 import re
 import shlex
 import sys
 import time
 from pathlib import Path
-from typing import Collection
+from typing import Any, Collection
 
 import numpy as np
 from hydra import compose
@@ -42,6 +43,8 @@ from omegaconf import DictConfig, OmegaConf
 from lfo import paper, runs
 from lfo.errors import LfoInputError
 from lfo.training import train
+
+log = logging.getLogger(__name__)
 
 
 def _command_line() -> str:
@@ -132,6 +135,37 @@ def _read_column(column_dir: Path) -> tuple[dict[str, float], float | None]:
     return metrics, json.loads(record.read_text()).get("wall_s") if record.is_file() else None
 
 
+def _flat(config: dict, prefix: str = "") -> dict[str, Any]:
+    flat = {}
+    for key, value in config.items():
+        if isinstance(value, dict) and value:
+            flat.update(_flat(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def changed_settings(column_dir: Path, requested: DictConfig) -> list[str]:
+    """The settings in which a finished column's saved ``config.yaml`` differs from the one requested
+    now (folders, ``ckpt_path``, loggers and the progress bar aside: they do not change the numbers), as
+    ``key: saved -> requested``."""
+    path = column_dir / "config.yaml"
+    if not path.is_file():
+        return []
+    try:
+        now = _flat(OmegaConf.to_container(requested, resolve=True))
+    except Exception:  # an interpolation this process cannot resolve: nothing to compare with
+        return []
+    saved = _flat(OmegaConf.to_container(OmegaConf.load(path), resolve=False))
+    def names_a_place(key: str) -> bool:
+        return key.startswith(("paths.", "ckpt_path", "callbacks.progress_bar", "logger")) or \
+            key.rpartition(".")[2].endswith(("_dir", "dirpath"))
+
+    return [f"{key}: {saved.get(key, '(absent)')!r} -> {now.get(key, '(absent)')!r}"
+            for key in sorted(set(saved) | set(now))
+            if not names_a_place(key) and saved.get(key, "(absent)") != now.get(key, "(absent)")]
+
+
 def _saved_config(column_dir: Path) -> DictConfig | None:
     path = column_dir / "config.yaml"
     return OmegaConf.load(path) if (column_dir / "metrics.json").is_file() and path.is_file() else None
@@ -154,6 +188,11 @@ def run_columns(cfg: DictConfig, seed: int | None = None, read_back: Collection[
             # run earlier or elsewhere (another process or machine, same output folder): read it back
             if finished.is_file():
                 print(f"\n=== {suite.name}: column '{name}' already finished, reading {finished} ===")
+                changed = changed_settings(column_dir, column_cfg)
+                if changed:
+                    log.warning("%s: column '%s' is read back as it finished, but it ran with other settings than "
+                                "requested now (%d: %s%s); rerun it in another paths.output_dir to get the requested ones",
+                                suite.name, name, len(changed), "; ".join(changed[:5]), " …" if len(changed) > 5 else "")
                 results[name], walls[name] = _read_column(column_dir)
             else:
                 results[name], walls[name] = {}, None
@@ -164,6 +203,9 @@ def run_columns(cfg: DictConfig, seed: int | None = None, read_back: Collection[
         if suite.get("resume") and last_ckpt.is_file() and column_cfg.get("ckpt_path") is None:
             print(f"=== {suite.name}: column '{name}' was stopped mid-training, resuming from {last_ckpt} ===")
             column_cfg.ckpt_path = record["resumed_from"] = str(last_ckpt)
+        # a rerun that fails must not leave the last run's numbers in place, looking finished
+        for stale in (finished, column_dir / COLUMN_RECORD):
+            stale.unlink(missing_ok=True)
         started = time.time()
         results[name] = train(column_cfg)
         walls[name] = time.time() - started

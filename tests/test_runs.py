@@ -196,6 +196,9 @@ def test_evaluation_data_must_split_as_the_checkpoints_training_did(tmp_path):
         runs.check_evaluation_data(path, ReacherDataModule(data_dir=str(tmp_path), seed=2, snippet_stride=4))
     with pytest.raises(LfoInputError, match=r"data.drop_mixed_windows: True in training, False here"):
         runs.check_evaluation_data(path, ReacherDataModule(data_dir=str(tmp_path), seed=2, drop_mixed_windows=False))
+    # 0 would validate (and choose "auto" settings) on the same_task test videos; more, on training videos
+    with pytest.raises(LfoInputError, match=r"data.val_videos_per_task: 4 in training, 0 here"):
+        runs.check_evaluation_data(path, ReacherDataModule(data_dir=str(tmp_path), seed=2, val_videos_per_task=0))
     # another kind of data: named by the class the checkpoint records, or failing to make this kind
     activitynet = ActivityNetDataModule(seed=2)
     torch.save({"datamodule_hyper_parameters": dict(activitynet.hparams),

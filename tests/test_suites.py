@@ -13,7 +13,7 @@ from omegaconf import OmegaConf
 from cli import ROOT, TINY_REACHER, run_script
 from lfo import paper
 from lfo.errors import LfoInputError
-from lfo.suites import (check_suite, column_configs, mean_over_seeds, ppo_steps, table1_extra, table2_body,
+from lfo.suites import (changed_settings, check_suite, column_configs, mean_over_seeds, ppo_steps, table1_extra, table2_body,
                          table2_markdown)
 
 
@@ -177,6 +177,36 @@ def test_table2_body_reads_each_source_from_its_column_and_prefix(tmp_path):
     assert "| unsegmented | – | – |" in markdown
     assert "| gt_segmentation_bc | – | – | – | – | 4096 |" in markdown  # beyond the paper: no paper numbers
     assert "**0.5500**" in markdown and "test/miou_same_task: 0.4000" in markdown
+
+
+def test_a_column_read_back_names_the_settings_it_ran_with_that_differ_from_the_request(tmp_path):
+    from lfo import runs
+
+    _, columns = _columns(["experiment=table1_a"], tmp_path / "out")
+    folder, column = columns["meta_learning"]
+    folder.mkdir(parents=True)
+    runs.save_resolved_config(column, folder)  # as train.py saves it
+    # another machine's paths, another progress bar: the same run
+    _, elsewhere = _columns(["experiment=table1_a", "paths.data_dir=/elsewhere", "callbacks.progress_bar=null"],
+                            tmp_path / "out")
+    assert changed_settings(folder, elsewhere["meta_learning"][1]) == []
+    _, recolored = _columns(["experiment=table1_a_recolored"], tmp_path / "out")
+    changed = changed_settings(folder, recolored["meta_learning"][1])
+    assert "data.recolor_targets: 0.0 -> 0.5" in changed and not any(c.startswith("paths.") for c in changed)
+
+
+def test_a_rerun_that_fails_leaves_no_finished_looking_column(tmp_path):
+    out = tmp_path / "demo"
+    (out / "classifier").mkdir(parents=True)
+    (out / "classifier" / "metrics.json").write_text(json.dumps({"test/miou_same_task": 0.25}))
+    (out / "classifier" / "suite_column.json").write_text(json.dumps({"wall_s": 1.0}))
+    proc = run_script("train.py", ["experiment=demo", "suite.only=[classifier]", f"paths.output_dir={out}",
+                                   f"paths.data_dir={tmp_path}/data", "hydra.run.dir=" + str(tmp_path / "h"),
+                                   'suite.columns.classifier=["model=classifier","model.lr=-1"]'], tmp_path)
+    assert proc.returncode != 0 and "model.lr must be > 0" in proc.stderr
+    # the old numbers are gone: a later suite.resume=true reruns the column instead of reading them
+    assert not (out / "classifier" / "metrics.json").exists()
+    assert not (out / "classifier" / "suite_column.json").exists()
 
 
 def test_resume_reads_finished_columns_instead_of_training(tmp_path):

@@ -253,10 +253,11 @@ class ReacherDataModule(L.LightningDataModule):
             self.test_set_names.append(NONE_TEST_SET)
 
     # what decides the training videos (through the generating config), which of them are held out
-    # for testing, and the snippets the net reads: split_signature() reads these alone
+    # for testing or taken for validation (where "auto" settings are chosen before a test), and the
+    # snippets the net reads: split_signature() reads these alone
     _video_settings = ("preset", "videos_per_task", "dataset_overrides")
-    split_settings = _video_settings + ("seed", "heldout_fraction", "min_heldout_per_task", "snippet_length",
-                                        "snippet_stride", "drop_mixed_windows")
+    split_settings = _video_settings + ("seed", "heldout_fraction", "min_heldout_per_task", "val_videos_per_task",
+                                        "snippet_length", "snippet_stride", "drop_mixed_windows")
 
     def split_signature(self) -> dict[str, Any]:
         """The split settings' values, an evaluation must match the checkpoint's (runs.check_evaluation_data);
