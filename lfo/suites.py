@@ -396,9 +396,10 @@ def run_suite(cfg: DictConfig) -> dict:
     check_suite(suite)
     seeds = [int(s) for s in suite.get("seeds") or []]
     shared = shared_columns(suite)
-    bodies, extras, walls = [], [], {}
+    bodies, extras, walls, unfinished = [], [], {}, []
     for i, seed in enumerate(seeds or [None]):
         results, seed_walls, configs = run_columns(cfg, seed, read_back=shared if i else ())
+        unfinished += [name if seed is None else f"seed_{seed}/{name}" for name, metrics in results.items() if not metrics]
         body, extra = _tabulate(cfg, results, configs)
         bodies.append(body)
         extras.append(extra)
@@ -420,10 +421,16 @@ def run_suite(cfg: DictConfig) -> dict:
     else:
         markdown = table2_markdown(suite.name, body, record, extra)
     payload = {**body, **record}
-    results_dir = Path(suite.get("results_dir") or Path(cfg.paths.root_dir) / "results")
-    runs.atomic_write_text(results_dir / f"{suite.name}.json", json.dumps(payload, indent=2) + "\n")
     runs.atomic_write_text(Path(cfg.paths.output_dir) / f"{suite.name}.json", json.dumps(payload, indent=2) + "\n")
-    if suite.get("results_doc"):
-        update_results_doc(Path(suite.results_doc), suite.name, markdown)
+    if unfinished:
+        # a suite.only process before the others finish: its partial table must not replace a whole one
+        print(f"\n=== {suite.name}: columns {unfinished} have not finished: the table is in "
+              f"{Path(cfg.paths.output_dir) / f'{suite.name}.json'} only; the results file and document are written "
+              f"once every column has finished (suite.resume=true reads them back) ===")
+    else:
+        results_dir = Path(suite.get("results_dir") or Path(cfg.paths.root_dir) / "results")
+        runs.atomic_write_text(results_dir / f"{suite.name}.json", json.dumps(payload, indent=2) + "\n")
+        if suite.get("results_doc"):
+            update_results_doc(Path(suite.results_doc), suite.name, markdown)
     print("\n" + markdown)
     return payload

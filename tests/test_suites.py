@@ -195,6 +195,23 @@ def test_a_column_read_back_names_the_settings_it_ran_with_that_differ_from_the_
     assert "data.recolor_targets: 0.0 -> 0.5" in changed and not any(c.startswith("paths.") for c in changed)
 
 
+def test_a_table_with_unfinished_columns_stays_in_the_output_folder(tmp_path):
+    # a suite.only process whose other column is not finished: the results file and doc keep their table
+    out = tmp_path / "demo"
+    (out / "classifier").mkdir(parents=True)
+    (out / "classifier" / "metrics.json").write_text(json.dumps({"test/miou_same_task": 0.25}))
+    results, doc = tmp_path / "results", tmp_path / "results.md"
+    doc.write_text("# Results\n")
+    proc = run_script("train.py", ["experiment=demo", "suite.resume=true", "suite.only=[classifier]",
+                                   f"paths.output_dir={out}", f"paths.data_dir={tmp_path}/no_data",
+                                   f"suite.results_dir={results}", f"+suite.results_doc={doc}",
+                                   "hydra.run.dir=" + str(tmp_path / "h")], tmp_path, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "['meta_learning'] have not finished" in proc.stdout
+    assert json.loads((out / "demo.json").read_text())["same_task"]["classifier"] == 0.25
+    assert not results.exists() and doc.read_text() == "# Results\n"
+
+
 def test_a_rerun_that_fails_leaves_no_finished_looking_column(tmp_path):
     out = tmp_path / "demo"
     (out / "classifier").mkdir(parents=True)
