@@ -117,13 +117,25 @@ def column_configs(cfg: DictConfig, base_overrides: list[str], seed: int | None 
     configs = {}
     for name, overrides in columns.items():
         overrides = list(overrides) + list(extras.get(name) or [])
-        filled = [str(o).format(**{k: str(v) for k, v in column_dirs.items()}) for o in overrides]
+        filled = [_fill_columns(str(o), column_dirs, name) for o in overrides]
         seeded = [f"seed={seed}"] if name in per_seed else []
         configs[name] = column_dirs[name], compose(
             config_name="train",
             overrides=base + seeded + filled + [f"paths.output_dir={column_dirs[name]}", "~suite"],
         )
     return configs
+
+
+def _fill_columns(override: str, column_dirs: dict[str, Path], column: str) -> str:
+    """``{other_column}`` in one of ``column``'s overrides -> that column's folder."""
+    try:
+        return override.format(**{k: str(v) for k, v in column_dirs.items()})
+    except (KeyError, IndexError, ValueError) as error:
+        raise LfoInputError(
+            f"suite.columns.{column} (or suite.extra_overrides.{column}): {override!r} names {{...}} that is not a column "
+            f"of this suite ({error}); columns: {sorted(column_dirs)}. Braces only name columns here, e.g. "
+            f"model.init_from={{classifier}}/checkpoints/last.ckpt"
+        ) from None
 
 
 COLUMN_RECORD = "suite_column.json"

@@ -207,6 +207,9 @@ def test_config_errors_name_the_key():
         resolve_config({"preset": "A", "n_tasks": 7})
     with pytest.raises(ValueError, match="unknown reacher preset"):
         resolve_config({"preset": "Z"})
+    # the unseen-task test over a colour training shows would not be unseen
+    with pytest.raises(ValueError, match=r"unseen_colors=\[2, 3, 4, 5\].*\[2, 3\] are in colors"):
+        resolve_config({"preset": "A", "unseen_colors": [2, 3, 4, 5]})
 
 
 def test_presets_have_the_papers_counts():

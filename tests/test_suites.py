@@ -454,3 +454,9 @@ def test_a_suite_typo_stops_train_py_before_any_column_trains(tmp_path):
                                    f"paths.data_dir={tmp_path / 'data'}"], tmp_path, timeout=120)
     assert proc.returncode != 0 and "error: suite.panel: expected one of ['a', 'b', 'c'" in proc.stderr
     assert not (tmp_path / "data").exists() and not (tmp_path / "out" / "classifier").exists()
+
+
+def test_a_placeholder_that_names_no_column_is_a_one_line_error(tmp_path):
+    override = 'suite.columns.meta_learning=["model=maml_cnn3d_head","model.init_from={clasifier}/checkpoints/last.ckpt"]'
+    with pytest.raises(LfoInputError, match=r"suite.columns.meta_learning .*'clasifier'.*columns: \['classifier', 'meta_learning'\]"):
+        _columns(["experiment=table1_a", override], tmp_path)

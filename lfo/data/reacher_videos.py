@@ -189,6 +189,9 @@ def _validate(config: dict) -> None:
         fail("task_length", "an int in 1..4")
     if not isinstance(config["n_shown"], int) or not k <= config["n_shown"] <= 4:
         fail("n_shown", f"an int in task_length ({k})..4 (one target per quadrant)")
+    overlap = sorted(set(config["unseen_colors"]) & set(config["colors"]))
+    if overlap:
+        fail("unseen_colors", f"colours no training task shows (the unseen-task test); {overlap} are in colors")
     for key in ("colors", "unseen_colors"):
         if config[key] and len(config[key]) < config["n_shown"]:
             fail(key, f"at least n_shown ({config['n_shown']}) colours")
