@@ -279,7 +279,7 @@ def table2_markdown(name: str, body: dict, record: dict, extra: dict[str, float 
     for source, row in ((s, body[s]) for s in _value_keys(body) if s != "whole_task"):
         p0, p1 = (f"{v:.4f}" for v in paper.TABLE2[source]) if source in paper.TABLE2 else ("–", "–")
         lines.append(f"| {source} | {_cell(row, 'subtask_0')} | {_cell(row, 'subtask_1')} | {p0} | {p1} | "
-                     f"{row.get('steps', '–')} |")
+                     f"{'–' if row.get('steps') is None else row['steps']} |")
     lines += ["", f"Whole two-step task, chained subtask policies: **{_cell(body, 'whole_task')}** (not in the paper)."]
     walls = record.get("column_wall_s") or {}
     if walls:

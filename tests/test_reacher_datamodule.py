@@ -52,6 +52,8 @@ def test_split_heldout_rules():
     held_tasks = np.bincount([tasks[i] for i in heldout], minlength=30)
     assert set(held_tasks.tolist()) == {0, 2} and held_tasks.sum() == round(0.2 * 90 / 2) * 2
     assert split_heldout(tasks, 0.2, 2, np.random.default_rng(0)) == (train, heldout)
+    # 2 videos per task: holding 2 out would test a task that never trained, so none is held out
+    assert split_heldout([t for t in range(6) for _ in range(2)], 0.2, 2, np.random.default_rng(0))[1] == []
 
 
 def test_split_validation_keeps_two_training_videos():

@@ -17,7 +17,8 @@ eval_batch_size: 4
 snippet_length: 16
 snippet_stride: 8
 drop_mixed_windows: true
-# per meta-train task: this share of its videos held out (val and the same_task test), >= this many
+# per meta-train task: this share of its videos held out for the same_task test, >= this many
+# (tasks too small to keep 2 for training: see lfo/data/reacher_datamodule.py)
 heldout_fraction: 0.2
 min_heldout_per_task: 2
 # test protocol: all ordered pairs of held-out videos, at most max_pairs_per_task per task, repeated
@@ -29,7 +30,7 @@ val_videos_per_task: 4
 val_repeats: 1
 val_max_pairs_per_task: 20
 num_workers: 0
-# any key of a reacher_videos preset (e.g. {n_tasks: 10, extra_test_videos_per_task: 4})
+# any key of a reacher_videos preset (e.g. {n_tasks: 3, unseen_videos_per_task: 10})
 dataset_overrides: {}
 # training only: random rotations/mirrors of the top-down view (labels unchanged), against
 # memorising target layouts (docs/diagnosis_localization.md)

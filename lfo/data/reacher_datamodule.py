@@ -3,7 +3,8 @@
 - ``prepare_data``: generates the preset's videos once (``ensure_dataset``; reused afterwards).
 - ``setup``: loads each needed split into memory once (uint8 frames; snippets are cut and turned
   into float [0, 1] when a batch is built) and splits every meta-train task's videos into train
-  and held-out (80/20, at least 2 held out per task so that evaluation has pairs).
+  and held-out (80/20, at least 2 held out per task so that evaluation has pairs; tasks of few
+  videos, as in preset C: "Held-out split" below).
 - train: ``train_sampling: episodes`` -> meta-batches of ``meta_batch_size`` episodes (demo =
   support, target = query); ``snippets`` -> batches of ``snippet_batch_size`` single snippets
   with global colour labels re-indexed over the training colours (the classifier baseline).
@@ -38,7 +39,8 @@ Held-out split: a task with ``n >= min_heldout_per_task + 2`` videos holds out
 episodes). Tasks with fewer videos (preset C: 3 per task) cannot keep both, so a random subset of
 them, sized to hold out ``heldout_fraction`` of their videos, holds out ``min_heldout_per_task``
 videos each (keeping 1 training video: snippets for the classifier, no training episode) and
-the others keep all theirs for training. The split does not depend on
+the others keep all theirs for training. A task of ``min_heldout_per_task`` videos or fewer keeps
+them all for training. The split does not depend on
 ``train_sampling``, so the classifier and meta-learning columns test on the same pairs.
 """
 
@@ -110,7 +112,7 @@ def split_heldout(
             n_held = min(max(min_heldout, round(heldout_fraction * len(videos))), len(videos) - MIN_TRAIN_PER_TASK)
             heldout += videos[:n_held]
             train += videos[n_held:]
-        elif len(videos) >= min_heldout:
+        elif len(videos) > min_heldout:  # one video left to train on; a task held out whole was never trained
             small.append(videos)
         else:
             train += videos
