@@ -159,7 +159,7 @@ def _flat(config: dict, prefix: str = "") -> dict[str, Any]:
 
 def changed_settings(column_dir: Path, requested: DictConfig) -> list[str]:
     """The settings in which a finished column's saved ``config.yaml`` differs from the one requested
-    now (folders, ``ckpt_path``, loggers and the progress bar aside: they do not change the numbers), as
+    now (folders, ``ckpt_path``, loggers, printing and the progress bar aside: they do not change the numbers), as
     ``key: saved -> requested``."""
     path = column_dir / "config.yaml"
     if not path.is_file():
@@ -170,7 +170,7 @@ def changed_settings(column_dir: Path, requested: DictConfig) -> list[str]:
         return []
     saved = _flat(OmegaConf.to_container(OmegaConf.load(path), resolve=False))
     def names_a_place(key: str) -> bool:
-        return key.startswith(("paths.", "ckpt_path", "callbacks.progress_bar", "logger")) or \
+        return key.startswith(("paths.", "ckpt_path", "print_config", "callbacks.progress_bar", "logger")) or \
             key.rpartition(".")[2].endswith(("_dir", "dirpath"))
 
     return [f"{key}: {saved.get(key, '(absent)')!r} -> {now.get(key, '(absent)')!r}"
