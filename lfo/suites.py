@@ -169,6 +169,7 @@ def changed_settings(column_dir: Path, requested: DictConfig) -> list[str]:
     except Exception:  # an interpolation this process cannot resolve: nothing to compare with
         return []
     saved = _flat(OmegaConf.to_container(OmegaConf.load(path), resolve=False))
+
     def names_a_place(key: str) -> bool:
         return key.startswith(("paths.", "ckpt_path", "print_config", "callbacks.progress_bar", "logger")) or \
             key.rpartition(".")[2].endswith(("_dir", "dirpath"))
