@@ -11,8 +11,6 @@ defaults:
 task_name: eval
 tags: []
 seed: 0
-# print the resolved config at the start (false: silent)
-print_config: true
 ckpt_path: ???
 # test: the evaluation protocol (test sets); val: the validation episodes (val/* metrics), to choose
 # model_overrides such as the decoding or the inner steps without looking at the test sets (there,

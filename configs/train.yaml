@@ -16,8 +16,6 @@ defaults:
 task_name: train
 tags: []
 seed: 0
-# print the resolved config at the start (false: silent)
-print_config: true
 # resume the full training state (optimizer, loops, callbacks) from this checkpoint
 ckpt_path: null
 train: true
