@@ -101,15 +101,18 @@ def check_smoothing_settings(switch_penalty, median_window, auto: str | None = N
     ):
         allowed = f" or {auto!r}" if auto is not None else ""
         raise LfoInputError(f"model.switch_penalty must be a number >= 0{allowed}, got {switch_penalty!r}")
-    if not (isinstance(median_window, int) and not isinstance(median_window, bool)
-            and median_window >= 1 and median_window % 2 == 1):
+    if isinstance(median_window, bool) or not isinstance(median_window, int) or not _is_median_window(median_window):
         raise LfoInputError(f"model.median_window must be a positive odd number of snippets, got {median_window!r}")
+
+
+def _is_median_window(window: int) -> bool:
+    return window >= 1 and window % 2 == 1
 
 
 def median_filter_probs(probs, window: int):
     """Running median (odd `window`, edges padded by repetition) of each class track, then argmax."""
     values = _as_numpy(probs)
-    if window < 1 or window % 2 == 0:
+    if not _is_median_window(window):
         raise ValueError(f"median window must be a positive odd number of snippets, got {window}")
     half = window // 2
     padded = np.pad(values, ((half, half), (0, 0)), mode="edge")
@@ -176,8 +179,8 @@ def decode(
         values = _as_numpy(probs)
         # a class of probability 0 on every snippet (one the demo lacks: MetaLocalizer.localize) is
         # no answer, so it gets no run; the other decodings never pick it either
-        shown = np.flatnonzero(values.max(axis=0) > 0) if len(values) else np.arange(values.shape[1])
-        if shown.size == 0:
+        shown = np.flatnonzero((values > 0).any(axis=0))
+        if shown.size == 0:  # no snippets, or nothing above 0: every class
             shown = np.arange(values.shape[1])
         labels = shown[np.asarray(segment_decode(values[:, shown]), dtype=np.int64)]
         if none_threshold is not None:
