@@ -203,6 +203,14 @@ def pair_metrics(pred, target, confidence=None) -> dict[str, float]:
     return metrics
 
 
+def raw_and_smoothed_metrics(pred, smoothed_pred, target, confidence=None) -> dict[str, float]:
+    """:func:`pair_metrics` of a pair's per-snippet labels, and of its decoded ones (``lfo.decoding``)
+    under the same keys with ``_smoothed`` appended: one record of the evaluation protocol."""
+    record = pair_metrics(pred, target, confidence)
+    record.update({f"{key}_smoothed": value for key, value in pair_metrics(smoothed_pred, target, confidence).items()})
+    return record
+
+
 def aggregate_repeats(values: Sequence[float], repeats: Sequence[int]) -> tuple[float, float]:
     """Mean over the pairs of each repeat (nan pairs left out), then mean and std over repeats."""
     values, repeats = np.asarray(values, dtype=np.float64), np.asarray(repeats)

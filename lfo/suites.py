@@ -159,8 +159,8 @@ def _flat(config: dict, prefix: str = "") -> dict[str, Any]:
 
 def changed_settings(column_dir: Path, requested: DictConfig) -> list[str]:
     """The settings in which a finished column's saved ``config.yaml`` differs from the one requested
-    now (folders, ``ckpt_path``, loggers, printing and the progress bar aside: they do not change the numbers), as
-    ``key: saved -> requested``."""
+    now (folders, ``ckpt_path``, loggers, printing, the progress bar and DataLoader workers aside: they do
+    not change the numbers, as every item is drawn from (seed, index)), as ``key: saved -> requested``."""
     path = column_dir / "config.yaml"
     if not path.is_file():
         return []
@@ -170,13 +170,14 @@ def changed_settings(column_dir: Path, requested: DictConfig) -> list[str]:
         return []
     saved = _flat(OmegaConf.to_container(OmegaConf.load(path), resolve=False))
 
-    def names_a_place(key: str) -> bool:
+    def leaves_the_numbers(key: str) -> bool:
+        name = key.rpartition(".")[2]
         return key.startswith(("paths.", "ckpt_path", "print_config", "callbacks.progress_bar", "logger")) or \
-            key.rpartition(".")[2].endswith(("_dir", "dirpath"))
+            name.endswith(("_dir", "dirpath")) or name == "num_workers"
 
     return [f"{key}: {saved.get(key, '(absent)')!r} -> {now.get(key, '(absent)')!r}"
             for key in sorted(set(saved) | set(now))
-            if not names_a_place(key) and saved.get(key, "(absent)") != now.get(key, "(absent)")]
+            if not leaves_the_numbers(key) and saved.get(key, "(absent)") != now.get(key, "(absent)")]
 
 
 def _saved_config(column_dir: Path) -> DictConfig | None:

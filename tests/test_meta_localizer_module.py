@@ -221,7 +221,7 @@ def test_validation_adapts_even_under_inference_mode(tmp_path):
 
     under_inference_mode = val_miou(True)
     assert under_inference_mode == pytest.approx(val_miou(False))  # the same adaptation either way
-    model.adapt = lambda support_x, support_y: model.net  # no adaptation at all
+    model.adapt = lambda support_x, support_y, video=None: model.net  # no adaptation at all
     assert abs(val_miou(False) - under_inference_mode) > 0.05  # so adapting changes these labels
 
 
@@ -301,6 +301,39 @@ def test_eval_symmetries_auto_chooses_the_views_of_best_validation_miou(tmp_path
     assert auto.eval_symmetries == max(scores, key=lambda views: (scores[views], -views))
     assert float(trainer.callback_metrics["test/eval_symmetries"]) == auto.eval_symmetries
     assert float(trainer.callback_metrics["test/val_miou_symmetries_4"]) == pytest.approx(scores[4])
+
+
+@pytest.mark.parametrize("hold_out", [False, True])
+def test_head_only_evaluation_computes_each_videos_features_once_with_the_same_numbers(tmp_path, hold_out):
+    torch.manual_seed(0)
+    settings = dict(net=CNN_SPEC, algorithm="maml", inner_params="head", inner_steps=2, inner_lr=0.5,
+                    eval_symmetries=2, decoding="viterbi", switch_penalty=1.0)
+    data = EpisodeDataModule(snippet_videos(n_videos=3), hold_out=hold_out)
+    cached, uncached = MetaLocalizer(**settings), MetaLocalizer(**settings)
+    uncached.load_state_dict(cached.state_dict())
+    uncached._start_feature_cache = lambda: None  # every pair computes its own features, as before the cache
+    results, forwards = {}, {}
+    for name, model in (("cached", cached), ("uncached", uncached)):
+        forwards[name] = []
+        model.net.backbone.register_forward_hook(lambda *_, log=forwards[name]: log.append(1))
+        trainer = _trainer(tmp_path)
+        trainer.validate(model, datamodule=data)
+        results[name] = {k: float(v) for k, v in trainer.callback_metrics.items()}
+        trainer.test(model, datamodule=data)
+        results[name].update({k: float(v) for k, v in trainer.callback_metrics.items()})
+        assert model._feature_cache is None  # nothing outlives the evaluation
+    assert "val/miou" in results["cached"] and "test/miou_same_task" in results["cached"]
+    np.testing.assert_equal(results["cached"], results["uncached"])  # exactly (nan where a sweep has no "none")
+    # what was evaluated: the first validation batch (limit_val_batches=1) and both test sets
+    sets = [[next(iter(data.val_dataloader()))], *(list(loader) for loader in data.test_dataloader())]
+    pairs = sum(batch["support_x"].shape[0] for batches in sets for batch in batches)
+    videos = {(i, video) for i, batches in enumerate(sets) for batch in batches
+              for side in ("support", "query") for video in batch[f"{side}_video"].tolist() if video >= 0}
+    views = 2
+    assert len(forwards["uncached"]) == views * 2 * pairs
+    # one forward per (set, video, view); a demo cut short by hold_out_class is no whole video: its own
+    assert len(forwards["cached"]) == views * len(videos) + (views * pairs if hold_out else 0)
+    assert len(forwards["cached"]) < len(forwards["uncached"])
 
 
 def test_evaluation_uses_batch_statistics_and_does_not_touch_the_weights():

@@ -13,6 +13,7 @@ from lfo.metrics import (
     average_precision,
     f1_from_counts,
     pair_metrics,
+    raw_and_smoothed_metrics,
     segment_f1,
     segment_f1_counts,
     segment_map,
@@ -131,6 +132,14 @@ def test_pair_metrics_keys():
     assert set(metrics) == {"miou", "acc", "f1@10", "f1@25", "f1@50", "map@50"}
     assert metrics["acc"] == pytest.approx(2 / 3)
     assert "map@50" not in pair_metrics([0], [0])
+
+
+def test_raw_and_smoothed_metrics_keep_the_two_labellings_apart():
+    target, confidence = [0, 0, 1, 1], [0.9, 0.8, 0.7, 0.6]
+    record = raw_and_smoothed_metrics([0, 1, 0, 1], [0, 0, 1, 1], target, confidence)
+    assert record["acc"] == 0.5 and record["acc_smoothed"] == 1.0
+    assert {k: v for k, v in record.items() if not k.endswith("_smoothed")} == pair_metrics([0, 1, 0, 1], target, confidence)
+    assert set(record) == {key for name in pair_metrics([0], [0], [1.0]) for key in (name, f"{name}_smoothed")}
 
 
 def test_aggregate_repeats_mean_then_std():

@@ -164,7 +164,7 @@ def _test(tmp_path, data, **model_kwargs):
         net={"name": "gru", "input_dim": 2, "n_way": 2, "fc_dim": 4, "hidden_dim": 4},
         none_threshold_grid=[0.6, 0.8], switch_penalty_grid=[0.0, 4.0], **model_kwargs,
     )
-    model.localize = lambda support_x, support_y, query_x: query_x  # the episode carries its probabilities
+    model.localize = lambda support_x, support_y, query_x, **_: query_x  # the episode carries its probabilities
     trainer = L.Trainer(accelerator="cpu", logger=False, enable_progress_bar=False, enable_model_summary=False,
                         inference_mode=False, default_root_dir=tmp_path)
     trainer.test(model, datamodule=data, verbose=False)
@@ -242,7 +242,7 @@ def test_auto_decoding_before_its_choice_and_without_validation_episodes():
     assert MetaLocalizer(net=net, decoding="auto").decoding == "viterbi"  # during fit: Viterbi, when in the grid
     assert MetaLocalizer(net=net, decoding="auto", decoding_grid=["median", "segments"]).decoding == "median"
     model = MetaLocalizer(net=net, decoding="auto")
-    model.localize = lambda support_x, support_y, query_x: query_x
+    model.localize = lambda support_x, support_y, query_x, **_: query_x
     trainer = L.Trainer(accelerator="cpu", logger=False, enable_progress_bar=False, enable_model_summary=False,
                         inference_mode=False)
     with pytest.raises(ValueError, match="model.decoding=auto chooses the decoding on validation episodes"):

@@ -186,9 +186,9 @@ def test_a_column_read_back_names_the_settings_it_ran_with_that_differ_from_the_
     folder, column = columns["meta_learning"]
     folder.mkdir(parents=True)
     runs.save_resolved_config(column, folder)  # as train.py saves it
-    # another machine's paths, another progress bar: the same run
-    _, elsewhere = _columns(["experiment=table1_a", "paths.data_dir=/elsewhere", "callbacks.progress_bar=null"],
-                            tmp_path / "out")
+    # another machine's paths, another progress bar, a DataLoader worker: the same run
+    _, elsewhere = _columns(["experiment=table1_a", "paths.data_dir=/elsewhere", "callbacks.progress_bar=null",
+                             "data.num_workers=1"], tmp_path / "out")
     assert changed_settings(folder, elsewhere["meta_learning"][1]) == []
     _, recolored = _columns(["experiment=table1_a_recolored"], tmp_path / "out")
     changed = changed_settings(folder, recolored["meta_learning"][1])
@@ -396,7 +396,10 @@ def test_table1_recolored_recolours_only_the_meta_learning_column(panel, max_ste
     assert OmegaConf.to_container(recolored["classifier"][1].data) == \
         {**OmegaConf.to_container(plain["classifier"][1].data), **dropped}
     same = OmegaConf.to_container(recolored["meta_learning"][1].data)
-    assert {**same, "recolor_targets": 0.0} == {**OmegaConf.to_container(plain["meta_learning"][1].data), **dropped}
+    # and a DataLoader worker renders the recoloured episodes
+    assert same["num_workers"] == 1
+    assert {**same, "recolor_targets": 0.0, "num_workers": 0} == \
+        {**OmegaConf.to_container(plain["meta_learning"][1].data), **dropped}
     assert recolored["meta_learning"][1].trainer == plain["meta_learning"][1].trainer
     assert plain["meta_learning"][1].trainer.max_steps == max_steps
 

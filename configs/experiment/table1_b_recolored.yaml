@@ -20,4 +20,6 @@ data:
 suite:
   name: table1_b_recolored
   extra_overrides:
-    meta_learning: [data.recolor_targets=0.5]
+    # one DataLoader worker renders the recoloured episodes beside training (the same episodes:
+    # each is drawn from (seed, index)); 4-6 % faster per iteration on 2 cores (docs/benchmarks.md)
+    meta_learning: [data.recolor_targets=0.5, data.num_workers=1]

@@ -30,7 +30,7 @@ from omegaconf import DictConfig, OmegaConf
 from lfo import decoding as temporal
 from lfo.data.episodes import local_labels
 from lfo.errors import LfoInputError
-from lfo.metrics import ProtocolAggregator, pair_metrics
+from lfo.metrics import ProtocolAggregator, pair_metrics, raw_and_smoothed_metrics
 from lfo.models.checkpoints import NetFromSpec
 from lfo.runs import from_every_process, loader_name
 
@@ -197,9 +197,9 @@ class ClassifierLocalizer(NetFromSpec, L.LightningModule):
             probs = scores.softmax(dim=1)
             target = batch["query_y"][b][query].cpu().numpy()
             confidence = probs.amax(dim=1).cpu().numpy()
-            record = pair_metrics(self.label(probs).cpu().numpy(), target, confidence)
-            smoothed = pair_metrics(self.label(probs, smoothed=True).cpu().numpy(), target, confidence)
-            record.update({f"{key}_smoothed": value for key, value in smoothed.items()})
+            record = raw_and_smoothed_metrics(
+                self.label(probs).cpu().numpy(), self.label(probs, smoothed=True).cpu().numpy(), target, confidence
+            )
             aggregator.add(int(batch["repeat"][b]), record)
 
     def _gathered(self, aggregator: ProtocolAggregator) -> ProtocolAggregator:

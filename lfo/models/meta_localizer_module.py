@@ -20,6 +20,9 @@ ONE video to `(N, K)` logits, so the same module serves the reacher 3D CNN and t
   `_batch_statistics`. Running statistics, where a network keeps them, are never used.
 - Padding (mask False) is dropped before any forward, so it never enters BatchNorm statistics
   or a GRU's sequence; labels -1 ("none of the above") are ignored by the losses.
+- With `inner_params="head"`, an evaluation (a validation epoch; a test, its choices included)
+  computes each video's backbone features once per view and reuses them in every pair the video
+  is in (`_features`): the backbone does not adapt, and a video's batch statistics are its own.
 
 Target labels: argmax, or -1 where every class probability is below `none_threshold`; the
 "smoothed" metrics decode the probabilities over time first (`lfo.decoding`, `decoding`).
@@ -53,7 +56,7 @@ from lfo import decoding as temporal
 from lfo.data.episodes import N_SYMMETRIES, dihedral
 from lfo.errors import LfoInputError
 from lfo.meta import REPTILE_INNER_OPTIMIZERS, maml_adapt, masked_cross_entropy, reptile_adapt, reptile_meta_loss
-from lfo.metrics import ProtocolAggregator, pair_metrics, snippet_miou
+from lfo.metrics import ProtocolAggregator, raw_and_smoothed_metrics, snippet_miou
 from lfo.models.checkpoints import NetFromSpec
 from lfo.models.classifier_module import to_primitive
 from lfo.runs import from_every_process, loader_name
@@ -99,6 +102,11 @@ def _is_view_count(value) -> bool:
     return not isinstance(value, bool) and isinstance(value, int) and 1 <= value <= N_SYMMETRIES
 
 
+def _view_key(video: tuple | None, view: int) -> tuple | None:
+    """The feature cache's key of a video turned by symmetry ``view`` (None: not cached)."""
+    return None if video is None else (*video, view)
+
+
 class SymmetryEnsemble(nn.Module):
     """Copies of a network adapted on the demo turned by symmetry k = 0, 1, ... of the image plane
     (`dihedral`). A target is turned alike for each copy; the output is the log of the mean of
@@ -112,7 +120,12 @@ class SymmetryEnsemble(nn.Module):
         self.views = nn.ModuleList(views)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        probs = torch.stack([view(dihedral(x, k)).softmax(dim=-1) for k, view in enumerate(self.views)]).mean(dim=0)
+        return self.combine([view(dihedral(x, k)) for k, view in enumerate(self.views)])
+
+    @staticmethod
+    def combine(view_logits: list[torch.Tensor]) -> torch.Tensor:
+        """The log of the mean of the views' softmax."""
+        probs = torch.stack([logits.softmax(dim=-1) for logits in view_logits]).mean(dim=0)
         return probs.clamp_min(1e-12).log()
 
 
@@ -244,6 +257,8 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         self.decoding_scores: list[dict] = []  # validation smoothed mIoU per decoding
         # "none" sweeps over none_threshold_grid: "validation" (what auto chose from), test sets
         self.none_sweeps: dict[str, list[dict]] = {}
+        # during an evaluation with a head-only MAML: (set, video, view) -> backbone features
+        self._feature_cache: dict[tuple, torch.Tensor] | None = None
 
     @property
     def n_way(self) -> int:
@@ -295,6 +310,15 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
                 _autograd_ready(batch["query_y"][i][q_mask]),
             )
 
+    @staticmethod
+    def _video_keys(batch: dict, set_key):
+        """Per episode of the batch, the (demo, target) keys of the feature cache: (``set_key``,
+        video index in its set), None where the batch names no video (-1, e.g. a demo cut short)."""
+        n = batch["support_x"].shape[0]
+        ids = [batch.get(f"{side}_video", torch.full((n,), -1)).tolist() for side in ("support", "query")]
+        for support, query in zip(*ids):
+            yield tuple(None if video < 0 else (set_key, video) for video in (support, query))
+
     def _maml(self) -> l2l.algorithms.MAML:
         # a fresh wrapper per call keeps the state_dict keys "net.*" for both algorithms
         adapted_part = self.net.head if self.hparams.inner_params == "head" else self.net
@@ -304,9 +328,10 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         """What the adapted part sees: the snippets, or their features when only the head adapts."""
         return self.net.features(x) if self.hparams.inner_params == "head" else x
 
-    def adapt(self, support_x: torch.Tensor, support_y: torch.Tensor) -> nn.Module:
+    def adapt(self, support_x: torch.Tensor, support_y: torch.Tensor, video: tuple | None = None) -> nn.Module:
         """A copy of the network adapted to one demo (evaluation: no outer gradient kept); with
-        `eval_symmetries` > 1, a :class:`SymmetryEnsemble` of one adapted copy per symmetry."""
+        `eval_symmetries` > 1, a :class:`SymmetryEnsemble` of one adapted copy per symmetry.
+        `video`: the demo's key in an evaluation's feature cache (:meth:`_features`), if any."""
         views = self.eval_symmetries
         if self.hparams.eval_symmetries == AUTO and self.chosen_eval_symmetries is None and self._trainer is None \
                 and not self._warned_unchosen_views:
@@ -316,7 +341,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
                         "e.g. runs.load_module(ckpt, eval_symmetries=8), for more)")
             self._warned_unchosen_views = True
         if views == 1:
-            return self._adapt_one(support_x, support_y)
+            return self._adapt_one(support_x, support_y, _view_key(video, 0))
         if support_x.ndim != 5 or support_x.shape[-1] != support_x.shape[-2]:
             raise LfoInputError(
                 f"model.eval_symmetries={views} turns square image snippets (N, C, T, H, W with H == W); these "
@@ -324,15 +349,13 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             )
         with torch.inference_mode(False):
             turned = [_autograd_ready(dihedral(support_x, k)) for k in range(views)]
-        return SymmetryEnsemble([self._adapt_one(demo, support_y) for demo in turned])
+        return SymmetryEnsemble([self._adapt_one(demo, support_y, _view_key(video, k)) for k, demo in enumerate(turned)])
 
-    def _adapt_one(self, support_x: torch.Tensor, support_y: torch.Tensor) -> nn.Module:
+    def _adapt_one(self, support_x: torch.Tensor, support_y: torch.Tensor, key: tuple | None = None) -> nn.Module:
         steps = self.hparams.eval_inner_steps or self.hparams.inner_steps
         with torch.inference_mode(False), _batch_statistics(self.net):
-            if self.hparams.algorithm == "maml" and self.hparams.inner_params == "head":
-                with torch.no_grad():
-                    features = self.net.features(support_x)
-                head, _ = maml_adapt(self._maml(), features, support_y, None, steps, first_order=True)
+            if self._adapts_head_only:
+                head, _ = maml_adapt(self._maml(), self._features(support_x, key), support_y, None, steps, first_order=True)
                 # the nets' contract: forward(x) == head(features(x)), features == backbone
                 adapted = nn.Sequential(self.net.backbone, head)
             elif self.hparams.algorithm == "maml":
@@ -348,14 +371,46 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         return adapted
 
     @torch.no_grad()
-    def class_probabilities(self, adapted: nn.Module, query_x: torch.Tensor) -> torch.Tensor:
-        """(N, K) softmax of the adapted network on one target video."""
-        with _batch_statistics(adapted):
-            return adapted(query_x).softmax(dim=-1)
+    def class_probabilities(self, adapted: nn.Module, query_x: torch.Tensor, video: tuple | None = None) -> torch.Tensor:
+        """(N, K) softmax of the adapted network on one target video; `video`: its key in an
+        evaluation's feature cache (:meth:`_features`), if any."""
+        if video is None or self._feature_cache is None:
+            with _batch_statistics(adapted):
+                return adapted(query_x).softmax(dim=-1)
+        # head-only adaptation: each view's adapted copy is (backbone, its own head)
+        ensemble = isinstance(adapted, SymmetryEnsemble)
+        views = list(adapted.views) if ensemble else [adapted]
+        logits = [view[1](self._features(dihedral(query_x, k), _view_key(video, k))) for k, view in enumerate(views)]
+        return (SymmetryEnsemble.combine(logits) if ensemble else logits[0]).softmax(dim=-1)
 
-    def localize(self, support_x, support_y, query_x, n_way: int | None = None) -> torch.Tensor:
+    @property
+    def _adapts_head_only(self) -> bool:
+        return self.hparams.algorithm == "maml" and self.hparams.inner_params == "head"
+
+    def _start_feature_cache(self) -> None:
+        """An evaluation starts: with head-only MAML, each video's features are computed once per view."""
+        self._feature_cache = {} if self._adapts_head_only else None
+
+    def _stop_feature_cache(self) -> None:
+        self._feature_cache = None
+
+    def _features(self, x: torch.Tensor, key: tuple | None) -> torch.Tensor:
+        """``net.features(x)`` with the batch's statistics and no graph. During an evaluation (the
+        weights fixed), a ``key`` (set, video, view) names the snippets, and each is computed once."""
+        cache = self._feature_cache if key is not None else None
+        if cache is not None and key in cache:
+            return cache[key]
+        with torch.inference_mode(False), torch.no_grad(), _batch_statistics(self.net):
+            features = self.net.features(x)
+        if cache is not None:
+            cache[key] = features
+        return features
+
+    def localize(self, support_x, support_y, query_x, n_way: int | None = None,
+                 videos: tuple[tuple | None, tuple | None] = (None, None)) -> torch.Tensor:
         """One-shot localization of one unpadded episode: adapt on the demo, return the target's
-        (Nq, K) class probabilities, exactly as validation and test compute them.
+        (Nq, K) class probabilities, exactly as validation and test compute them. ``videos``: the
+        demo's and the target's keys in an evaluation's feature cache (:meth:`_video_keys`), if any.
 
         A class the demo never shows is no answer (`lfo.decoding.hold_out_class` episodes): its
         probability is zeroed, not renormalised, so mass on it pushes a snippet towards "none".
@@ -363,7 +418,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         if n_way is not None and int(n_way) != self.n_way:
             raise LfoInputError(f"the episode has n_way={int(n_way)} but model.net.n_way={self.n_way}: set them equal")
         support_x, support_y, query_x = (_autograd_ready(t) for t in (support_x, support_y, query_x))
-        probs = self.class_probabilities(self.adapt(support_x, support_y), query_x)
+        probs = self.class_probabilities(self.adapt(support_x, support_y, videos[0]), query_x, videos[1])
         shown = torch.zeros(self.n_way, dtype=torch.bool, device=probs.device)
         shown[support_y[support_y >= 0]] = True
         return probs * shown
@@ -441,24 +496,29 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
     # ------------------------------------------------------------------------------------------
     # evaluation
 
-    def _evaluate_episode(self, support_x, support_y, query_x, query_y):
-        probs = self.localize(support_x, support_y, query_x)
+    def _evaluate_episode(self, support_x, support_y, query_x, query_y, videos):
+        probs = self.localize(support_x, support_y, query_x, videos=videos)
         # cross-entropy from the probabilities: log-probabilities are valid logits
         query_loss = masked_cross_entropy(probs.clamp_min(1e-12).log(), query_y)
         target = query_y.cpu().numpy()
         confidence = probs.max(dim=-1).values.cpu().numpy()
         pred = self.label(probs).cpu().numpy()
-        raw = pair_metrics(pred, target, confidence)
-        smoothed = pair_metrics(self.label(probs, smoothed=True).cpu().numpy(), target, confidence)
-        return probs, pred, query_loss, raw, smoothed
+        record = raw_and_smoothed_metrics(pred, self.label(probs, smoothed=True).cpu().numpy(), target, confidence)
+        return probs, pred, query_loss, record
+
+    def on_validation_epoch_start(self) -> None:
+        self._start_feature_cache()
+
+    def on_validation_epoch_end(self) -> None:
+        self._stop_feature_cache()
 
     def validation_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
         mious, accs, smoothed_mious, losses = [], [], [], []
-        for support_x, support_y, query_x, query_y in self._episodes(batch):
-            _, _, query_loss, raw, smoothed = self._evaluate_episode(support_x, support_y, query_x, query_y)
-            mious.append(raw["miou"])
-            accs.append(raw["acc"])
-            smoothed_mious.append(smoothed["miou"])
+        for episode, videos in zip(self._episodes(batch), self._video_keys(batch, ("val", dataloader_idx))):
+            _, _, query_loss, record = self._evaluate_episode(*episode, videos)
+            mious.append(record["miou"])
+            accs.append(record["acc"])
+            smoothed_mious.append(record["miou_smoothed"])
             losses.append(query_loss.item())
         # epoch means over the pairs (batch-size weighted), averaged over processes under DDP;
         # one prefix per validation set (val, val_unseen), so no dataloader suffix
@@ -472,23 +532,25 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
     # ------------------------------------------------------------------------------------------
     # choices made on validation episodes, before testing
 
-    def _validation_pairs(self, loader) -> list[tuple[np.ndarray, np.ndarray]]:
+    def _validation_pairs(self, loader, name: str) -> list[tuple[np.ndarray, np.ndarray]]:
         """(query probabilities, query labels) of the episodes of a validation loader, at most
-        `trainer.limit_val_batches` batches (the same episodes on every process)."""
+        `trainer.limit_val_batches` batches (the same episodes on every process); ``name`` keeps
+        its videos apart from other sets' in the feature cache."""
         limit = self.trainer.limit_val_batches
         if limit == 0:
             raise LfoInputError("trainer.limit_val_batches=0 leaves no validation episodes, on which the model's 'auto' "
                                 "settings are chosen before testing: allow some, or name each setting's value")
         pairs = []
-        for one_loader in loader if isinstance(loader, (list, tuple)) else [loader]:
+        for index, one_loader in enumerate(loader if isinstance(loader, (list, tuple)) else [loader]):
             n_batches = len(one_loader)
             n_batches = min(n_batches, limit) if isinstance(limit, int) else int(n_batches * limit)
             for batch_idx, batch in enumerate(one_loader):
                 if batch_idx >= n_batches:
                     break
                 batch = move_data_to_device(batch, self.device)
-                for support_x, support_y, query_x, query_y in self._episodes(batch):
-                    probs = self.localize(support_x, support_y, query_x)
+                for (support_x, support_y, query_x, query_y), videos in zip(
+                        self._episodes(batch), self._video_keys(batch, (name, index))):
+                    probs = self.localize(support_x, support_y, query_x, videos=videos)
                     pairs.append((probs.cpu().numpy(), query_y.cpu().numpy()))
         return pairs
 
@@ -506,7 +568,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         pairs_of, self.eval_symmetries_scores = {}, []
         for views in sorted(self.hparams.eval_symmetries_grid):
             self.chosen_eval_symmetries = views
-            pairs_of[views] = self._validation_pairs(loader) if loader is not None else []
+            pairs_of[views] = self._validation_pairs(loader, "val") if loader is not None else []
             if not pairs_of[views]:
                 raise LfoInputError("model.eval_symmetries=auto chooses on validation episodes (datamodule.val_dataloader()); "
                                  "this datamodule gives none: name a number for model.eval_symmetries")
@@ -520,12 +582,13 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
 
     def on_test_start(self) -> None:
         """Choose the "auto" views, none threshold, switch penalty and decoding on validation
-        episodes."""
+        episodes. The feature cache lives from here to the test's end (the weights do not change)."""
+        self._start_feature_cache()
         datamodule = self.trainer.datamodule
         validation_pairs = self._choose_eval_symmetries(datamodule) if self.hparams.eval_symmetries == AUTO else None
         if self.hparams.none_threshold == AUTO:
             loader = getattr(datamodule, "none_val_dataloader", lambda: None)()
-            pairs = self._validation_pairs(loader) if loader is not None else []
+            pairs = self._validation_pairs(loader, "none_val") if loader is not None else []
             if not pairs:
                 raise LfoInputError(
                     "model.none_threshold=auto chooses the threshold on validation episodes whose target shows a "
@@ -544,7 +607,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
             pairs = validation_pairs
         else:
             loader = self._choice_loader(datamodule)
-            pairs = self._validation_pairs(loader) if loader is not None else []
+            pairs = self._validation_pairs(loader, "val") if loader is not None else []
         if not pairs and choose_decoding:
             raise LfoInputError("model.decoding=auto chooses the decoding on validation episodes (datamodule.val_dataloader()); "
                              f"this datamodule gives none: name one of {temporal.DECODING_METHODS} for model.decoding")
@@ -571,10 +634,9 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         aggregator = self._test_aggregators.setdefault(name, ProtocolAggregator())
         none_counts = self._none_counts.setdefault(name, np.zeros(3, dtype=np.int64))
         repeats = batch["repeat"].tolist()
-        for repeat, (support_x, support_y, query_x, query_y) in zip(repeats, self._episodes(batch)):
-            probs, pred, _, raw, smoothed = self._evaluate_episode(support_x, support_y, query_x, query_y)
-            record = dict(raw)
-            record.update({f"{key}_smoothed": value for key, value in smoothed.items()})
+        episodes = zip(repeats, self._episodes(batch), self._video_keys(batch, ("test", dataloader_idx)))
+        for repeat, (support_x, support_y, query_x, query_y), videos in episodes:
+            probs, pred, _, record = self._evaluate_episode(support_x, support_y, query_x, query_y, videos)
             aggregator.add(repeat, record)
             target = query_y.cpu().numpy()
             none_counts += temporal.none_counts(pred, target)
@@ -608,6 +670,9 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         for row in self.eval_symmetries_scores:
             self.log(f"test/val_miou_symmetries_{row['eval_symmetries']}", row["miou"], sync_dist=False)
         self.log("test/eval_symmetries", float(self.eval_symmetries), sync_dist=False)
+
+    def on_test_end(self) -> None:
+        self._stop_feature_cache()
 
     def _log_none_sweep(self, name: str, suffix: str) -> None:
         """Sets whose ground truth has -1: precision/recall/F1 of "none" at every grid threshold
