@@ -18,5 +18,6 @@ suite:
   name: table1_a_recolored
   extra_overrides:
     # one DataLoader worker renders the recoloured episodes beside training (the same episodes:
-    # each is drawn from (seed, index)); 4-6 % faster per iteration on 2 cores (docs/benchmarks.md)
+    # each is drawn from (seed, index)); on 2 cores 0.94-1.01 times the time per iteration, three
+    # rounds (docs/benchmarks.md, thirty-fourth session): more cores would leave it room
     meta_learning: [data.recolor_targets=0.5, data.num_workers=1]
