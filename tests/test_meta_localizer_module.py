@@ -269,12 +269,13 @@ def test_auto_settings_are_chosen_on_the_first_validation_set_only(tmp_path):
 
 
 def test_auto_settings_with_no_validation_batches_name_the_limit(tmp_path):
-    model = MetaLocalizer(net=GRU_SPEC, decoding="auto")
+    model = MetaLocalizer(net=GRU_SPEC, decoding="auto", inner_params="head")
     trainer = L.Trainer(accelerator="cpu", limit_val_batches=0, limit_test_batches=1, logger=False,
                         enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
                         default_root_dir=tmp_path)
     with pytest.raises(LfoInputError, match="trainer.limit_val_batches=0"):
         trainer.test(model, datamodule=EpisodeDataModule(feature_sequences()))
+    assert model._feature_cache is None  # the failed test keeps no features
 
 
 def test_eval_symmetries_auto_chooses_the_views_of_best_validation_miou(tmp_path):
@@ -303,19 +304,27 @@ def test_eval_symmetries_auto_chooses_the_views_of_best_validation_miou(tmp_path
     assert float(trainer.callback_metrics["test/val_miou_symmetries_4"]) == pytest.approx(scores[4])
 
 
-@pytest.mark.parametrize("hold_out", [False, True])
-def test_head_only_evaluation_computes_each_videos_features_once_with_the_same_numbers(tmp_path, hold_out):
+@pytest.mark.parametrize("hold_out, views", [(False, 2), (True, 2), (False, "auto")])
+def test_head_only_evaluation_computes_each_videos_features_once_with_the_same_numbers(tmp_path, hold_out, views):
     torch.manual_seed(0)
+    # auto: the views (1 or 2) and the decoding are chosen on validation episodes before the test, cached too
+    choices = dict(eval_symmetries_grid=[1, 2], decoding="auto") if views == "auto" else dict(decoding="viterbi")
     settings = dict(net=CNN_SPEC, algorithm="maml", inner_params="head", inner_steps=2, inner_lr=0.5,
-                    eval_symmetries=2, decoding="viterbi", switch_penalty=1.0)
+                    eval_symmetries=views, switch_penalty=1.0, **choices)
     data = EpisodeDataModule(snippet_videos(n_videos=3), hold_out=hold_out)
     cached, uncached = MetaLocalizer(**settings), MetaLocalizer(**settings)
     uncached.load_state_dict(cached.state_dict())
     uncached._start_feature_cache = lambda: None  # every pair computes its own features, as before the cache
-    results, forwards = {}, {}
+    results, forwards, probabilities = {}, {}, {}
     for name, model in (("cached", cached), ("uncached", uncached)):
-        forwards[name] = []
+        forwards[name], probabilities[name] = [], []
         model.net.backbone.register_forward_hook(lambda *_, log=forwards[name]: log.append(1))
+
+        def recorded(*args, _localize=model.localize, _log=probabilities[name], **kwargs):
+            _log.append(_localize(*args, **kwargs))  # every pair's probabilities: validation, choices, test
+            return _log[-1]
+
+        model.localize = recorded
         trainer = _trainer(tmp_path)
         trainer.validate(model, datamodule=data)
         results[name] = {k: float(v) for k, v in trainer.callback_metrics.items()}
@@ -324,12 +333,17 @@ def test_head_only_evaluation_computes_each_videos_features_once_with_the_same_n
         assert model._feature_cache is None  # nothing outlives the evaluation
     assert "val/miou" in results["cached"] and "test/miou_same_task" in results["cached"]
     np.testing.assert_equal(results["cached"], results["uncached"])  # exactly (nan where a sweep has no "none")
+    assert len(probabilities["cached"]) == len(probabilities["uncached"]) > 0
+    assert all(torch.equal(a, b) for a, b in zip(probabilities["cached"], probabilities["uncached"]))
+    if views == "auto":
+        assert "test/val_miou_symmetries_2" in results["cached"]
+        assert len(forwards["cached"]) < len(forwards["uncached"])
+        return
     # what was evaluated: the first validation batch (limit_val_batches=1) and both test sets
     sets = [[next(iter(data.val_dataloader()))], *(list(loader) for loader in data.test_dataloader())]
     pairs = sum(batch["support_x"].shape[0] for batches in sets for batch in batches)
     videos = {(i, video) for i, batches in enumerate(sets) for batch in batches
               for side in ("support", "query") for video in batch[f"{side}_video"].tolist() if video >= 0}
-    views = 2
     assert len(forwards["uncached"]) == views * 2 * pairs
     # one forward per (set, video, view); a demo cut short by hold_out_class is no whole video: its own
     assert len(forwards["cached"]) == views * len(videos) + (views * pairs if hold_out else 0)

@@ -584,6 +584,13 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         """Choose the "auto" views, none threshold, switch penalty and decoding on validation
         episodes. The feature cache lives from here to the test's end (the weights do not change)."""
         self._start_feature_cache()
+        try:
+            self._choose_auto_settings()
+        except BaseException:  # on_test_end will not come: nothing may outlive the evaluation
+            self._stop_feature_cache()
+            raise
+
+    def _choose_auto_settings(self) -> None:
         datamodule = self.trainer.datamodule
         validation_pairs = self._choose_eval_symmetries(datamodule) if self.hparams.eval_symmetries == AUTO else None
         if self.hparams.none_threshold == AUTO:
