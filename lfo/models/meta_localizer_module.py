@@ -102,11 +102,6 @@ def _is_view_count(value) -> bool:
     return not isinstance(value, bool) and isinstance(value, int) and 1 <= value <= N_SYMMETRIES
 
 
-def _view_key(video: tuple | None, view: int) -> tuple | None:
-    """The feature cache's key of a video turned by symmetry ``view`` (None: not cached)."""
-    return None if video is None else (*video, view)
-
-
 class SymmetryEnsemble(nn.Module):
     """Copies of a network adapted on the demo turned by symmetry k = 0, 1, ... of the image plane
     (`dihedral`). A target is turned alike for each copy; the output is the log of the mean of
@@ -341,29 +336,32 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
                         "e.g. runs.load_module(ckpt, eval_symmetries=8), for more)")
             self._warned_unchosen_views = True
         if views == 1:
-            return self._adapt_one(support_x, support_y, _view_key(video, 0))
+            return self._adapt_one(support_x, support_y, video)
         if support_x.ndim != 5 or support_x.shape[-1] != support_x.shape[-2]:
             raise LfoInputError(
                 f"model.eval_symmetries={views} turns square image snippets (N, C, T, H, W with H == W); these "
                 f"inputs have shape {tuple(support_x.shape)}: set model.eval_symmetries=1"
             )
-        with torch.inference_mode(False):
-            turned = [_autograd_ready(dihedral(support_x, k)) for k in range(views)]
-        return SymmetryEnsemble([self._adapt_one(demo, support_y, _view_key(video, k)) for k, demo in enumerate(turned)])
+        return SymmetryEnsemble([self._adapt_one(support_x, support_y, video, k) for k in range(views)])
 
-    def _adapt_one(self, support_x: torch.Tensor, support_y: torch.Tensor, key: tuple | None = None) -> nn.Module:
+    def _adapt_one(self, support_x: torch.Tensor, support_y: torch.Tensor, video: tuple | None = None,
+                   view: int = 0) -> nn.Module:
+        """A copy adapted on the demo turned by symmetry ``view``."""
         steps = self.hparams.eval_inner_steps or self.hparams.inner_steps
         with torch.inference_mode(False), _batch_statistics(self.net):
             if self._adapts_head_only:
-                head, _ = maml_adapt(self._maml(), self._features(support_x, key), support_y, None, steps, first_order=True)
+                head, _ = maml_adapt(self._maml(), self._features(support_x, video, view), support_y, None, steps,
+                                     first_order=True)
                 # the nets' contract: forward(x) == head(features(x)), features == backbone
-                adapted = nn.Sequential(self.net.backbone, head)
-            elif self.hparams.algorithm == "maml":
-                adapted, _ = maml_adapt(self._maml(), support_x, support_y, None, steps, first_order=True)
+                return nn.Sequential(self.net.backbone, head)
+            # the whole network adapts, on the turned pixels themselves
+            turned = _autograd_ready(dihedral(support_x, view)) if view else support_x
+            if self.hparams.algorithm == "maml":
+                adapted, _ = maml_adapt(self._maml(), turned, support_y, None, steps, first_order=True)
             else:
                 adapted, _ = reptile_adapt(
                     self.net,
-                    [(support_x, support_y, None)],
+                    [(turned, support_y, None)],
                     steps,
                     self.hparams.inner_lr,
                     self.hparams.reptile_inner_optimizer,
@@ -380,7 +378,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         # head-only adaptation: each view's adapted copy is (backbone, its own head)
         ensemble = isinstance(adapted, SymmetryEnsemble)
         views = list(adapted.views) if ensemble else [adapted]
-        logits = [view[1](self._features(dihedral(query_x, k), _view_key(video, k))) for k, view in enumerate(views)]
+        logits = [view[1](self._features(query_x, video, k)) for k, view in enumerate(views)]
         return (SymmetryEnsemble.combine(logits) if ensemble else logits[0]).softmax(dim=-1)
 
     @property
@@ -394,14 +392,16 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
     def _stop_feature_cache(self) -> None:
         self._feature_cache = None
 
-    def _features(self, x: torch.Tensor, key: tuple | None) -> torch.Tensor:
-        """``net.features(x)`` with the batch's statistics and no graph. During an evaluation (the
-        weights fixed), a ``key`` (set, video, view) names the snippets, and each is computed once."""
-        cache = self._feature_cache if key is not None else None
+    def _features(self, x: torch.Tensor, video: tuple | None, view: int = 0) -> torch.Tensor:
+        """``net.features`` of the snippets turned by symmetry ``view``, with the batch's statistics and
+        no graph. During an evaluation (the weights fixed), ``video`` (set, index) names the snippets,
+        and each (video, view) is computed, and turned, once."""
+        cache = self._feature_cache if video is not None else None
+        key = None if cache is None else (*video, view)
         if cache is not None and key in cache:
             return cache[key]
         with torch.inference_mode(False), torch.no_grad(), _batch_statistics(self.net):
-            features = self.net.features(x)
+            features = self.net.features(dihedral(x, view) if view else x)
         if cache is not None:
             cache[key] = features
         return features
