@@ -17,6 +17,8 @@ data:
   # beyond the paper: random rotations/mirrors of the training videos (docs/results.md)
   augment: true
   preset: c
+  # one validation pair per task (180 tasks): validation only draws the curve and the auto choices
+  val_max_pairs_per_task: 1
 
 suite:
   name: table1_c
@@ -39,5 +41,11 @@ suite:
     meta_learning:
       - model=maml_cnn3d_head
       - "model.init_from={classifier}/checkpoints/last.ckpt"
-      - trainer.max_steps=300
-      - trainer.val_check_interval=50
+      # 1 200: validation was still rising at 300 (0.640) and levelled off from 900 (0.682 / 0.684 /
+      # 0.679 / 0.651 at 900 ... 1 200); test +0.02 / +0.04 / -0.04 / +0.02 over 300, the bad-policy
+      # arm lower (docs/results.md, panel C, thirty-fifth session)
+      - trainer.max_steps=1200
+      - trainer.val_check_interval=100
+      # beyond the paper: one view or the average over the 8 symmetries of the image plane,
+      # whichever is better on validation, as on panels A and B (8 against 1 at 1 200: 0.741 / 0.651)
+      - model.eval_symmetries=auto
