@@ -10,14 +10,16 @@ defaults:
 task_name: table1_c
 # preset c's 3 videos per task leave no training video for a validation split of its own, so
 # validation falls back to the held-out same-task test videos (as the original did): no checkpoint is
-# chosen on them, each column is tested on its last weights. The decoding that model.decoding=auto
-# chooses is still chosen on them: the same-task row's smoothed column is not a clean held-out number
+# chosen on them, each column is tested on its last weights. The decoding and the views that
+# model.decoding=auto and model.eval_symmetries=auto choose are still chosen on them: the same-task
+# row is not a clean held-out number
 checkpoint_monitor: null
 data:
   # beyond the paper: random rotations/mirrors of the training videos (docs/results.md)
   augment: true
   preset: c
-  # one validation pair per task (180 tasks): validation only draws the curve and the auto choices
+  # one validation pair per task (54 pairs, of the same-task test's 54 tasks with 2 held-out videos
+  # each): validation only draws the curve and makes the auto choices
   val_max_pairs_per_task: 1
 
 suite:
@@ -41,9 +43,9 @@ suite:
     meta_learning:
       - model=maml_cnn3d_head
       - "model.init_from={classifier}/checkpoints/last.ckpt"
-      # 1 200: validation was still rising at 300 (0.640) and levelled off from 900 (0.682 / 0.684 /
-      # 0.679 / 0.651 at 900 ... 1 200); test +0.02 / +0.04 / -0.04 / +0.02 over 300, the bad-policy
-      # arm lower (docs/results.md, panel C, thirty-fifth session)
+      # 1 200 (fixed before the run): validation was still rising at 300 (0.640), peaked at 1 000
+      # (0.684) and is noisy (0.651 at 1 200); with 8 views the test is +0.02 / +0.03 / -0.07 / +0.02
+      # over 300, the bad-policy arm lower (docs/results.md, panel C, thirty-fifth session)
       - trainer.max_steps=1200
       - trainer.val_check_interval=100
       # beyond the paper: one view or the average over the 8 symmetries of the image plane,
