@@ -226,12 +226,16 @@ def test_feature_cache_gives_the_same_metrics():
     model = ClassifierLocalizer({"name": "cnn3d", "n_way": 4}).eval()
     batches = list(ColouredVideos().test_dataloader()[1])  # 3 videos, 6 ordered pairs, 2 repeats
     cached, uncached = ProtocolAggregator(), ProtocolAggregator()
+    features, forwards = model.net.features, []
+    model.net.features = lambda x: forwards.append(1) or features(x)
+    model.on_test_epoch_start()  # what a test starts with: the cache on
     with torch.no_grad():
         for batch in batches:
             model._evaluate_batch(batch, cached)
+        assert len(forwards) == len(model._feature_cache) == 3  # one forward per video, not per episode side
+        for batch in batches:
             anonymous = {k: v for k, v in batch.items() if k not in ("support_video", "query_video")}
             model._evaluate_batch(anonymous, uncached)
-    assert len(model._feature_cache) == 3  # one forward per video, not per episode side
     assert np.allclose(cached.as_rows(), uncached.as_rows())
 
 

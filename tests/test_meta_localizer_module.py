@@ -275,7 +275,7 @@ def test_auto_settings_with_no_validation_batches_name_the_limit(tmp_path):
                         default_root_dir=tmp_path)
     with pytest.raises(LfoInputError, match="trainer.limit_val_batches=0"):
         trainer.test(model, datamodule=EpisodeDataModule(feature_sequences()))
-    assert model._feature_cache is None  # the failed test keeps no features
+    assert not model._feature_cache.active  # the failed test keeps no features
 
 
 def test_eval_symmetries_auto_chooses_the_views_of_best_validation_miou(tmp_path):
@@ -330,7 +330,7 @@ def test_head_only_evaluation_computes_each_videos_features_once_with_the_same_n
         results[name] = {k: float(v) for k, v in trainer.callback_metrics.items()}
         trainer.test(model, datamodule=data)
         results[name].update({k: float(v) for k, v in trainer.callback_metrics.items()})
-        assert model._feature_cache is None  # nothing outlives the evaluation
+        assert not model._feature_cache.active  # nothing outlives the evaluation
     assert "val/miou" in results["cached"] and "test/miou_same_task" in results["cached"]
     np.testing.assert_equal(results["cached"], results["uncached"])  # exactly (nan where a sweep has no "none")
     assert len(probabilities["cached"]) == len(probabilities["uncached"]) > 0

@@ -32,6 +32,7 @@ from lfo.data.episodes import local_labels
 from lfo.errors import LfoInputError
 from lfo.metrics import ProtocolAggregator, pair_metrics, raw_and_smoothed_metrics
 from lfo.models.checkpoints import NetFromSpec
+from lfo.models.feature_cache import VideoFeatureCache, episode_video_keys
 from lfo.runs import from_every_process, loader_name
 
 
@@ -124,7 +125,8 @@ class ClassifierLocalizer(NetFromSpec, L.LightningModule):
         if net.get("n_way") is not None:
             self._build_net(net)
         self._aggregators: dict[str, ProtocolAggregator] = {}
-        self._feature_cache: dict[tuple[int, int], torch.Tensor] = {}
+        # during an evaluation epoch: (set, video) -> features (the weights do not change)
+        self._feature_cache = VideoFeatureCache()
 
     def configure_optimizers(self):
         return torch.optim.Adam(self.net.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
@@ -172,27 +174,13 @@ class ClassifierLocalizer(NetFromSpec, L.LightningModule):
         hp = self.hparams
         return temporal.decode(probs, method, switch_penalty=hp.switch_penalty, median_window=hp.median_window)
 
-    def _video_features(self, x: torch.Tensor, video: int, dataloader_idx: int) -> torch.Tensor:
-        """Features of one video's real items, computed once per evaluation epoch: they do not
-        depend on the episode (BatchNorm normalises each video by its own items)."""
-        if video < 0:
-            return self.net.features(x)
-        key = (dataloader_idx, video)
-        if key not in self._feature_cache:
-            self._feature_cache[key] = self.net.features(x)
-        return self._feature_cache[key]
-
     def _evaluate_batch(self, batch: dict, aggregator: ProtocolAggregator, dataloader_idx: int = 0) -> None:
-        no_ids = torch.full_like(batch["repeat"], -1)
-        for b in range(batch["support_x"].shape[0]):
+        for b, (support_video, query_video) in enumerate(episode_video_keys(batch, dataloader_idx)):
             support, query = batch["support_mask"][b], batch["query_mask"][b]
             # only the real items: padding would enter BatchNorm's batch statistics
-            support_features = self._video_features(
-                batch["support_x"][b][support], int(batch.get("support_video", no_ids)[b]), dataloader_idx
-            )
-            query_features = self._video_features(
-                batch["query_x"][b][query], int(batch.get("query_video", no_ids)[b]), dataloader_idx
-            )
+            support_x, query_x = batch["support_x"][b][support], batch["query_x"][b][query]
+            support_features = self._feature_cache.get(support_video, lambda: self.net.features(support_x))
+            query_features = self._feature_cache.get(query_video, lambda: self.net.features(query_x))
             _, scores = nearest_snippet_labels(support_features, batch["support_y"][b][support], query_features, batch["n_way"])
             probs = scores.softmax(dim=1)
             target = batch["query_y"][b][query].cpu().numpy()
@@ -208,7 +196,8 @@ class ClassifierLocalizer(NetFromSpec, L.LightningModule):
         return ProtocolAggregator.from_rows(np.concatenate(rows), aggregator.names())
 
     def on_validation_epoch_start(self) -> None:
-        self._aggregators, self._feature_cache = {}, {}
+        self._aggregators = {}
+        self._feature_cache.start()
 
     @torch.no_grad()
     def validation_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
@@ -217,7 +206,7 @@ class ClassifierLocalizer(NetFromSpec, L.LightningModule):
         self._evaluate_batch(batch, self._aggregators.setdefault(prefix, ProtocolAggregator()), dataloader_idx)
 
     def on_validation_epoch_end(self) -> None:
-        self._feature_cache = {}
+        self._feature_cache.stop()
         for prefix, aggregator in self._aggregators.items():
             results = self._gathered(aggregator).compute()
             if results:
@@ -226,7 +215,8 @@ class ClassifierLocalizer(NetFromSpec, L.LightningModule):
                 self.log(f"{prefix}/miou_smoothed", results["miou_smoothed"][0])
 
     def on_test_epoch_start(self) -> None:
-        self._aggregators, self._feature_cache = {}, {}
+        self._aggregators = {}
+        self._feature_cache.start()
 
     @torch.no_grad()
     def test_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
@@ -234,7 +224,7 @@ class ClassifierLocalizer(NetFromSpec, L.LightningModule):
         self._evaluate_batch(batch, aggregator, dataloader_idx)
 
     def on_test_epoch_end(self) -> None:
-        self._feature_cache = {}
+        self._feature_cache.stop()
         for name, aggregator in self._aggregators.items():
             for metric, (mean, std) in self._gathered(aggregator).compute().items():
                 key = f"test/{metric}_{name}" if name else f"test/{metric}"

@@ -59,6 +59,7 @@ from lfo.meta import REPTILE_INNER_OPTIMIZERS, maml_adapt, masked_cross_entropy,
 from lfo.metrics import ProtocolAggregator, raw_and_smoothed_metrics, snippet_miou
 from lfo.models.checkpoints import NetFromSpec
 from lfo.models.classifier_module import to_primitive
+from lfo.models.feature_cache import VideoFeatureCache, episode_video_keys
 from lfo.runs import from_every_process, loader_name
 
 log = logging.getLogger(__name__)
@@ -253,7 +254,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         # "none" sweeps over none_threshold_grid: "validation" (what auto chose from), test sets
         self.none_sweeps: dict[str, list[dict]] = {}
         # during an evaluation with a head-only MAML: (set, video, view) -> backbone features
-        self._feature_cache: dict[tuple, torch.Tensor] | None = None
+        self._feature_cache = VideoFeatureCache()
 
     @property
     def n_way(self) -> int:
@@ -304,15 +305,6 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
                 _autograd_ready(batch["query_x"][i][q_mask]),
                 _autograd_ready(batch["query_y"][i][q_mask]),
             )
-
-    @staticmethod
-    def _video_keys(batch: dict, set_key):
-        """Per episode of the batch, the (demo, target) keys of the feature cache: (``set_key``,
-        video index in its set), None where the batch names no video (-1, e.g. a demo cut short)."""
-        n = batch["support_x"].shape[0]
-        ids = [batch.get(f"{side}_video", torch.full((n,), -1)).tolist() for side in ("support", "query")]
-        for support, query in zip(*ids):
-            yield tuple(None if video < 0 else (set_key, video) for video in (support, query))
 
     def _maml(self) -> l2l.algorithms.MAML:
         # a fresh wrapper per call keeps the state_dict keys "net.*" for both algorithms
@@ -372,7 +364,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
     def class_probabilities(self, adapted: nn.Module, query_x: torch.Tensor, video: tuple | None = None) -> torch.Tensor:
         """(N, K) softmax of the adapted network on one target video; `video`: its key in an
         evaluation's feature cache (:meth:`_features`), if any."""
-        if video is None or self._feature_cache is None:
+        if video is None or not self._feature_cache.active:
             with _batch_statistics(adapted):
                 return adapted(query_x).softmax(dim=-1)
         # head-only adaptation: each view's adapted copy is (backbone, its own head)
@@ -387,30 +379,24 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
 
     def _start_feature_cache(self) -> None:
         """An evaluation starts: with head-only MAML, each video's features are computed once per view."""
-        self._feature_cache = {} if self._adapts_head_only else None
-
-    def _stop_feature_cache(self) -> None:
-        self._feature_cache = None
+        if self._adapts_head_only:
+            self._feature_cache.start()
 
     def _features(self, x: torch.Tensor, video: tuple | None, view: int = 0) -> torch.Tensor:
         """``net.features`` of the snippets turned by symmetry ``view``, with the batch's statistics and
         no graph. During an evaluation (the weights fixed), ``video`` (set, index) names the snippets,
         and each (video, view) is computed, and turned, once."""
-        cache = self._feature_cache if video is not None else None
-        key = None if cache is None else (*video, view)
-        if cache is not None and key in cache:
-            return cache[key]
-        with torch.inference_mode(False), torch.no_grad(), _batch_statistics(self.net):
-            features = self.net.features(dihedral(x, view) if view else x)
-        if cache is not None:
-            cache[key] = features
-        return features
+        def compute() -> torch.Tensor:
+            with torch.inference_mode(False), torch.no_grad(), _batch_statistics(self.net):
+                return self.net.features(dihedral(x, view) if view else x)
+
+        return self._feature_cache.get(None if video is None else (*video, view), compute)
 
     def localize(self, support_x, support_y, query_x, n_way: int | None = None,
                  videos: tuple[tuple | None, tuple | None] = (None, None)) -> torch.Tensor:
         """One-shot localization of one unpadded episode: adapt on the demo, return the target's
         (Nq, K) class probabilities, exactly as validation and test compute them. ``videos``: the
-        demo's and the target's keys in an evaluation's feature cache (:meth:`_video_keys`), if any.
+        demo's and the target's keys in an evaluation's feature cache (``lfo.models.feature_cache.episode_video_keys``), if any.
 
         A class the demo never shows is no answer (`lfo.decoding.hold_out_class` episodes): its
         probability is zeroed, not renormalised, so mass on it pushes a snippet towards "none".
@@ -510,11 +496,11 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         self._start_feature_cache()
 
     def on_validation_epoch_end(self) -> None:
-        self._stop_feature_cache()
+        self._feature_cache.stop()
 
     def validation_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
         mious, accs, smoothed_mious, losses = [], [], [], []
-        for episode, videos in zip(self._episodes(batch), self._video_keys(batch, ("val", dataloader_idx))):
+        for episode, videos in zip(self._episodes(batch), episode_video_keys(batch, ("val", dataloader_idx))):
             _, _, query_loss, record = self._evaluate_episode(*episode, videos)
             mious.append(record["miou"])
             accs.append(record["acc"])
@@ -549,7 +535,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
                     break
                 batch = move_data_to_device(batch, self.device)
                 for (support_x, support_y, query_x, query_y), videos in zip(
-                        self._episodes(batch), self._video_keys(batch, (name, index))):
+                        self._episodes(batch), episode_video_keys(batch, (name, index))):
                     probs = self.localize(support_x, support_y, query_x, videos=videos)
                     pairs.append((probs.cpu().numpy(), query_y.cpu().numpy()))
         return pairs
@@ -587,7 +573,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         try:
             self._choose_auto_settings()
         except BaseException:  # on_test_end will not come: nothing may outlive the evaluation
-            self._stop_feature_cache()
+            self._feature_cache.stop()
             raise
 
     def _choose_auto_settings(self) -> None:
@@ -641,7 +627,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         aggregator = self._test_aggregators.setdefault(name, ProtocolAggregator())
         none_counts = self._none_counts.setdefault(name, np.zeros(3, dtype=np.int64))
         repeats = batch["repeat"].tolist()
-        episodes = zip(repeats, self._episodes(batch), self._video_keys(batch, ("test", dataloader_idx)))
+        episodes = zip(repeats, self._episodes(batch), episode_video_keys(batch, ("test", dataloader_idx)))
         for repeat, (support_x, support_y, query_x, query_y), videos in episodes:
             probs, pred, _, record = self._evaluate_episode(support_x, support_y, query_x, query_y, videos)
             aggregator.add(repeat, record)
@@ -679,7 +665,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
         self.log("test/eval_symmetries", float(self.eval_symmetries), sync_dist=False)
 
     def on_test_end(self) -> None:
-        self._stop_feature_cache()
+        self._feature_cache.stop()
 
     def _log_none_sweep(self, name: str, suffix: str) -> None:
         """Sets whose ground truth has -1: precision/recall/F1 of "none" at every grid threshold
