@@ -8,6 +8,7 @@ import csv
 import importlib
 import inspect
 import json
+import logging
 import math
 import os
 import pickle
@@ -26,6 +27,8 @@ from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, OmegaConf
 
 from lfo.errors import LfoInputError
+
+log = logging.getLogger(__name__)
 
 MODULE_CLASS_KEY = "lfo_module_class"
 DATAMODULE_CLASS_KEY = "lfo_datamodule_class"
@@ -201,43 +204,62 @@ def _class_path(obj) -> str:
     return f"{cls.__module__}.{cls.__qualname__}"
 
 
-def check_evaluation_data(ckpt_path: str | Path, datamodule: L.LightningDataModule) -> None:
-    """``eval.py`` on the data the checkpoint was trained on: the same kind of datamodule, and the
-    same :meth:`split_signature` (what decides the held-out videos and the net's input), or the
-    test sets could hold videos it trained on, or other tasks. Paths and test budgets may differ.
-    The checkpoint's signature is rebuilt from its ``split_settings`` alone, so that its other
-    (training-only) settings are not validated again. Checkpoints without data settings are not checked."""
-    checkpoint = read_checkpoint(ckpt_path, "ckpt_path", mmap=True)
+def training_data_differences(checkpoint: dict, datamodule: L.LightningDataModule) -> list[str]:
+    """Where the data a checkpoint (loaded dict) was trained on differ from ``datamodule``'s in what
+    decides the held-out and validation videos and the net's input (:meth:`split_signature`): another
+    kind of data is one difference; a checkpoint without data settings has none to compare. Its
+    signature is rebuilt from its ``split_settings`` alone, so that its other (training-only) settings
+    are not validated again; paths and test budgets may differ."""
     trained_class, trained = checkpoint.get(DATAMODULE_CLASS_KEY), checkpoint.get("datamodule_hyper_parameters")
+    name = type(datamodule).__name__
     if trained_class and trained_class != _class_path(datamodule):
-        raise LfoInputError(f"ckpt_path={ckpt_path}: trained on {trained_class.rpartition('.')[2]} data, this evaluation "
-                            f"has {type(datamodule).__name__}: evaluate it with the data config it was trained with (data=...)")
+        return [f"trained on {trained_class.rpartition('.')[2]} data, {name} here"]
     if not trained or not hasattr(datamodule, "split_signature"):
-        return
+        return []
     foreign = sorted(set(trained) - set(inspect.signature(type(datamodule).__init__).parameters))
     if not trained_class and foreign:  # written before the class was recorded: tell the kind by the settings
-        raise LfoInputError(f"ckpt_path={ckpt_path}: trained on other data than {type(datamodule).__name__} (settings "
-                            f"it does not have: {foreign[:5]}); evaluate it with the data config it was trained with (data=...)")
+        return [f"trained on other data than {name} (settings it does not have: {foreign[:5]})"]
     try:
         trained_data = type(datamodule)(**{k: trained[k] for k in datamodule.split_settings if k in trained})
     except (TypeError, ValueError) as err:
-        raise LfoInputError(f"ckpt_path={ckpt_path}: its data settings do not make a {type(datamodule).__name__} "
-                            f"({err}); evaluate it with the data config it was trained with (data=...)") from err
+        return [f"its data settings do not make a {name} ({err})"]
     as_trained, here = trained_data.split_signature(), datamodule.split_signature()
     differ = []
-    for name, was in as_trained.items():
-        now = here.get(name)
+    for key, was in as_trained.items():
+        now = here.get(key)
         if was == now:
             continue
         if isinstance(was, dict) and isinstance(now, dict):
             keys = sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k))
             was, now = {k: was.get(k) for k in keys}, {k: now.get(k) for k in keys}
-        differ.append(f"{name}: {was!r} in training, {now!r} here")
+        differ.append(f"{key}: {was!r} in training, {now!r} here")
+    return differ
+
+
+def check_evaluation_data(ckpt_path: str | Path, datamodule: L.LightningDataModule) -> None:
+    """``eval.py`` on the data the checkpoint was trained on (:func:`training_data_differences`: none),
+    or the test sets could hold videos it trained on, or other tasks."""
+    differ = training_data_differences(read_checkpoint(ckpt_path, "ckpt_path", mmap=True), datamodule)
     if differ:
         raise LfoInputError(
             f"ckpt_path={ckpt_path}: the evaluation data differ from its training run's in what decides the held-out "
-            f"or validation videos or the net's input: {'; '.join(differ)}. Pass the training values (data.seed follows seed=)"
+            f"or validation videos or the net's input: {'; '.join(differ)}. Evaluate it with the data config and "
+            f"values it was trained with (data=...; data.split_seed=null follows seed=)"
         )
+
+
+def warn_if_init_data_differ(init_from: str | Path, datamodule: L.LightningDataModule) -> list[str]:
+    """``model.init_from`` on data split otherwise than its checkpoint's training run: this run's held-out
+    videos may be among those the weights trained on (a MAML seed from another seed's classifier), so its
+    same-task test would not be held out. Said, not refused: starting from weights of other data is
+    allowed. Returns the differences."""
+    differ = training_data_differences(read_checkpoint(init_from, "model.init_from", mmap=True), datamodule)
+    if differ:
+        log.warning("model.init_from=%s: this run's data differ from that checkpoint's training data in what decides "
+                    "the held-out and validation videos: %s. Its weights may have trained on this run's test or "
+                    "validation videos; to keep its split, pass its values (data.split_seed=<its seed>)",
+                    init_from, "; ".join(differ))
+    return differ
 
 
 def checkpoint_module_class(ckpt_path: str | Path, setting: str = "ckpt_path") -> type[L.LightningModule]:

@@ -41,6 +41,8 @@ def train(cfg: DictConfig) -> dict[str, float]:
 
     datamodule: L.LightningDataModule = runs.instantiate(cfg.data)
     model: L.LightningModule = runs.instantiate(cfg.model)
+    if cfg.get("train") and cfg.model.get("init_from") and not cfg.get("ckpt_path"):
+        runs.warn_if_init_data_differ(cfg.model.init_from, datamodule)
     # always on: the module class in every checkpoint; test tables as CSV (and wandb.Table)
     results_table = ResultsTable(Path(cfg.paths.output_dir) / "results")
     callbacks = runs.instantiate_group(cfg.get("callbacks")) + [runs.RecordModuleClass(), results_table]

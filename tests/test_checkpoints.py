@@ -123,6 +123,19 @@ def finetuned_runs(resumed_runs):
 
 
 @pytest.mark.slow
+def test_finetune_of_another_seed_warns_that_its_split_differs(finetuned_runs):
+    tmp, same_seed_log = finetuned_runs
+    init_from = f"model.init_from={tmp}/classifier/checkpoints/last.ckpt"
+    assert "data differ from that checkpoint's training data" not in same_seed_log
+    # another seed holds out other videos, some of them the classifier's training videos: said, and how to keep its split
+    other = _train(REPTILE + ["trainer.max_steps=1", init_from, "seed=1"], tmp, tmp / "finetuned_seed1")
+    log = other.stdout + other.stderr
+    assert "data differ from that checkpoint's training data" in log and "data.split_seed: 0 in training, 1 here" in log
+    kept = _train(REPTILE + ["trainer.max_steps=1", init_from, "seed=1", "data.split_seed=0"], tmp, tmp / "finetuned_kept")
+    assert "data differ from that checkpoint's training data" not in kept.stdout + kept.stderr
+
+
+@pytest.mark.slow
 def test_finetune_loads_weights_only_without_the_head(finetuned_runs):
     tmp, log = finetuned_runs
     source = _load(tmp / "classifier/checkpoints/last.ckpt")

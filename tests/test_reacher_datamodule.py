@@ -88,6 +88,7 @@ def test_validation_falls_back_to_the_heldout_videos(data_dir):
         ({"unseen_val_colors": [4, 8, 9, 10]}, r"unseen_val_colors: \[4\] are in preset 'a''s unseen_colors"),
         ({"unseen_val_colors": [8, 9]}, r"unseen_val_colors=\[8, 9\].*at least n_shown"),
         ({"unseen_val_videos_per_task": 1}, "data.unseen_val_videos_per_task"),
+        ({"split_seed": 0.5}, "data.split_seed"),
     ],
 )
 def test_impossible_values_fail_before_any_work(tmp_path, kwargs, message):
@@ -112,6 +113,11 @@ def test_setup_splits_and_names(data_dir):
     assert [v.starts.tolist() for v in again.heldout_videos] == [v.starts.tolist() for v in dm.heldout_videos]
     other = tiny(data_dir, seed=1)
     assert [len(v) for v in other.heldout_videos] != [len(v) for v in dm.heldout_videos]
+    # data.split_seed keeps seed 0's split (held-out and validation videos) under seed 1
+    kept = tiny(data_dir, seed=1, split_seed=0)
+    for name in ("heldout_videos", "val_videos", "train_videos"):
+        assert [v.starts.tolist() for v in getattr(kept, name)] == [v.starts.tolist() for v in getattr(dm, name)]
+    assert kept.split_signature() == dm.split_signature() != other.split_signature()
 
 
 def test_prepare_data_reuses_the_dataset(data_dir):

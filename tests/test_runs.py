@@ -188,7 +188,7 @@ def test_evaluation_data_must_split_as_the_checkpoints_training_did(tmp_path):
     runs.check_evaluation_data(path, ReacherDataModule(data_dir=str(tmp_path / "elsewhere"), preset="A", seed=2,
                                                        videos_per_task=100, max_pairs_per_task=5,
                                                        dataset_overrides={"unseen_videos_per_task": 3}))
-    with pytest.raises(LfoInputError, match=r"trained.ckpt: .*data.seed: 2 in training, 0 here.*seed="):
+    with pytest.raises(LfoInputError, match=r"trained.ckpt: .*data.split_seed: 2 in training, 0 here.*split_seed=null follows seed="):
         runs.check_evaluation_data(path, ReacherDataModule(data_dir=str(tmp_path), preset="a", seed=0))
     with pytest.raises(LfoInputError, match=r"the training videos .*'preset': 'A'.* in training, .*'preset': 'B'"):
         runs.check_evaluation_data(path, ReacherDataModule(data_dir=str(tmp_path), preset="b", seed=2))
@@ -203,7 +203,7 @@ def test_evaluation_data_must_split_as_the_checkpoints_training_did(tmp_path):
     activitynet = ActivityNetDataModule(seed=2)
     torch.save({"datamodule_hyper_parameters": dict(activitynet.hparams),
                 runs.DATAMODULE_CLASS_KEY: "lfo.data.activitynet_datamodule.ActivityNetDataModule"}, path)
-    with pytest.raises(LfoInputError, match=r"trained on ActivityNetDataModule data, this evaluation has ReacherDataModule"):
+    with pytest.raises(LfoInputError, match=r"trained on ActivityNetDataModule data, ReacherDataModule here"):
         runs.check_evaluation_data(path, trained)
     with pytest.raises(LfoInputError, match=r"data.split_seed: 0 in training, 1 here"):
         runs.check_evaluation_data(path, ActivityNetDataModule(seed=2, split_seed=1))
@@ -216,3 +216,26 @@ def test_evaluation_data_must_split_as_the_checkpoints_training_did(tmp_path):
     runs.check_evaluation_data(path, ReacherDataModule(data_dir=str(tmp_path), seed=2))
     torch.save({"state_dict": {}}, tmp_path / "bare.ckpt")
     runs.check_evaluation_data(tmp_path / "bare.ckpt", trained)  # no data settings stored: nothing to compare
+
+
+def test_split_seed_keeps_a_checkpoints_split_and_init_from_warns_where_it_differs(tmp_path, caplog):
+    from lfo.data.reacher_datamodule import ReacherDataModule
+
+    trained = ReacherDataModule(data_dir=str(tmp_path), preset="a", seed=2)
+    path = tmp_path / "trained.ckpt"
+    settings = dict(trained.hparams)
+    torch.save({"datamodule_hyper_parameters": settings,
+                runs.DATAMODULE_CLASS_KEY: "lfo.data.reacher_datamodule.ReacherDataModule"}, path)
+    kept = ReacherDataModule(data_dir=str(tmp_path), preset="a", seed=5, split_seed=2)
+    runs.check_evaluation_data(path, kept)  # another seed, the same split
+    assert runs.warn_if_init_data_differ(path, kept) == [] and not caplog.records
+    # written before data.split_seed: its split came from data.seed
+    del settings["split_seed"]
+    torch.save({"datamodule_hyper_parameters": settings,
+                runs.DATAMODULE_CLASS_KEY: "lfo.data.reacher_datamodule.ReacherDataModule"}, path)
+    runs.check_evaluation_data(path, kept)
+    # a MAML seed from another seed's classifier: said (its same-task test may not be held out), not refused
+    other = ReacherDataModule(data_dir=str(tmp_path), preset="a", seed=5)
+    with caplog.at_level("WARNING", logger="lfo.runs"):
+        assert runs.warn_if_init_data_differ(path, other) == ["data.split_seed: 2 in training, 5 here"]
+    assert "model.init_from=" in caplog.text and "data.split_seed=<its seed>" in caplog.text

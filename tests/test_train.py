@@ -131,5 +131,5 @@ def test_eval_on_the_validation_split_touches_no_test_set(trained_run):
     assert bad.returncode != 0 and "split: expected 'test'" in bad.stderr and "'train'" in bad.stderr
     # another seed would hold out other videos, some of them trained on: refused, and said why
     other_seed = run_script("eval.py", args + ["seed=5", f"paths.output_dir={tmp / 'eval_seed'}"], tmp)
-    assert other_seed.returncode != 0 and "data.seed: 0 in training, 5 here" in other_seed.stderr
+    assert other_seed.returncode != 0 and "data.split_seed: 0 in training, 5 here" in other_seed.stderr
     assert "Traceback" not in other_seed.stderr and not (tmp / "eval_seed" / "metrics.json").exists()

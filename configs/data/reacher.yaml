@@ -7,6 +7,9 @@ preset: a
 # null: the preset's own count (a: 100, b: 40, c: 3)
 videos_per_task: null
 seed: ${seed}
+# the seed of the held-out and validation split (null: data.seed); name a run's seed here to keep its
+# split under another seed, e.g. MAML seeds from one classifier (model.init_from warns where they differ)
+split_seed: null
 # episodes (meta-learning) | snippets (classifier baseline; model=classifier sets it)
 train_sampling: episodes
 meta_batch_size: 4

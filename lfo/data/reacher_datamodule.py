@@ -41,7 +41,10 @@ them, sized to hold out ``heldout_fraction`` of their videos, holds out ``min_he
 videos each (keeping 1 training video: snippets for the classifier, no training episode) and
 the others keep all theirs for training. A task of ``min_heldout_per_task`` videos or fewer keeps
 them all for training. The split does not depend on
-``train_sampling``, so the classifier and meta-learning columns test on the same pairs.
+``train_sampling``, so the classifier and meta-learning columns test on the same pairs. It is drawn
+from ``split_seed`` (None: ``seed``), so that a run of another seed can keep an earlier run's split
+(a MAML seed started from a classifier's weights, ``model.init_from``, which warns where the two
+runs' splits differ: the classifier may have trained on this run's held-out videos).
 """
 
 from __future__ import annotations
@@ -189,6 +192,7 @@ class ReacherDataModule(L.LightningDataModule):
         preset: str = "a",
         videos_per_task: int | None = None,
         seed: int = 0,
+        split_seed: int | None = None,
         train_sampling: str = "episodes",
         meta_batch_size: int = 4,
         episodes_per_epoch: int = 1000,
@@ -257,9 +261,15 @@ class ReacherDataModule(L.LightningDataModule):
     # what decides the training videos (through the generating config), which of them are held out
     # for testing or taken for validation (where "auto" settings are chosen before a test), and the
     # snippets the net reads: split_signature() reads these alone
+    # (seed and split_seed in: the split seed in use is split_seed, or seed where it is None)
     _video_settings = ("preset", "videos_per_task", "dataset_overrides")
-    split_settings = _video_settings + ("seed", "heldout_fraction", "min_heldout_per_task", "val_videos_per_task",
-                                        "snippet_length", "snippet_stride", "drop_mixed_windows")
+    split_settings = _video_settings + ("seed", "split_seed", "heldout_fraction", "min_heldout_per_task",
+                                        "val_videos_per_task", "snippet_length", "snippet_stride", "drop_mixed_windows")
+
+    @property
+    def split_seed(self) -> int:
+        """The seed of the held-out and validation split: ``split_seed``, or ``seed`` where it is None."""
+        return self.hparams.seed if self.hparams.split_seed is None else self.hparams.split_seed
 
     def split_signature(self) -> dict[str, Any]:
         """The split settings' values, an evaluation must match the checkpoint's (runs.check_evaluation_data);
@@ -268,8 +278,9 @@ class ReacherDataModule(L.LightningDataModule):
         training_videos = {k: v for k, v in self.dataset_cfg.items()
                            if not k.startswith(("unseen_", "extra_test")) and k != "compression"}
         videos_key = f"the training videos ({', '.join(f'data.{k}' for k in self._video_settings)})"
-        return {videos_key: training_videos,
-                **{f"data.{k}": self.hparams[k] for k in self.split_settings if k not in self._video_settings}}
+        rest = [k for k in self.split_settings if k not in self._video_settings + ("seed", "split_seed")]
+        return {videos_key: training_videos, "data.split_seed": self.split_seed,
+                **{f"data.{k}": self.hparams[k] for k in rest}}
 
     @classmethod
     def from_checkpoint(cls, checkpoint: dict, **overrides) -> "ReacherDataModule":
@@ -297,6 +308,8 @@ class ReacherDataModule(L.LightningDataModule):
             value = hp[key]
             if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
                 raise LfoInputError(f"data.{key}: expected an integer >= {minimum}, got {value!r}")
+        if hp.split_seed is not None and (isinstance(hp.split_seed, bool) or not isinstance(hp.split_seed, int)):
+            raise LfoInputError(f"data.split_seed: expected an integer or null (null: data.seed), got {hp.split_seed!r}")
         if hp.videos_per_task is not None and (not isinstance(hp.videos_per_task, int) or hp.videos_per_task < 2):
             raise LfoInputError(f"data.videos_per_task: expected null or an integer >= 2, got {hp.videos_per_task!r}")
         if hp.none_test is not None and not isinstance(hp.none_test, bool):
@@ -447,7 +460,7 @@ class ReacherDataModule(L.LightningDataModule):
     def setup(self, stage: str | None = None) -> None:
         videos = self._load(TRAIN_SPLIT)
         if not self.train_videos:
-            rng = np.random.default_rng((self.hparams.seed, 2))
+            rng = np.random.default_rng((self.split_seed, 2))
             train, heldout = split_heldout(
                 [v.task_id for v in videos], self.hparams.heldout_fraction, self.hparams.min_heldout_per_task, rng
             )
