@@ -261,7 +261,7 @@ class ReacherDataModule(L.LightningDataModule):
     # what decides the training videos (through the generating config), which of them are held out
     # for testing or taken for validation (where "auto" settings are chosen before a test), and the
     # snippets the net reads: split_signature() reads these alone
-    # (seed and split_seed in: the split seed in use is split_seed, or seed where it is None)
+    # (both seed and split_seed: the split is drawn from split_seed, or from seed where that is None)
     _video_settings = ("preset", "videos_per_task", "dataset_overrides")
     split_settings = _video_settings + ("seed", "split_seed", "heldout_fraction", "min_heldout_per_task",
                                         "val_videos_per_task", "snippet_length", "snippet_stride", "drop_mixed_windows")
