@@ -191,7 +191,8 @@ def keep_best_checkpoint(trainer: L.Trainer, path: Path, final: Path) -> None:
 class RecordModuleClass(L.Callback):
     """Stores the LightningModule's import path in each checkpoint, so ``eval.py`` and the reward
     pipeline can rebuild the right module (and refuse a checkpoint of the wrong kind), and the
-    DataModule's, so ``eval.py`` can refuse data of another kind (:func:`check_evaluation_data`)."""
+    DataModule's, so ``eval.py`` can refuse data of another kind (:func:`check_evaluation_data`) and
+    ``model.init_from`` compare splits only on data of its kind (:func:`warn_if_init_data_differ`)."""
 
     def on_save_checkpoint(self, trainer, pl_module, checkpoint):
         checkpoint[MODULE_CLASS_KEY] = _class_path(pl_module)
@@ -204,25 +205,31 @@ def _class_path(obj) -> str:
     return f"{cls.__module__}.{cls.__qualname__}"
 
 
-def training_data_differences(checkpoint: dict, datamodule: L.LightningDataModule) -> list[str]:
-    """Where the data a checkpoint (loaded dict) was trained on differ from ``datamodule``'s in what
-    decides the held-out and validation videos and the net's input (:meth:`split_signature`): another
-    kind of data is one difference; a checkpoint without data settings has none to compare. Its
-    signature is rebuilt from its ``split_settings`` alone, so that its other (training-only) settings
-    are not validated again; paths and test budgets may differ."""
+def _data_kind_difference(checkpoint: dict, datamodule: L.LightningDataModule) -> str | None:
+    """How the kind of data a checkpoint (loaded dict) was trained on differs from ``datamodule``'s, if it does."""
     trained_class, trained = checkpoint.get(DATAMODULE_CLASS_KEY), checkpoint.get("datamodule_hyper_parameters")
     name = type(datamodule).__name__
     if trained_class and trained_class != _class_path(datamodule):
-        return [f"trained on {trained_class.rpartition('.')[2]} data, {name} here"]
+        return f"trained on {trained_class.rpartition('.')[2]} data, {name} here"
+    foreign = sorted(set(trained or {}) - set(inspect.signature(type(datamodule).__init__).parameters))
+    if not trained_class and foreign:  # written before the class was recorded: tell the kind by the settings
+        return f"trained on other data than {name} (settings it does not have: {foreign[:5]})"
+    return None
+
+
+def split_differences(checkpoint: dict, datamodule: L.LightningDataModule) -> list[str]:
+    """Where the data a checkpoint (loaded dict) was trained on, of ``datamodule``'s kind, differ from
+    ``datamodule``'s in what decides the held-out and validation videos and the net's input
+    (:meth:`split_signature`); a checkpoint without data settings has none to compare. Its signature is
+    rebuilt from its ``split_settings`` alone, so that its other (training-only) settings are not
+    validated again; paths and test budgets may differ."""
+    trained = checkpoint.get("datamodule_hyper_parameters")
     if not trained or not hasattr(datamodule, "split_signature"):
         return []
-    foreign = sorted(set(trained) - set(inspect.signature(type(datamodule).__init__).parameters))
-    if not trained_class and foreign:  # written before the class was recorded: tell the kind by the settings
-        return [f"trained on other data than {name} (settings it does not have: {foreign[:5]})"]
     try:
         trained_data = type(datamodule)(**{k: trained[k] for k in datamodule.split_settings if k in trained})
     except (TypeError, ValueError) as err:
-        return [f"its data settings do not make a {name} ({err})"]
+        return [f"its data settings do not make a {type(datamodule).__name__} ({err})"]
     as_trained, here = trained_data.split_signature(), datamodule.split_signature()
     differ = []
     for key, was in as_trained.items():
@@ -237,27 +244,34 @@ def training_data_differences(checkpoint: dict, datamodule: L.LightningDataModul
 
 
 def check_evaluation_data(ckpt_path: str | Path, datamodule: L.LightningDataModule) -> None:
-    """``eval.py`` on the data the checkpoint was trained on (:func:`training_data_differences`: none),
-    or the test sets could hold videos it trained on, or other tasks."""
-    differ = training_data_differences(read_checkpoint(ckpt_path, "ckpt_path", mmap=True), datamodule)
+    """``eval.py`` on the data the checkpoint was trained on: the same kind, and no
+    :func:`split_differences`, or the test sets could hold videos it trained on, or other tasks."""
+    checkpoint = read_checkpoint(ckpt_path, "ckpt_path", mmap=True)
+    kind = _data_kind_difference(checkpoint, datamodule)
+    if kind:
+        raise LfoInputError(f"ckpt_path={ckpt_path}: {kind}: evaluate it with the data config it was trained with (data=...)")
+    differ = split_differences(checkpoint, datamodule)
     if differ:
         raise LfoInputError(
             f"ckpt_path={ckpt_path}: the evaluation data differ from its training run's in what decides the held-out "
-            f"or validation videos or the net's input: {'; '.join(differ)}. Evaluate it with the data config and "
-            f"values it was trained with (data=...; data.split_seed=null follows seed=)"
+            f"or validation videos or the net's input: {'; '.join(differ)}. Pass the training values (data.split_seed="
+            f"null follows seed=)"
         )
 
 
 def warn_if_init_data_differ(init_from: str | Path, datamodule: L.LightningDataModule) -> list[str]:
-    """``model.init_from`` on data split otherwise than its checkpoint's training run: this run's held-out
-    videos may be among those the weights trained on (a MAML seed from another seed's classifier), so its
-    same-task test would not be held out. Said, not refused: starting from weights of other data is
-    allowed. Returns the differences."""
-    differ = training_data_differences(read_checkpoint(init_from, "model.init_from", mmap=True), datamodule)
+    """``model.init_from`` on data of the checkpoint's kind, split otherwise than its training run: this run's
+    held-out videos may be among those the weights trained on (a MAML seed from another seed's classifier),
+    so its same-task test would not be held out. Said, not refused: starting from weights of other data
+    is allowed (and data of another kind shares no videos). Returns the differences."""
+    checkpoint = read_checkpoint(init_from, "model.init_from")
+    if _data_kind_difference(checkpoint, datamodule):
+        return []
+    differ = split_differences(checkpoint, datamodule)
     if differ:
         log.warning("model.init_from=%s: this run's data differ from that checkpoint's training data in what decides "
-                    "the held-out and validation videos: %s. Its weights may have trained on this run's test or "
-                    "validation videos; to keep its split, pass its values (data.split_seed=<its seed>)",
+                    "the held-out and validation videos or the net's input: %s. Its weights may have trained on this "
+                    "run's test or validation videos; to keep its split, pass the values it trained with",
                     init_from, "; ".join(differ))
     return differ
 

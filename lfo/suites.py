@@ -175,9 +175,12 @@ def changed_settings(column_dir: Path, requested: DictConfig) -> list[str]:
         return key.startswith(("paths.", "ckpt_path", "print_config", "callbacks.progress_bar", "logger")) or \
             name.endswith(("_dir", "dirpath")) or name == "num_workers"
 
+    def same(key: str) -> bool:
+        # a setting added since the column ran, null by default, keeps the old behaviour (e.g. data.split_seed)
+        return saved.get(key, "(absent)") == now.get(key, "(absent)") or (key not in saved and now.get(key) is None)
+
     return [f"{key}: {saved.get(key, '(absent)')!r} -> {now.get(key, '(absent)')!r}"
-            for key in sorted(set(saved) | set(now))
-            if not leaves_the_numbers(key) and saved.get(key, "(absent)") != now.get(key, "(absent)")]
+            for key in sorted(set(saved) | set(now)) if not leaves_the_numbers(key) and not same(key)]
 
 
 def _saved_config(column_dir: Path) -> DictConfig | None:

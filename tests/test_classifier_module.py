@@ -228,6 +228,10 @@ def test_feature_cache_gives_the_same_metrics():
     cached, uncached = ProtocolAggregator(), ProtocolAggregator()
     features, forwards = model.net.features, []
     model.net.features = lambda x: forwards.append(1) or features(x)
+    with torch.no_grad():
+        model._evaluate_batch(batches[0], ProtocolAggregator())
+    assert len(model._feature_cache) == 0 and forwards  # outside an evaluation epoch nothing is kept
+    forwards.clear()
     model.on_test_epoch_start()  # what a test starts with: the cache on
     with torch.no_grad():
         for batch in batches:

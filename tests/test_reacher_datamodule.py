@@ -89,6 +89,7 @@ def test_validation_falls_back_to_the_heldout_videos(data_dir):
         ({"unseen_val_colors": [8, 9]}, r"unseen_val_colors=\[8, 9\].*at least n_shown"),
         ({"unseen_val_videos_per_task": 1}, "data.unseen_val_videos_per_task"),
         ({"split_seed": 0.5}, "data.split_seed"),
+        ({"split_seed": -1}, "data.split_seed"),
     ],
 )
 def test_impossible_values_fail_before_any_work(tmp_path, kwargs, message):

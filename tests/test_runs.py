@@ -228,7 +228,9 @@ def test_split_seed_keeps_a_checkpoints_split_and_init_from_warns_where_it_diffe
                 runs.DATAMODULE_CLASS_KEY: "lfo.data.reacher_datamodule.ReacherDataModule"}, path)
     kept = ReacherDataModule(data_dir=str(tmp_path), preset="a", seed=5, split_seed=2)
     runs.check_evaluation_data(path, kept)  # another seed, the same split
-    assert runs.warn_if_init_data_differ(path, kept) == [] and not caplog.records
+    with caplog.at_level("WARNING", logger="lfo.runs"):
+        assert runs.warn_if_init_data_differ(path, kept) == []
+    assert not caplog.records
     # written before data.split_seed: its split came from data.seed
     del settings["split_seed"]
     torch.save({"datamodule_hyper_parameters": settings,
@@ -238,4 +240,11 @@ def test_split_seed_keeps_a_checkpoints_split_and_init_from_warns_where_it_diffe
     other = ReacherDataModule(data_dir=str(tmp_path), preset="a", seed=5)
     with caplog.at_level("WARNING", logger="lfo.runs"):
         assert runs.warn_if_init_data_differ(path, other) == ["data.split_seed: 2 in training, 5 here"]
-    assert "model.init_from=" in caplog.text and "data.split_seed=<its seed>" in caplog.text
+    assert "model.init_from=" in caplog.text and "data.split_seed: 2 in training, 5 here" in caplog.text
+    # weights of another kind of data share no videos: nothing to say
+    caplog.clear()
+    torch.save({"datamodule_hyper_parameters": {"n_way": 5},
+                runs.DATAMODULE_CLASS_KEY: "lfo.data.activitynet_datamodule.ActivityNetDataModule"}, path)
+    with caplog.at_level("WARNING", logger="lfo.runs"):
+        assert runs.warn_if_init_data_differ(path, other) == []
+    assert not caplog.records

@@ -190,6 +190,13 @@ def test_a_column_read_back_names_the_settings_it_ran_with_that_differ_from_the_
     _, elsewhere = _columns(["experiment=table1_a", "paths.data_dir=/elsewhere", "callbacks.progress_bar=null",
                              "data.num_workers=1"], tmp_path / "out")
     assert changed_settings(folder, elsewhere["meta_learning"][1]) == []
+    # saved before a setting existed whose null default keeps the old behaviour: the same run; named once set
+    saved = (folder / "config.yaml").read_text()
+    assert "split_seed: null" in saved
+    (folder / "config.yaml").write_text(saved.replace("split_seed: null", ""))
+    assert changed_settings(folder, elsewhere["meta_learning"][1]) == []
+    _, pinned = _columns(["experiment=table1_a", "data.split_seed=3"], tmp_path / "out")
+    assert changed_settings(folder, pinned["meta_learning"][1]) == ["data.split_seed: '(absent)' -> 3"]
     _, recolored = _columns(["experiment=table1_a_recolored"], tmp_path / "out")
     changed = changed_settings(folder, recolored["meta_learning"][1])
     assert "data.recolor_targets: 0.0 -> 0.5" in changed and not any(c.startswith("paths.") for c in changed)

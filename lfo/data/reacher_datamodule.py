@@ -308,8 +308,9 @@ class ReacherDataModule(L.LightningDataModule):
             value = hp[key]
             if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
                 raise LfoInputError(f"data.{key}: expected an integer >= {minimum}, got {value!r}")
-        if hp.split_seed is not None and (isinstance(hp.split_seed, bool) or not isinstance(hp.split_seed, int)):
-            raise LfoInputError(f"data.split_seed: expected an integer or null (null: data.seed), got {hp.split_seed!r}")
+        if hp.split_seed is not None and (isinstance(hp.split_seed, bool) or not isinstance(hp.split_seed, int)
+                                          or hp.split_seed < 0):
+            raise LfoInputError(f"data.split_seed: expected an integer >= 0 or null (null: data.seed), got {hp.split_seed!r}")
         if hp.videos_per_task is not None and (not isinstance(hp.videos_per_task, int) or hp.videos_per_task < 2):
             raise LfoInputError(f"data.videos_per_task: expected null or an integer >= 2, got {hp.videos_per_task!r}")
         if hp.none_test is not None and not isinstance(hp.none_test, bool):
