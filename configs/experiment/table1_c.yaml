@@ -18,9 +18,11 @@ data:
   # beyond the paper: random rotations/mirrors of the training videos (docs/results.md)
   augment: true
   preset: c
-  # one validation pair per task (54 pairs, of the same-task test's 54 tasks with 2 held-out videos
-  # each): validation only draws the curve and makes the auto choices
-  val_max_pairs_per_task: 1
+  # both ordered pairs of each task's 2 held-out videos (108 pairs, the same-task test's 54 tasks):
+  # validation only draws the curve and makes the auto choices. At 1 pair per task (54) seed 1 chose
+  # one view over eight by 0.679 to 0.676; at 2, eight by 0.700 to 0.670 (docs/results.md, panel C,
+  # thirty-sixth session)
+  val_max_pairs_per_task: 2
 
 suite:
   name: table1_c
