@@ -396,7 +396,7 @@ class MetaLocalizer(NetFromSpec, L.LightningModule):
                  videos: tuple[tuple | None, tuple | None] = (None, None)) -> torch.Tensor:
         """One-shot localization of one unpadded episode: adapt on the demo, return the target's
         (Nq, K) class probabilities, exactly as validation and test compute them. ``videos``: the
-        demo's and the target's keys in an evaluation's feature cache (``lfo.models.feature_cache.episode_video_keys``), if any.
+        demo's and the target's keys in an evaluation's feature cache (``episode_video_keys``), if any.
 
         A class the demo never shows is no answer (`lfo.decoding.hold_out_class` episodes): its
         probability is zeroed, not renormalised, so mass on it pushes a snippet towards "none".
