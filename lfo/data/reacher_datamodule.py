@@ -263,8 +263,10 @@ class ReacherDataModule(L.LightningDataModule):
     # snippets the net reads: split_signature() reads these alone
     # (both seed and split_seed: the split is drawn from split_seed, or from seed where that is None)
     _video_settings = ("preset", "videos_per_task", "dataset_overrides")
-    split_settings = _video_settings + ("seed", "split_seed", "heldout_fraction", "min_heldout_per_task",
-                                        "val_videos_per_task", "snippet_length", "snippet_stride", "drop_mixed_windows")
+    # compared by their own values (the videos by their generating config, the seeds as the split seed in use)
+    _compared_as_given = ("heldout_fraction", "min_heldout_per_task", "val_videos_per_task", "snippet_length",
+                          "snippet_stride", "drop_mixed_windows")
+    split_settings = _video_settings + ("seed", "split_seed") + _compared_as_given
 
     @property
     def split_seed(self) -> int:
@@ -278,9 +280,8 @@ class ReacherDataModule(L.LightningDataModule):
         training_videos = {k: v for k, v in self.dataset_cfg.items()
                            if not k.startswith(("unseen_", "extra_test")) and k != "compression"}
         videos_key = f"the training videos ({', '.join(f'data.{k}' for k in self._video_settings)})"
-        rest = [k for k in self.split_settings if k not in self._video_settings + ("seed", "split_seed")]
         return {videos_key: training_videos, "data.split_seed": self.split_seed,
-                **{f"data.{k}": self.hparams[k] for k in rest}}
+                **{f"data.{k}": self.hparams[k] for k in self._compared_as_given}}
 
     @classmethod
     def from_checkpoint(cls, checkpoint: dict, **overrides) -> "ReacherDataModule":
